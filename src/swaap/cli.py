@@ -1,0 +1,185 @@
+"""`swaap <verb>`: pretrain, evaluate, inspect."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def _add_pretrain(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pretrain", help="train a TD-MPC2 agent online in a DMC task")
+    p.add_argument("--task", default="dmc:walker-walk", help="e.g. dmc:walker-walk or walker-walk")
+    p.add_argument("--model-size", default="1", help="tiny, 1, 5, 19, 48 or 317")
+    p.add_argument("--preset", default="cpu", help="agent preset: tiny, cpu, paper")
+    p.add_argument("--steps", type=int, default=100_000, help="environment steps")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument(
+        "--no-mpc",
+        action="store_true",
+        help="act with the policy prior during training (TD-MPC2 mpc=false); faster on CPU",
+    )
+    p.add_argument(
+        "--eval-policy", action="store_true", help="evaluate with the policy prior, not MPPI"
+    )
+    p.add_argument("--seed-steps", type=int, default=None, help="default max(1000, 5*ep_len)")
+    p.add_argument("--eval-every", type=int, default=10_000, help="0 disables periodic eval")
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=5_000)
+    p.add_argument("--run-dir", default=None, help="default runs/pretrain/<task>__size<s>__seed<n>")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a TDMPC2Config field, e.g. --set num_samples=256 (repeatable)",
+    )
+    p.set_defaults(func=cmd_pretrain)
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    from swaap.worldmodels.tdmpc2.config import TDMPC2Config
+
+    fields = {f.name: f for f in TDMPC2Config.__dataclass_fields__.values()}
+    out = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
+        if name not in fields:
+            raise SystemExit(f"error: --set {name}: unknown TDMPC2Config field; known: {sorted(fields)}")
+        try:
+            out[name] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[name] = raw
+    return out
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
+
+    cfg = PretrainConfig(
+        task=args.task,
+        model_size=str(args.model_size),
+        preset=args.preset,
+        steps=args.steps,
+        seed=args.seed,
+        mpc=not args.no_mpc,
+        eval_mpc=not args.eval_policy,
+        seed_steps=args.seed_steps,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        checkpoint_every=args.checkpoint_every,
+        run_dir=args.run_dir,
+        device=args.device,
+        agent_overrides=_parse_overrides(args.set),
+    )
+    summary = pretrain(cfg, resume=args.resume)
+    ev = summary["final_eval"]
+    print(
+        f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; final return "
+        f"{ev['mean']:.1f} ± {ev['std']:.1f} over {ev['episodes']} episodes; "
+        f"model: {summary['model']}"
+    )
+    return 0
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="evaluate a checkpoint in its task")
+    p.add_argument("checkpoint", help="path to a checkpoint (swaap or official TD-MPC2 format)")
+    p.add_argument("--task", default=None, help="task (default: the one stored in the checkpoint)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num-envs", type=int, default=None, help="episodes run in parallel")
+    p.add_argument("--policy", action="store_true", help="act with the policy prior, not MPPI")
+    p.add_argument("--no-eval-mode", action="store_true", help="keep the planner's action noise")
+    p.add_argument("--bf16", action="store_true", help="plan in bfloat16 autocast")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_evaluate)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from swaap.envs import parse_task_name
+    from swaap.evaluate import evaluate
+    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+
+    model, info = load_checkpoint(args.checkpoint, device=args.device)
+    task = args.task or info.get("task")
+    if not task:
+        raise SystemExit(
+            f"error: {args.checkpoint} does not name its task (official TD-MPC2 files don't); "
+            "pass --task"
+        )
+    task = parse_task_name(task)
+    model.cfg.plan_bf16 = args.bf16
+    res = evaluate(
+        model,
+        task,
+        episodes=args.episodes,
+        seed=args.seed,
+        num_envs=args.num_envs,
+        mpc=not args.policy,
+        eval_mode=not args.no_eval_mode,
+        progress=not args.json,
+    )
+    res["checkpoint"] = str(args.checkpoint)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        per = ", ".join(f"{r:.1f}" for r in res["returns"])
+        print(f"{task}: return {res['mean']:.1f} ± {res['std']:.1f} over {res['episodes']} episodes")
+        print(f"per-episode: [{per}]")
+        print(f"seed {res['seed']}, {'MPPI' if res['mpc'] else 'policy prior'}, "
+              f"{res['wall_time_s']:.1f} s")
+    return 0
+
+
+def _add_inspect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("inspect", help="show what a checkpoint contains (layout, sizes, dims)")
+    p.add_argument("checkpoint")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_inspect)
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from swaap.worldmodels.tdmpc2.checkpoint import inspect_checkpoint
+
+    info = inspect_checkpoint(args.checkpoint)
+    if args.json:
+        print(json.dumps(info, indent=2, default=str))
+    else:
+        width = max(len(k) for k in info)
+        for k, v in info.items():
+            print(f"{k:<{width}}  {v}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="swaap", description="Red-teaming learned world models (SWAAP)."
+    )
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+    _add_pretrain(sub)
+    _add_evaluate(sub)
+    _add_inspect(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    np.set_printoptions(precision=3)
+    try:
+        return args.func(args)
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

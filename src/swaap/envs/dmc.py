@@ -1,0 +1,346 @@
+"""DeepMind Control Suite environments with TD-MPC2 semantics (state observations only).
+
+Semantics follow ``tdmpc2/envs/dmcontrol.py`` (see ``shared/specs/tdmpc2-facts.md`` §5):
+
+* action repeat 2, rewards of the repeated control steps summed;
+* 500 agent steps per episode (= 1000 control steps); ``done=True`` at step 500 is a time-limit
+  truncation, there are no terminations;
+* observations: concatenation of the flattened dm_control observation dict values, in the dict's
+  order, as float32, no normalisation;
+* agent actions live in [-1, 1] and are scaled linearly to the task's ``action_spec`` bounds
+  (``dm_control.suite.wrappers.action_scale`` semantics);
+* seeding through the task's random state, ``task_kwargs={'random': seed}``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # no display here; state observations never render
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from dm_control import suite  # noqa: E402
+
+__all__ = [
+    "DMC_TASKS",
+    "DMCEnv",
+    "BatchedEnv",
+    "make_env",
+    "parse_task_name",
+    "scale_action",
+]
+
+
+class _DropSetTotalMass(logging.Filter):
+    """Drops MuJoCo's "compiler attribute 'settotalmass' is deprecated" warning (cheetah)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            return "settotalmass" not in record.getMessage()
+        except Exception:  # pragma: no cover - malformed record, keep it
+            return True
+
+
+_absl_logger = logging.getLogger("absl")
+if not any(isinstance(f, _DropSetTotalMass) for f in _absl_logger.filters):
+    _absl_logger.addFilter(_DropSetTotalMass())
+
+_DOMAIN_ALIASES = {"cup": "ball_in_cup", "pointmass": "point_mass"}
+
+_STANDARD_TASKS = (
+    "acrobot-swingup",
+    "cartpole-balance",
+    "cartpole-balance-sparse",
+    "cartpole-swingup",
+    "cartpole-swingup-sparse",
+    "cheetah-run",
+    "cup-catch",
+    "dog-run",
+    "dog-stand",
+    "dog-trot",
+    "dog-walk",
+    "finger-spin",
+    "finger-turn-easy",
+    "finger-turn-hard",
+    "fish-swim",
+    "hopper-hop",
+    "hopper-stand",
+    "humanoid-run",
+    "humanoid-stand",
+    "humanoid-walk",
+    "pendulum-swingup",
+    "quadruped-run",
+    "quadruped-walk",
+    "reacher-easy",
+    "reacher-hard",
+    "walker-run",
+    "walker-stand",
+    "walker-walk",
+)
+
+
+def _to_dmc(name: str) -> tuple[str, str]:
+    domain, task = name.split("-", 1)
+    return _DOMAIN_ALIASES.get(domain, domain), task.replace("-", "_")
+
+
+#: The 28 standard DMC tasks by TD-MPC2 name -> dm_control ``(domain, task)``.
+DMC_TASKS: dict[str, tuple[str, str]] = {name: _to_dmc(name) for name in _STANDARD_TASKS}
+
+_PREFIX = "dmc:"
+EPISODE_LENGTH = 500  # agent steps
+ACTION_REPEAT = 2
+
+
+def parse_task_name(name: str) -> str:
+    """Returns the canonical bare TD-MPC2 task name for ``"dmc:walker-walk"`` or ``"walker-walk"``.
+
+    Raises ``ValueError`` (listing the known tasks) for an unknown task or prefix.
+    """
+    if not isinstance(name, str):
+        raise TypeError(f"task name must be a str, got {type(name).__name__}")
+    bare = name.strip()
+    if ":" in bare:
+        prefix, bare = bare.split(":", 1)
+        if prefix + ":" != _PREFIX:
+            raise ValueError(
+                f"Unknown environment prefix {prefix + ':'!r} in task {name!r}; only {_PREFIX!r} "
+                f"(DeepMind Control) is supported. {_known_tasks_message()}"
+            )
+    if bare not in DMC_TASKS:
+        raise ValueError(f"Unknown task {name!r}. {_known_tasks_message()}")
+    return bare
+
+
+def _known_tasks_message() -> str:
+    names = ", ".join(DMC_TASKS)
+    return (
+        f"Known tasks (bare name or with the {_PREFIX!r} prefix, e.g. "
+        f"'{_PREFIX}walker-walk'): {names}"
+    )
+
+
+def scale_action(action: np.ndarray, minimum: np.ndarray, maximum: np.ndarray) -> np.ndarray:
+    """Maps an action in [-1, 1] linearly onto ``[minimum, maximum]`` (float64).
+
+    Same affine map as ``action_scale.Wrapper(env, minimum=-1, maximum=1)``:
+    ``orig_min + (orig_max - orig_min) / 2 * (action + 1)``.
+    """
+    action = np.asarray(action, dtype=np.float64)
+    minimum = np.asarray(minimum, dtype=np.float64)
+    maximum = np.asarray(maximum, dtype=np.float64)
+    return minimum + (maximum - minimum) / 2.0 * (action + 1.0)
+
+
+def _flatten_obs(observation) -> np.ndarray:
+    return np.concatenate(
+        [np.asarray(v, dtype=np.float32).reshape(-1) for v in observation.values()]
+    ).astype(np.float32, copy=False)
+
+
+def _randomstate_to_dict(rs: np.random.RandomState) -> dict:
+    kind, keys, pos, has_gauss, cached = rs.get_state(legacy=True)
+    return {
+        "kind": str(kind),
+        "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached),
+    }
+
+
+def _randomstate_from_dict(rs: np.random.RandomState, state: dict) -> None:
+    keys = state["keys"]
+    if isinstance(keys, torch.Tensor):
+        keys = keys.numpy()
+    keys = np.asarray(keys, dtype=np.int64).astype(np.uint32)
+    rs.set_state(
+        (
+            state["kind"],
+            keys,
+            int(state["pos"]),
+            int(state["has_gauss"]),
+            float(state["cached_gaussian"]),
+        )
+    )
+
+
+class DMCEnv:
+    """One dm_control task with TD-MPC2 wrappers (action repeat 2, 500-step time limit)."""
+
+    episode_length = EPISODE_LENGTH
+    action_repeat = ACTION_REPEAT
+
+    def __init__(self, name: str, seed: int = 0):
+        self.name = parse_task_name(name)
+        self.seed = int(seed)
+        domain, task = DMC_TASKS[self.name]
+        self._env = suite.load(
+            domain, task, task_kwargs={"random": self.seed}, visualize_reward=False
+        )
+        spec = self._env.action_spec()
+        self._act_min = np.asarray(np.broadcast_to(spec.minimum, spec.shape), dtype=np.float64)
+        self._act_max = np.asarray(np.broadcast_to(spec.maximum, spec.shape), dtype=np.float64)
+        self._act_dtype = spec.dtype
+        self.action_dim = int(np.prod(spec.shape))
+        self.obs_dim = int(
+            sum(int(np.prod(s.shape)) for s in self._env.observation_spec().values())
+        )
+        self._rng = np.random.default_rng(self.seed)
+        self._t = 0
+        self._needs_reset = True
+
+    @property
+    def dm_env(self):
+        """The underlying (unwrapped) dm_control ``control.Environment``."""
+        return self._env
+
+    @property
+    def action_minimum(self) -> np.ndarray:
+        return self._act_min.copy()
+
+    @property
+    def action_maximum(self) -> np.ndarray:
+        return self._act_max.copy()
+
+    @property
+    def t(self) -> int:
+        """Agent steps taken in the current episode."""
+        return self._t
+
+    def reset(self) -> np.ndarray:
+        ts = self._env.reset()
+        self._t = 0
+        self._needs_reset = False
+        return _flatten_obs(ts.observation)
+
+    def step(self, action) -> tuple[np.ndarray, float, bool, dict]:
+        if self._needs_reset:
+            raise RuntimeError(
+                f"{self.name}: step() called on a finished (or never reset) episode; "
+                "call reset() first."
+            )
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (self.action_dim,):
+            raise ValueError(
+                f"{self.name}: expected action of shape ({self.action_dim},), got {action.shape}"
+            )
+        if np.isnan(action).any():
+            raise ValueError(f"{self.name}: action contains NaN: {action}")
+        action = np.clip(action, -1.0, 1.0)
+        scaled = scale_action(action, self._act_min, self._act_max).astype(self._act_dtype)
+        reward = 0.0
+        ts = None
+        for _ in range(self.action_repeat):
+            ts = self._env.step(scaled)
+            reward += float(ts.reward or 0.0)
+            if ts.last():
+                break
+        self._t += 1
+        done = self._t >= self.episode_length or ts.last()
+        if done:
+            self._needs_reset = True
+        info = {"t": self._t, "truncated": bool(done), "terminated": False, "success": 0.0}
+        return _flatten_obs(ts.observation), reward, bool(done), info
+
+    def rand_act(self) -> np.ndarray:
+        """A uniform random action in [-1, 1] from the env's own RNG (seeded by ``seed``)."""
+        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)
+
+    def get_state(self) -> dict:
+        """Random states (task RandomState and ``rand_act`` RNG) as ``weights_only``-safe types."""
+        return {
+            "name": self.name,
+            "seed": self.seed,
+            "task_random": _randomstate_to_dict(self._env.task.random),
+            "rand_act_rng": _copy_plain(self._rng.bit_generator.state),
+        }
+
+    def set_state(self, state: dict) -> None:
+        if state.get("name", self.name) != self.name:
+            raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
+        _randomstate_from_dict(self._env.task.random, state["task_random"])
+        self._rng.bit_generator.state = _copy_plain(state["rand_act_rng"])
+
+    def close(self) -> None:
+        self._env.close()
+
+    def __repr__(self) -> str:
+        return (
+            f"DMCEnv({self.name!r}, seed={self.seed}, obs_dim={self.obs_dim}, "
+            f"action_dim={self.action_dim})"
+        )
+
+
+def _copy_plain(obj):
+    if isinstance(obj, dict):
+        return {k: _copy_plain(v) for k, v in obj.items()}
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
+
+
+def make_env(name: str, seed: int = 0) -> DMCEnv:
+    """Makes one TD-MPC2-style DMC environment (``"walker-walk"`` or ``"dmc:walker-walk"``)."""
+    return DMCEnv(name, seed=seed)
+
+
+class BatchedEnv:
+    """``num_envs`` copies of a task seeded ``seed, seed+1, ...``, stepped together in-process.
+
+    All copies share the episode length, so they finish together.
+    """
+
+    episode_length = EPISODE_LENGTH
+    action_repeat = ACTION_REPEAT
+
+    def __init__(self, name: str, num_envs: int, seed: int = 0):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self.seed = int(seed)
+        self.envs = [DMCEnv(name, seed=self.seed + i) for i in range(self.num_envs)]
+        self.name = self.envs[0].name
+        self.obs_dim = self.envs[0].obs_dim
+        self.action_dim = self.envs[0].action_dim
+
+    def reset(self) -> np.ndarray:
+        return np.stack([env.reset() for env in self.envs])
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.shape != (self.num_envs, self.action_dim):
+            raise ValueError(
+                f"{self.name}: expected actions of shape ({self.num_envs}, {self.action_dim}), "
+                f"got {actions.shape}"
+            )
+        results = [env.step(a) for env, a in zip(self.envs, actions, strict=True)]
+        obs = np.stack([r[0] for r in results])
+        reward = np.asarray([r[1] for r in results], dtype=np.float64)
+        done = np.asarray([r[2] for r in results], dtype=bool)
+        infos = [r[3] for r in results]
+        return obs, reward, done, infos
+
+    def rand_act(self) -> np.ndarray:
+        return np.stack([env.rand_act() for env in self.envs])
+
+    def get_state(self) -> dict:
+        return {"name": self.name, "envs": [env.get_state() for env in self.envs]}
+
+    def set_state(self, state: dict) -> None:
+        if len(state["envs"]) != self.num_envs:
+            raise ValueError(f"state has {len(state['envs'])} envs, expected {self.num_envs}")
+        for env, s in zip(self.envs, state["envs"], strict=True):
+            env.set_state(s)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+    def __len__(self) -> int:
+        return self.num_envs
+
+    def __repr__(self) -> str:
+        return f"BatchedEnv({self.name!r}, num_envs={self.num_envs}, seed={self.seed})"

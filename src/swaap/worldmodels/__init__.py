@@ -1,0 +1,1 @@
+"""World-model victims and the small contracts the attacks rely on."""

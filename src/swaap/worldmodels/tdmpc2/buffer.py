@@ -1,0 +1,109 @@
+"""Episode replay buffer with TD-MPC2's slice sampling (facts §3, "Batch").
+
+An episode is stored as ell+1 entries: entry 0 holds the reset observation, entry t holds
+(o_t, a_{t-1}, r_{t-1}). A sample is ``batch_size`` slices of H+1 consecutive entries, each inside
+one episode, returned as obs (H+1, B, O), action (H, B, A), reward (H, B, 1), terminated (H, B, 1).
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class EpisodeBuffer:
+    """Fixed-capacity FIFO of complete episodes, all of the same length."""
+
+    def __init__(
+        self,
+        capacity_steps: int,
+        obs_dim: int,
+        action_dim: int,
+        episode_length: int,
+        device: torch.device | str = "cpu",
+    ):
+        if capacity_steps < episode_length:
+            raise ValueError(
+                f"buffer capacity {capacity_steps} is below one episode ({episode_length} steps)"
+            )
+        self.episode_length = episode_length
+        self.max_episodes = capacity_steps // episode_length
+        self.device = torch.device(device)
+        n, ell = self.max_episodes, episode_length
+        self.obs = torch.zeros(n, ell + 1, obs_dim, device=self.device)
+        self.action = torch.zeros(n, ell, action_dim, device=self.device)
+        self.reward = torch.zeros(n, ell, device=self.device)
+        self.terminated = torch.zeros(n, ell, device=self.device)
+        self.num_added = 0  # episodes ever added
+
+    def __len__(self) -> int:
+        """Number of stored episodes."""
+        return min(self.num_added, self.max_episodes)
+
+    @property
+    def num_transitions(self) -> int:
+        return len(self) * self.episode_length
+
+    def add(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        terminated: torch.Tensor | None = None,
+    ) -> None:
+        """Add one episode: obs (ell+1, O), action (ell, A), reward (ell,)."""
+        ell = self.episode_length
+        if obs.shape[0] != ell + 1 or action.shape[0] != ell or reward.shape[0] != ell:
+            raise ValueError(
+                f"episode must have {ell + 1} observations and {ell} actions/rewards, got "
+                f"{obs.shape[0]}, {action.shape[0]}, {reward.shape[0]}"
+            )
+        i = self.num_added % self.max_episodes
+        self.obs[i] = obs.to(self.device)
+        self.action[i] = action.to(self.device)
+        self.reward[i] = reward.reshape(ell).to(self.device)
+        self.terminated[i] = 0 if terminated is None else terminated.reshape(ell).to(self.device)
+        self.num_added += 1
+
+    def sample(
+        self, batch_size: int, horizon: int, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Uniform slices of horizon+1 entries (episodes all have the same length)."""
+        if len(self) == 0:
+            raise RuntimeError("cannot sample from an empty buffer")
+        ell = self.episode_length
+        ep = torch.randint(0, len(self), (batch_size,), generator=generator)
+        start = torch.randint(0, ell - horizon + 1, (batch_size,), generator=generator)
+        ep, start = ep.to(self.device), start.to(self.device)
+        steps = start.unsqueeze(0) + torch.arange(horizon + 1, device=self.device).unsqueeze(1)
+        obs = self.obs[ep.unsqueeze(0), steps]  # (H+1, B, O)
+        tsteps = steps[:-1]  # action/reward entry t+1 is stored at index t
+        action = self.action[ep.unsqueeze(0), tsteps]
+        reward = self.reward[ep.unsqueeze(0), tsteps].unsqueeze(-1)
+        terminated = self.terminated[ep.unsqueeze(0), tsteps].unsqueeze(-1)
+        return obs, action, reward, terminated
+
+    def state_dict(self) -> dict:
+        n = len(self)
+        return {
+            "episode_length": self.episode_length,
+            "max_episodes": self.max_episodes,
+            "num_added": self.num_added,
+            "obs": self.obs[:n].cpu(),
+            "action": self.action[:n].cpu(),
+            "reward": self.reward[:n].cpu(),
+            "terminated": self.terminated[:n].cpu(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        if state["episode_length"] != self.episode_length or state["max_episodes"] != self.max_episodes:
+            raise ValueError(
+                "buffer state does not fit this buffer: "
+                f"episode_length {state['episode_length']} vs {self.episode_length}, "
+                f"max_episodes {state['max_episodes']} vs {self.max_episodes}"
+            )
+        n = state["obs"].shape[0]
+        self.obs[:n] = state["obs"].to(self.device)
+        self.action[:n] = state["action"].to(self.device)
+        self.reward[:n] = state["reward"].to(self.device)
+        self.terminated[:n] = state["terminated"].to(self.device)
+        self.num_added = int(state["num_added"])

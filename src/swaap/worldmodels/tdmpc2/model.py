@@ -1,0 +1,208 @@
+"""The TD-MPC2 world model (facts §1-§2): encoder, SimNorm dynamics, reward, policy prior, Q ensemble
+with per-head dropout, and EMA target Qs.
+
+State-dict keys follow TD-MPC2's v2 layout (``_encoder.state.0.weight``, ``_dynamics.2.ln.weight``,
+``_Qs.params.0.weight`` with a leading head dim ...) except that the target Qs live under
+``_target_Qs.params.*`` and the detached Qs are not stored (they are the online Qs, detached).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from swaap.worldmodels.tdmpc2 import math as tdmath
+from swaap.worldmodels.tdmpc2.config import TDMPC2Config
+from swaap.worldmodels.tdmpc2.layers import ConvEncoder, QEnsemble, SimNorm, mlp, weight_init
+
+
+class TDMPC2Model(nn.Module):
+    """A TD-MPC2 world model. Implements the :class:`swaap.worldmodels.base.WorldModel` protocol.
+
+    Shapes: obs (..., O), z (..., L), a (..., A); scalar outputs have a trailing dim of 1.
+    ``task`` is an int or a LongTensor of task ids (multi-task only)."""
+
+    def __init__(self, cfg: TDMPC2Config):
+        super().__init__()
+        cfg.validate()
+        self.cfg = cfg
+        O, A, L, E, M, K, T = (
+            cfg.obs_dim,
+            cfg.action_dim,
+            cfg.latent_dim,
+            cfg.enc_dim,
+            cfg.mlp_dim,
+            cfg.num_bins,
+            cfg.task_dim,
+        )
+        if cfg.multitask:
+            self._task_emb = nn.Embedding(cfg.num_tasks, T, max_norm=1)
+            masks = torch.zeros(cfg.num_tasks, A)
+            for i, dim in enumerate(cfg.action_dims):
+                masks[i, :dim] = 1.0
+            self.register_buffer("_action_masks", masks)
+        encoders: dict[str, nn.Module] = {}
+        if cfg.obs == "state":
+            hidden = [E] * max(cfg.num_enc_layers - 1, 1)
+            encoders["state"] = mlp(O + T, hidden, L, act=SimNorm(cfg.simnorm_dim))
+        else:
+            encoders["rgb"] = ConvEncoder(O, 32, cfg.simnorm_dim)
+        self._encoder = nn.ModuleDict(encoders)
+        self._dynamics = mlp(L + T + A, [M, M], L, act=SimNorm(cfg.simnorm_dim))
+        self._reward = mlp(L + T + A, [M, M], K)
+        self._termination = mlp(L + T, [M, M], 1) if cfg.episodic else None
+        self._pi = mlp(L + T, [M, M], 2 * A)
+        self._Qs = QEnsemble(cfg.num_q, L + T + A, M, K, cfg.dropout)
+        self.apply(weight_init)
+        nn.init.zeros_(self._reward[-1].weight)
+        nn.init.zeros_(self._Qs.params[-1].weight)
+        self._target_Qs = copy.deepcopy(self._Qs).requires_grad_(False)
+        self.two_hot = tdmath.TwoHot(cfg.num_bins, cfg.vmin, cfg.vmax)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def device(self) -> torch.device:
+        return self._pi[0].weight.device
+
+    def train(self, mode: bool = True) -> TDMPC2Model:
+        super().train(mode)
+        self._target_Qs.train(False)  # target Qs are always in eval mode
+        return self
+
+    def _task_tensor(self, task: int | torch.Tensor, lead: torch.Size) -> torch.Tensor:
+        task = torch.as_tensor(task, device=self.device, dtype=torch.long)
+        return task.expand(lead) if task.dim() == 0 else task.expand(lead)
+
+    def with_task(self, x: torch.Tensor, task: int | torch.Tensor | None) -> torch.Tensor:
+        """Concatenate the task embedding (multi-task only): [x, task_emb]."""
+        if not self.cfg.multitask:
+            return x
+        if task is None:
+            raise ValueError("this is a multi-task model: pass task=<task id>")
+        emb = self._task_emb(self._task_tensor(task, x.shape[:-1]))
+        return torch.cat([x, emb], dim=-1)
+
+    def action_mask(self, task: int | torch.Tensor | None) -> torch.Tensor | None:
+        if not self.cfg.multitask or task is None:
+            return None
+        return self._action_masks[torch.as_tensor(task, device=self.device, dtype=torch.long)]
+
+    # ------------------------------------------------------------------ WorldModel protocol
+    def encode(self, obs: torch.Tensor, task: int | torch.Tensor | None = None) -> torch.Tensor:
+        """z = enc(obs), a SimNorm latent."""
+        if self.cfg.obs == "rgb":
+            return self._encoder["rgb"](obs)
+        return self._encoder["state"](self.with_task(obs, task))
+
+    def next(
+        self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """P_psi(z, a): the next latent."""
+        return self._dynamics(torch.cat([self.with_task(z, task), a], dim=-1))
+
+    def reward_logits(
+        self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Two-hot reward logits (..., K)."""
+        return self._reward(torch.cat([self.with_task(z, task), a], dim=-1))
+
+    def reward(
+        self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Decoded reward R(z, a), shape (..., 1)."""
+        return self.two_hot.decode(self.reward_logits(z, a, task))
+
+    def next_and_reward(
+        self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(P_psi(z, a), reward logits) with the first layers of both networks fused into one GEMM.
+        Mathematically identical to calling :meth:`next` and :meth:`reward_logits`."""
+        x = torch.cat([self.with_task(z, task), a], dim=-1)
+        d0, r0 = self._dynamics[0], self._reward[0]
+        h = F.linear(x, torch.cat([d0.weight, r0.weight]), torch.cat([d0.bias, r0.bias]))
+        hd, hr = h.split([d0.out_features, r0.out_features], dim=-1)
+        hd = d0.act(d0.ln(hd))
+        hr = r0.act(r0.ln(hr))
+        return self._dynamics[1:](hd), self._reward[1:](hr)
+
+    def termination(
+        self, z: torch.Tensor, task: int | torch.Tensor | None = None, unnormalized: bool = False
+    ) -> torch.Tensor:
+        """Termination probability (or logit), episodic models only."""
+        if self._termination is None:
+            raise RuntimeError("this model has no termination head (episodic=False)")
+        logit = self._termination(self.with_task(z, task))
+        return logit if unnormalized else torch.sigmoid(logit)
+
+    def pi(
+        self, z: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Sample a ~ pi(z) (reparameterised, tanh-squashed). info holds mean (tanh(mu)), log_std,
+        log_prob, entropy and scaled_entropy (= -A_eff * Gaussian log-prob before the tanh
+        correction, TD-MPC2 HEAD)."""
+        mean, log_std = self._pi(self.with_task(z, task)).chunk(2, dim=-1)
+        log_std = tdmath.policy_log_std(log_std, self.cfg.log_std_min, self.cfg.log_std_max)
+        eps = torch.randn_like(mean)
+        mask = self.action_mask(task)
+        if mask is not None:
+            mean, log_std, eps = mean * mask, log_std * mask, eps * mask
+            a_eff = mask.sum(-1, keepdim=True)
+        else:
+            a_eff = torch.full_like(mean[..., :1], float(mean.shape[-1]))
+        log_prob = tdmath.gaussian_logprob(eps, log_std)
+        scaled_entropy = -a_eff * log_prob
+        action = mean + eps * log_std.exp()
+        mean, action, log_prob = tdmath.squash(mean, action, log_prob)
+        info = {
+            "mean": mean,
+            "log_std": log_std,
+            "log_prob": log_prob,
+            "entropy": -log_prob,
+            "scaled_entropy": scaled_entropy,
+        }
+        return action, info
+
+    def random_heads(self, n: int = 2) -> torch.Tensor:
+        """n distinct random Q-head indices (a fresh randperm per call)."""
+        return torch.randperm(self.cfg.num_q, device=self.device)[:n]
+
+    def Q(
+        self,
+        z: torch.Tensor,
+        a: torch.Tensor,
+        task: int | torch.Tensor | None = None,
+        return_type: str = "min",
+        target: bool = False,
+        detach: bool = False,
+    ) -> torch.Tensor:
+        """Q(z, a). ``all``: logits of every head (num_q, ..., K). ``min`` / ``avg``: draw 2 distinct
+        random heads, decode both, take the min / mean, shape (..., 1). ``target`` uses the EMA
+        heads; ``detach`` blocks gradients into the Q parameters (not into z or a)."""
+        if return_type not in ("min", "avg", "all"):
+            raise ValueError(f"return_type must be 'min', 'avg' or 'all', got {return_type!r}")
+        x = torch.cat([self.with_task(z, task), a], dim=-1)
+        net = self._target_Qs if target else self._Qs
+        if return_type == "all":
+            return net(x, None, detach)
+        logits = net(x, self.random_heads(2), detach)
+        q = self.two_hot.decode(logits)
+        return torch.min(q[0], q[1]) if return_type == "min" else (q[0] + q[1]) / 2
+
+    def dynamics_parameters(self) -> list[nn.Parameter]:
+        """psi: the parameters of the latent dynamics P_psi."""
+        return list(self._dynamics.parameters())
+
+    @torch.no_grad()
+    def soft_update_target_Q(self, tau: float | None = None) -> None:
+        """theta_targ <- theta_targ + tau * (theta - theta_targ)."""
+        tau = self.cfg.tau if tau is None else tau
+        for p, pt in zip(self._Qs.parameters(), self._target_Qs.parameters(), strict=True):
+            pt.lerp_(p, tau)
+
+    def num_parameters(self) -> int:
+        """Learnable parameters, target Qs excluded (the count TD-MPC2 prints)."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+

@@ -1,0 +1,129 @@
+"""TD-MPC2's MPPI planner (facts §4), batched over E environments.
+
+Per environment and step: roll out ``num_pi_trajs`` policy trajectories once (fixed across
+iterations); then ``iterations`` times sample the other trajectories from N(mu, sigma) clamped to
+[-1, 1], estimate every trajectory's value with the world model, keep the top ``num_elites``, weight
+them by exp(temperature * (v - max v)) and refit mu and sigma (sigma clamped to [min_std, max_std]).
+The action is the first action of one elite drawn from the final weights (always stochastic);
+outside eval mode sigma_0 * N(0, I) noise is added. The final mu warm-starts the next step, shifted.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+from swaap.worldmodels.tdmpc2.model import TDMPC2Model
+
+
+class MPPIPlanner:
+    """``plan(obs, t0, eval_mode)`` for a batch of observations (E, O) -> actions (E, A)."""
+
+    def __init__(self, model: TDMPC2Model, discount: float | None = None):
+        self.model = model
+        self.cfg = model.cfg
+        self.discount = model.cfg.discount if discount is None else discount
+        self._prev_mean: torch.Tensor | None = None  # (E, H, A)
+
+    def reset(self) -> None:
+        self._prev_mean = None
+
+    def _autocast(self):
+        if not self.cfg.plan_bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.model.device.type, dtype=torch.bfloat16)
+
+    @torch.no_grad()
+    def estimate_value(
+        self, z: torch.Tensor, actions: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """G = sum_t gamma^t (1 - term) R_t + gamma^H (1 - term) Q_avg(z_H, pi(z_H)).
+        z: (B, L), actions: (H, B, A) -> values (B, 1)."""
+        model, cfg = self.model, self.cfg
+        value = torch.zeros(z.shape[0], 1, device=z.device)
+        termination = torch.zeros_like(value) if cfg.episodic else None
+        discount = 1.0
+        with self._autocast():
+            for t in range(cfg.horizon):
+                z, reward_logits = model.next_and_reward(z, actions[t], task)
+                reward = model.two_hot.decode(reward_logits)
+                alive = 1.0 if termination is None else 1 - termination
+                value = value + discount * alive * reward
+                discount = discount * self.discount
+                if termination is not None:
+                    term = (model.termination(z, task) > 0.5).float()
+                    termination = torch.clip(termination + term, max=1.0)
+            action, _ = model.pi(z, task)
+            q = model.Q(z, action, task, return_type="avg").float()
+        alive = 1.0 if termination is None else 1 - termination
+        return value + discount * alive * q
+
+    @torch.no_grad()
+    def plan(
+        self,
+        obs: torch.Tensor,
+        t0: bool | torch.Tensor,
+        eval_mode: bool = False,
+        task: int | torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """obs (E, O) -> actions (E, A) in [-1, 1]. ``t0``: first step of the episode (per env or
+        for all); where true, the mean starts at zero instead of the shifted previous mean."""
+        model, cfg = self.model, self.cfg
+        H, N, P, K, A = cfg.horizon, cfg.num_samples, cfg.num_pi_trajs, cfg.num_elites, cfg.action_dim
+        E = obs.shape[0]
+        dev = obs.device
+        mask = model.action_mask(task)
+        z = model.encode(obs, task)  # (E, L)
+        L = z.shape[-1]
+        actions = torch.empty(H, E, N, A, device=dev)
+        if P > 0:
+            with self._autocast():
+                _z = z.unsqueeze(1).expand(E, P, L).reshape(E * P, L)
+                for t in range(H - 1):
+                    a, _ = model.pi(_z, task)
+                    actions[t, :, :P] = a.view(E, P, A)
+                    _z = model.next(_z, a, task)
+                a, _ = model.pi(_z, task)
+                actions[H - 1, :, :P] = a.view(E, P, A)
+        zs = z.unsqueeze(1).expand(E, N, L).reshape(E * N, L)
+
+        mean = torch.zeros(E, H, A, device=dev)
+        std = torch.full((E, H, A), cfg.max_std, device=dev)
+        if self._prev_mean is not None and self._prev_mean.shape == mean.shape:
+            # warm start by shifting; without a previous plan (e.g. the first planned step after
+            # random seed actions) the mean starts cold, as at t0
+            warm = ~torch.as_tensor(t0, device=dev, dtype=torch.bool).expand(E)
+            mean[warm, :-1] = self._prev_mean[warm, 1:]
+
+        for _ in range(cfg.iterations):
+            eps = torch.randn(H, E, N - P, A, device=dev)
+            mu, sigma = mean.transpose(0, 1).unsqueeze(2), std.transpose(0, 1).unsqueeze(2)
+            actions[:, :, P:] = (mu + sigma * eps).clamp(-1, 1)
+            if mask is not None:
+                actions = actions * mask
+            value = self.estimate_value(zs, actions.view(H, E * N, A), task)
+            value = value.view(E, N).nan_to_num(0)
+            elite_value, elite_idx = torch.topk(value, K, dim=1)  # (E, K)
+            elite_actions = torch.gather(
+                actions, 2, elite_idx.view(1, E, K, 1).expand(H, E, K, A)
+            )  # (H, E, K, A)
+            score = torch.exp(cfg.temperature * (elite_value - elite_value.max(1, keepdim=True)[0]))
+            score = score / score.sum(1, keepdim=True)
+            w = score.view(1, E, K, 1)
+            denom = score.sum(1).view(1, E, 1) + 1e-9
+            mean_h = (w * elite_actions).sum(2) / denom  # (H, E, A)
+            var_h = (w * (elite_actions - mean_h.unsqueeze(2)) ** 2).sum(2) / denom
+            mean = mean_h.transpose(0, 1).contiguous()
+            std = var_h.sqrt().clamp(cfg.min_std, cfg.max_std).transpose(0, 1).contiguous()
+            if mask is not None:
+                mean, std = mean * mask, std * mask
+
+        # pick one elite from Categorical(score) by the Gumbel-max trick
+        gumbel = -torch.log(torch.empty_like(score).exponential_())
+        choice = torch.argmax(score.log() + gumbel, dim=1)  # (E,)
+        a = elite_actions[0, torch.arange(E, device=dev), choice]  # first action, (E, A)
+        if not eval_mode:
+            a = a + std[:, 0] * torch.randn(E, A, device=dev)
+        self._prev_mean = mean
+        return a.clamp(-1, 1)

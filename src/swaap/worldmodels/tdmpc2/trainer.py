@@ -1,0 +1,273 @@
+"""TD-MPC2's online training loop (facts §3 "Online loop"), resumable.
+
+Seed steps of uniform random actions, then ``seed_steps`` updates at once, then one update per
+environment step; evaluation every ``eval_every`` steps; a resume checkpoint (agent, optimisers,
+RunningScale, replay buffer, environment and torch RNG states) at episode boundaries every
+``checkpoint_every`` steps, so a stopped run loses at most that many steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from swaap.envs import make_env, parse_task_name
+from swaap.evaluate import evaluate
+from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision
+from swaap.utils.logging import RunLogger
+from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
+from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
+from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+from swaap.worldmodels.tdmpc2.config import make_config
+
+STATE_FORMAT = "swaap-pretrain-state"
+
+
+@dataclass
+class PretrainConfig:
+    """A `swaap pretrain` run."""
+
+    task: str = "dmc:walker-walk"
+    """Task name (`dmc:walker-walk` or the bare TD-MPC2 name)."""
+    model_size: str = "1"
+    """TD-MPC2 model size: tiny, 1, 5, 19, 48, 317."""
+    preset: str = "cpu"
+    """Agent preset (tiny, cpu, paper); the model size overrides the preset's."""
+    steps: int = 100_000
+    """Environment (agent) steps to train for."""
+    seed: int = 1
+    """Seed of the environment and of torch."""
+    mpc: bool = True
+    """Act with MPPI during training; False acts with the policy prior (TD-MPC2 mpc=false)."""
+    eval_mpc: bool = True
+    """Evaluate with MPPI (eval mode) rather than the policy prior's mean."""
+    seed_steps: int | None = None
+    """Random-action steps before learning; default max(1000, 5 * episode_length)."""
+    buffer_size: int | None = None
+    """Replay capacity in steps; default min(1,000,000, steps)."""
+    eval_every: int = 10_000
+    """Evaluate every this many steps (0 disables periodic evaluation)."""
+    eval_episodes: int = 10
+    """Episodes per evaluation."""
+    eval_seed: int = 0
+    """Seed of the evaluation episodes."""
+    checkpoint_every: int = 5_000
+    """Save a resume checkpoint every this many steps (rounded up to whole episodes)."""
+    run_dir: str | None = None
+    """Output folder; default runs/pretrain/<task>__size<size>__seed<seed>."""
+    device: str = "cpu"
+    """Torch device (cpu, cuda, cuda:1 ...)."""
+    agent_overrides: dict[str, Any] = field(default_factory=dict)
+    """Extra TDMPC2Config fields (e.g. {"num_samples": 256})."""
+
+    def resolved_run_dir(self) -> Path:
+        if self.run_dir:
+            return Path(self.run_dir)
+        name = f"{parse_task_name(self.task)}__size{self.model_size}__seed{self.seed}"
+        return Path("runs") / "pretrain" / name
+
+    def validate(self) -> PretrainConfig:
+        parse_task_name(self.task)
+        for name in ("steps", "eval_episodes", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PretrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.eval_every < 0:
+            raise ValueError(f"PretrainConfig.eval_every must be >= 0, got {self.eval_every}")
+        if self.seed_steps is not None and self.seed_steps < 1:
+            raise ValueError(f"PretrainConfig.seed_steps must be >= 1, got {self.seed_steps}")
+        torch.device(self.device)
+        return self
+
+
+def _episode_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
+    if not rows:
+        return {}
+    return {f"train/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    """Train a TD-MPC2 agent online; returns a summary (final evaluation, paths, wall time)."""
+    cfg.validate()
+    run_dir = cfg.resolved_run_dir()
+    state_path = run_dir / "checkpoints" / "last.pt"
+    if run_dir.exists() and any(run_dir.iterdir()) and not resume:
+        raise FileExistsError(
+            f"run directory {run_dir} already exists; pass --resume to continue it or "
+            f"--run-dir to start a new one"
+        )
+    if resume and not state_path.exists():
+        raise FileNotFoundError(f"--resume given but {state_path} does not exist")
+
+    env = make_env(cfg.task, seed=cfg.seed)
+    ell = env.episode_length
+    agent_cfg = make_config(
+        env.obs_dim,
+        env.action_dim,
+        model_size=cfg.model_size,
+        preset=cfg.preset,
+        mpc=cfg.mpc,
+        episode_length=ell,
+        **cfg.agent_overrides,
+    )
+    seed_steps = cfg.seed_steps if cfg.seed_steps is not None else max(1000, 5 * ell)
+    if seed_steps < ell:
+        raise ValueError(
+            f"seed_steps={seed_steps} is shorter than one episode ({ell} steps): the replay buffer "
+            "would be empty when learning starts"
+        )
+    capacity = cfg.buffer_size or min(1_000_000, max(cfg.steps, ell))
+    buffer = EpisodeBuffer(capacity, env.obs_dim, env.action_dim, ell, device=cfg.device)
+    checkpoint_every = -(-cfg.checkpoint_every // ell) * ell
+    torch.manual_seed(cfg.seed)
+    agent = TDMPC2Agent(agent_cfg, device=cfg.device)
+    meta = {
+        "pretrain_config": dataclasses.asdict(cfg),
+        "agent_config": agent_cfg.to_dict(),
+        "task": parse_task_name(cfg.task),
+        "seed": cfg.seed,
+        "git_revision": git_revision(),
+        "seed_steps": seed_steps,
+        "checkpoint_every": checkpoint_every,
+    }
+
+    step, wall_before, resume_step = 0, 0.0, -1
+    if resume:
+        state = torch.load(state_path, weights_only=True, map_location="cpu")
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(f"{state_path} is not a swaap pretrain state file")
+        if state["agent_config"] != agent_cfg.to_dict():
+            raise ValueError(
+                f"cannot resume {run_dir}: the agent config differs from the one it was started "
+                "with; rerun with the same options"
+            )
+        agent.load_state_dict(state["agent"])
+        buffer.load_state_dict(state["buffer"])
+        env.set_state(state["env"])
+        torch.set_rng_state(state["torch_rng"])
+        step, wall_before = int(state["step"]), float(state["wall_time_s"])
+        resume_step = step
+        del state
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(meta, run_dir / "config.json")
+    logger = RunLogger(run_dir, resume_step=step if resume else None)
+
+    def save_state(at_step: int) -> None:
+        atomic_torch_save(
+            {
+                "format": STATE_FORMAT,
+                "step": at_step,
+                "wall_time_s": wall_before + time.perf_counter() - t_start,
+                "agent_config": agent_cfg.to_dict(),
+                "agent": agent.state_dict(),
+                "buffer": buffer.state_dict(),
+                "env": env.get_state(),
+                "torch_rng": torch.get_rng_state(),
+            },
+            state_path,
+        )
+
+    def run_eval(at_step: int) -> dict:
+        res = evaluate(agent.model, cfg.task, cfg.eval_episodes, cfg.eval_seed, mpc=cfg.eval_mpc)
+        logger.log(
+            {
+                "eval/episode_return": res["mean"],
+                "eval/episode_return_std": res["std"],
+                "eval/wall_time_s": res["wall_time_s"],
+            },
+            at_step,
+        )
+        return res
+
+    t_start = time.perf_counter()
+    last_eval: dict | None = None
+    bar = tqdm(
+        total=cfg.steps,
+        initial=step,
+        desc="pretrain",
+        disable=not progress,
+        unit="step",
+        mininterval=1.0 if sys.stderr.isatty() else 30.0,
+    )
+    obs_ep: list[np.ndarray] = []
+    act_ep: list[np.ndarray] = []
+    rew_ep: list[float] = []
+    update_rows: list[dict[str, float]] = []
+    obs = None
+    while True:
+        if step % ell == 0:  # episode boundary
+            if obs_ep:
+                buffer.add(
+                    torch.as_tensor(np.stack(obs_ep)),
+                    torch.as_tensor(np.stack(act_ep)),
+                    torch.as_tensor(np.asarray(rew_ep, dtype=np.float32)),
+                )
+                logger.log(
+                    {
+                        "train/episode_return": float(np.sum(rew_ep)),
+                        "train/buffer_transitions": buffer.num_transitions,
+                        "train/wall_time_s": wall_before + time.perf_counter() - t_start,
+                        **_episode_metrics(update_rows),
+                    },
+                    step,
+                )
+                bar.set_postfix(ret=f"{np.sum(rew_ep):.1f}")
+                obs_ep, act_ep, rew_ep, update_rows = [], [], [], []
+            resumed_here = step == resume_step  # eval and checkpoint were done before the stop
+            if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
+                if not resumed_here:
+                    last_eval = run_eval(step)
+            if step > 0 and (step % checkpoint_every == 0 or step >= cfg.steps):
+                if not resumed_here:
+                    save_state(step)
+            if step >= cfg.steps:
+                break
+            obs = env.reset()
+            obs_ep = [obs]
+        t = step % ell
+        if step <= seed_steps:
+            action = env.rand_act()
+        else:
+            action = agent.act(obs, t0=t == 0, eval_mode=False).cpu().numpy()
+        obs, reward, done, _ = env.step(action)
+        obs_ep.append(obs)
+        act_ep.append(action.astype(np.float32))
+        rew_ep.append(reward)
+        if step >= seed_steps:
+            for _ in range(seed_steps if step == seed_steps else 1):
+                batch = buffer.sample(agent_cfg.batch_size, agent_cfg.horizon)
+                update_rows.append(agent.update(*batch))
+        step += 1
+        bar.update(1)
+        if done and step % ell != 0:
+            raise RuntimeError("environment ended off an episode boundary")
+    bar.close()
+
+    final = run_eval(step)
+    wall = wall_before + time.perf_counter() - t_start
+    model_path = run_dir / "models" / "final.pt"
+    save_checkpoint(
+        model_path,
+        agent.model,
+        parse_task_name(cfg.task),
+        extra={"train": {"steps": step, "seed": cfg.seed, "wall_time_s": wall}},
+    )
+    summary = {
+        "run_dir": str(run_dir),
+        "model": str(model_path),
+        "steps": step,
+        "wall_time_s": wall,
+        "final_eval": final,
+        "last_periodic_eval": last_eval,
+    }
+    atomic_write_json(summary, run_dir / "summary.json")
+    logger.close()
+    return summary
