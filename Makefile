@@ -29,8 +29,8 @@ demo: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m swaap.demo
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/planning.py
-	$(BIN)/python benchmarks/update.py
+	$(BIN)/python -m benchmarks.planning
+	$(BIN)/python -m benchmarks.update
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -51,7 +51,9 @@ def _parse_overrides(items: list[str]) -> dict:
         if not sep:
             raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
         if name not in fields:
-            raise SystemExit(f"error: --set {name}: unknown TDMPC2Config field; known: {sorted(fields)}")
+            raise SystemExit(
+                f"error: --set {name}: unknown TDMPC2Config field; known: {sorted(fields)}"
+            )
         try:
             out[name] = json.loads(raw)
         except json.JSONDecodeError:
@@ -132,10 +134,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
     else:
         per = ", ".join(f"{r:.1f}" for r in res["returns"])
-        print(f"{task}: return {res['mean']:.1f} ± {res['std']:.1f} over {res['episodes']} episodes")
+        print(
+            f"{task}: return {res['mean']:.1f} ± {res['std']:.1f} over {res['episodes']} episodes"
+        )
         print(f"per-episode: [{per}]")
-        print(f"seed {res['seed']}, {'MPPI' if res['mpc'] else 'policy prior'}, "
-              f"{res['wall_time_s']:.1f} s")
+        print(
+            f"seed {res['seed']}, {'MPPI' if res['mpc'] else 'policy prior'}, "
+            f"{res['wall_time_s']:.1f} s"
+        )
     return 0
 
 

@@ -28,7 +28,8 @@ def evaluate(
 
     Episode i runs in an environment seeded ``seed + i``; torch's RNG is forked and seeded with
     ``seed`` so the same seed (and the same ``num_envs``) gives identical returns and the caller's
-    RNG stream is left untouched. ``mpc=False`` acts with the policy prior (its mean in eval mode)."""
+    RNG stream is left untouched. ``mpc=False`` acts with the policy prior (its mean in eval
+    mode)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     num_envs = min(episodes, 10) if num_envs is None else num_envs

@@ -136,12 +136,12 @@ class TDMPC2Agent:
         model.soft_update_target_Q()
         model.eval()
         return {
-            "consistency_loss": float(consistency_loss),
-            "reward_loss": float(reward_loss),
-            "value_loss": float(value_loss),
-            "termination_loss": float(termination_loss),
-            "total_loss": float(total),
-            "grad_norm": float(grad_norm),
+            "consistency_loss": consistency_loss.item(),
+            "reward_loss": reward_loss.item(),
+            "value_loss": value_loss.item(),
+            "termination_loss": termination_loss.item(),
+            "total_loss": total.item(),
+            "grad_norm": grad_norm.item(),
             **pi_info,
         }
 
@@ -164,9 +164,9 @@ class TDMPC2Agent:
         # gradients also reached the Q ensemble's inputs only; clear any stray grads
         self.model.zero_grad(set_to_none=True)
         return {
-            "pi_loss": float(pi_loss),
-            "pi_grad_norm": float(pi_grad_norm),
-            "pi_entropy": float(info["entropy"].mean()),
+            "pi_loss": pi_loss.item(),
+            "pi_grad_norm": pi_grad_norm.item(),
+            "pi_entropy": info["entropy"].detach().mean().item(),
             "pi_scale": float(self.scale.value),
         }
 

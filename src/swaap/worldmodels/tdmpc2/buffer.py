@@ -28,12 +28,24 @@ class EpisodeBuffer:
         self.episode_length = episode_length
         self.max_episodes = capacity_steps // episode_length
         self.device = torch.device(device)
-        n, ell = self.max_episodes, episode_length
-        self.obs = torch.zeros(n, ell + 1, obs_dim, device=self.device)
-        self.action = torch.zeros(n, ell, action_dim, device=self.device)
-        self.reward = torch.zeros(n, ell, device=self.device)
-        self.terminated = torch.zeros(n, ell, device=self.device)
+        ell = episode_length
+        # storage grows (doubling) up to max_episodes, so a large capacity costs nothing up front
+        self.obs = torch.zeros(0, ell + 1, obs_dim, device=self.device)
+        self.action = torch.zeros(0, ell, action_dim, device=self.device)
+        self.reward = torch.zeros(0, ell, device=self.device)
+        self.terminated = torch.zeros(0, ell, device=self.device)
         self.num_added = 0  # episodes ever added
+
+    def _reserve(self, n: int) -> None:
+        have = self.obs.shape[0]
+        if n <= have:
+            return
+        new = min(max(n, 2 * have, 8), self.max_episodes)
+        for name in ("obs", "action", "reward", "terminated"):
+            old = getattr(self, name)
+            grown = torch.zeros(new, *old.shape[1:], device=self.device, dtype=old.dtype)
+            grown[:have] = old
+            setattr(self, name, grown)
 
     def __len__(self) -> int:
         """Number of stored episodes."""
@@ -58,6 +70,7 @@ class EpisodeBuffer:
                 f"{obs.shape[0]}, {action.shape[0]}, {reward.shape[0]}"
             )
         i = self.num_added % self.max_episodes
+        self._reserve(i + 1)
         self.obs[i] = obs.to(self.device)
         self.action[i] = action.to(self.device)
         self.reward[i] = reward.reshape(ell).to(self.device)
@@ -95,13 +108,17 @@ class EpisodeBuffer:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        if state["episode_length"] != self.episode_length or state["max_episodes"] != self.max_episodes:
+        if (
+            state["episode_length"] != self.episode_length
+            or state["max_episodes"] != self.max_episodes
+        ):
             raise ValueError(
                 "buffer state does not fit this buffer: "
                 f"episode_length {state['episode_length']} vs {self.episode_length}, "
                 f"max_episodes {state['max_episodes']} vs {self.max_episodes}"
             )
         n = state["obs"].shape[0]
+        self._reserve(n)
         self.obs[:n] = state["obs"].to(self.device)
         self.action[:n] = state["action"].to(self.device)
         self.reward[:n] = state["reward"].to(self.device)

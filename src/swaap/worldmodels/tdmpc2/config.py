@@ -154,9 +154,13 @@ class TDMPC2Config:
         ]
         for name, ok, expected in checks:
             if not ok:
-                raise ValueError(f"TDMPC2Config.{name}={getattr(self, name)!r}: expected {expected}")
+                raise ValueError(
+                    f"TDMPC2Config.{name}={getattr(self, name)!r}: expected {expected}"
+                )
         if self.obs == "rgb" and self.latent_dim != 512:
-            raise ValueError("TDMPC2Config.latent_dim must be 512 with obs='rgb' (32*4*4 conv output)")
+            raise ValueError(
+                "TDMPC2Config.latent_dim must be 512 with obs='rgb' (32*4*4 conv output)"
+            )
         if self.multitask and len(self.action_dims) != self.num_tasks:
             raise ValueError(
                 f"TDMPC2Config.action_dims has {len(self.action_dims)} entries, "

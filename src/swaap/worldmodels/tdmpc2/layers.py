@@ -7,6 +7,42 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 
+def _mish_forward(x: torch.Tensor) -> torch.Tensor:
+    # x - x / d with d = ((1 + e^x)^2 + 1) / 2 >= 1: e^x overflows to inf for large x, and then
+    # x / inf = 0 gives mish(x) = x, as it should (2x / d2 would overflow for |x| > FLT_MAX / 2)
+    d = torch.exp(x).add_(1).square_().add_(1).mul_(0.5)
+    return torch.addcdiv(x, x, d, value=-1.0)
+
+
+class _FastMish(torch.autograd.Function):
+    """mish(x) = x * tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1): the same function with one
+    exp instead of exp, log1p and tanh (about 3x faster on CPU). The backward is PyTorch's own."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        return _mish_forward(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return torch.ops.aten.mish_backward(grad, x)
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish activation (see :class:`_FastMish`); low-precision inputs use PyTorch's kernel."""
+    if x.dtype != torch.float32:
+        return F.mish(x)
+    if not torch.is_grad_enabled():
+        return _mish_forward(x)
+    return _FastMish.apply(x)
+
+
+class Mish(nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return mish(x)
+
+
 class SimNorm(nn.Module):
     """Simplicial normalisation: softmax over consecutive groups of ``dim`` features."""
 
@@ -17,7 +53,11 @@ class SimNorm(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
         x = x.view(*shape[:-1], -1, self.dim)
-        return F.softmax(x, dim=-1).view(shape)
+        if torch.is_grad_enabled() or x.dtype != torch.float32:
+            return F.softmax(x, dim=-1).view(shape)
+        # inference: the same softmax, but much faster than PyTorch's kernel for groups of 8
+        e = (x - x.amax(-1, keepdim=True)).exp_()
+        return e.div_(e.sum(-1, keepdim=True)).view(shape)
 
     def extra_repr(self) -> str:
         return f"dim={self.dim}"
@@ -35,7 +75,7 @@ class NormedLinear(nn.Linear):
     ):
         super().__init__(in_features, out_features)
         self.ln = nn.LayerNorm(out_features)
-        self.act = act if act is not None else nn.Mish()
+        self.act = act if act is not None else Mish()
         self.dropout = nn.Dropout(dropout) if dropout > 0 else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -52,8 +92,8 @@ def mlp(
     act: nn.Module | None = None,
     dropout: float = 0.0,
 ) -> nn.Sequential:
-    """One NormedLinear per hidden width (dropout on the first only); the last layer is a NormedLinear
-    with ``act`` if given, otherwise a plain Linear."""
+    """One NormedLinear per hidden width (dropout on the first only); the last layer is a
+    NormedLinear with ``act`` if given, otherwise a plain Linear."""
     dims = [in_dim, *hidden]
     layers: list[nn.Module] = [
         NormedLinear(dims[i], dims[i + 1], dropout=dropout * (i == 0)) for i in range(len(hidden))
@@ -118,7 +158,7 @@ class StackedLinear(nn.Module):
         if heads is not None:
             lw, lb = lw[heads], lb[heads]
         y = F.layer_norm(y, (self.out_features,)) * lw.unsqueeze(1) + lb.unsqueeze(1)
-        return F.mish(y)
+        return mish(y)
 
 
 class QEnsemble(nn.Module):

@@ -1,4 +1,4 @@
-"""TD-MPC2 maths: symlog, two-hot discrete regression, the squashed Gaussian policy and RunningScale.
+"""TD-MPC2 maths: symlog, two-hot discrete regression, the squashed Gaussian policy, RunningScale.
 
 Facts follow ``shared/specs/tdmpc2-facts.md`` §2 and §3 (policy prior, RunningScale).
 """
@@ -24,7 +24,8 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 
 
 class TwoHot:
-    """Two-hot encoding of scalars on ``num_bins`` bins evenly spaced in symlog space on [vmin, vmax]."""
+    """Two-hot encoding of scalars on ``num_bins`` bins, evenly spaced in symlog space on
+    [vmin, vmax]."""
 
     def __init__(self, num_bins: int = 101, vmin: float = -10.0, vmax: float = 10.0):
         if num_bins < 2:
@@ -64,7 +65,8 @@ class TwoHot:
         return symexp(centre)
 
     def soft_ce(self, logits: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Cross-entropy between logits (..., K) and the two-hot encoding of y (..., 1); shape (..., 1)."""
+        """Cross-entropy between logits (..., K) and the two-hot encoding of y (..., 1);
+        shape (..., 1)."""
         target = self.encode(y)
         return -(target * F.log_softmax(logits, dim=-1)).sum(-1, keepdim=True)
 

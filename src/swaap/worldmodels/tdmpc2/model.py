@@ -1,5 +1,5 @@
-"""The TD-MPC2 world model (facts §1-§2): encoder, SimNorm dynamics, reward, policy prior, Q ensemble
-with per-head dropout, and EMA target Qs.
+"""The TD-MPC2 world model (facts §1-§2): encoder, SimNorm dynamics, reward, policy prior,
+Q ensemble with per-head dropout, and EMA target Qs.
 
 State-dict keys follow TD-MPC2's v2 layout (``_encoder.state.0.weight``, ``_dynamics.2.ln.weight``,
 ``_Qs.params.0.weight`` with a leading head dim ...) except that the target Qs live under
@@ -178,9 +178,9 @@ class TDMPC2Model(nn.Module):
         target: bool = False,
         detach: bool = False,
     ) -> torch.Tensor:
-        """Q(z, a). ``all``: logits of every head (num_q, ..., K). ``min`` / ``avg``: draw 2 distinct
-        random heads, decode both, take the min / mean, shape (..., 1). ``target`` uses the EMA
-        heads; ``detach`` blocks gradients into the Q parameters (not into z or a)."""
+        """Q(z, a). ``all``: logits of every head (num_q, ..., K). ``min`` / ``avg``: draw 2
+        distinct random heads, decode both, take the min / mean, shape (..., 1). ``target`` uses
+        the EMA heads; ``detach`` blocks gradients into the Q parameters (not into z or a)."""
         if return_type not in ("min", "avg", "all"):
             raise ValueError(f"return_type must be 'min', 'avg' or 'all', got {return_type!r}")
         x = torch.cat([self.with_task(z, task), a], dim=-1)
@@ -205,4 +205,3 @@ class TDMPC2Model(nn.Module):
     def num_parameters(self) -> int:
         """Learnable parameters, target Qs excluded (the count TD-MPC2 prints)."""
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
-

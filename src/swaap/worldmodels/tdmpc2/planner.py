@@ -70,7 +70,13 @@ class MPPIPlanner:
         """obs (E, O) -> actions (E, A) in [-1, 1]. ``t0``: first step of the episode (per env or
         for all); where true, the mean starts at zero instead of the shifted previous mean."""
         model, cfg = self.model, self.cfg
-        H, N, P, K, A = cfg.horizon, cfg.num_samples, cfg.num_pi_trajs, cfg.num_elites, cfg.action_dim
+        H, N, P, K, A = (
+            cfg.horizon,
+            cfg.num_samples,
+            cfg.num_pi_trajs,
+            cfg.num_elites,
+            cfg.action_dim,
+        )
         E = obs.shape[0]
         dev = obs.device
         mask = model.action_mask(task)

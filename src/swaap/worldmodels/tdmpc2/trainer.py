@@ -52,7 +52,8 @@ class PretrainConfig:
     seed_steps: int | None = None
     """Random-action steps before learning; default max(1000, 5 * episode_length)."""
     buffer_size: int | None = None
-    """Replay capacity in steps; default min(1,000,000, steps)."""
+    """Replay capacity in steps; default 1,000,000 (TD-MPC2's buffer_size; storage grows as
+    episodes arrive, so capacity does not depend on --steps and a resumed run can extend them)."""
     eval_every: int = 10_000
     """Evaluate every this many steps (0 disables periodic evaluation)."""
     eval_episodes: int = 10
@@ -123,7 +124,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
             f"seed_steps={seed_steps} is shorter than one episode ({ell} steps): the replay buffer "
             "would be empty when learning starts"
         )
-    capacity = cfg.buffer_size or min(1_000_000, max(cfg.steps, ell))
+    capacity = cfg.buffer_size or 1_000_000
     buffer = EpisodeBuffer(capacity, env.obs_dim, env.action_dim, ell, device=cfg.device)
     checkpoint_every = -(-cfg.checkpoint_every // ell) * ell
     torch.manual_seed(cfg.seed)

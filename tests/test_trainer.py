@@ -1,0 +1,98 @@
+"""Online training: a short tiny pretrain learns, writes its logs, and resumes bit-exactly."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+
+from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
+
+
+def _cfg(run_dir, steps):
+    return PretrainConfig(
+        task="dmc:walker-walk",
+        model_size="tiny",
+        preset="tiny",
+        steps=steps,
+        seed=3,
+        mpc=False,
+        seed_steps=500,
+        eval_every=0,
+        eval_episodes=1,
+        checkpoint_every=500,
+        run_dir=str(run_dir),
+    )
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("full")
+    summary = pretrain(_cfg(run_dir, 2500), progress=False)
+    return run_dir, summary
+
+
+def test_pretrain_lowers_consistency_loss_and_logs(full_run):
+    run_dir, summary = full_run
+    rows = _rows(run_dir / "train.csv")
+    assert [int(r["step"]) for r in rows] == [500, 1000, 1500, 2000, 2500]
+    assert rows[0]["consistency_loss"] == ""  # seed episode: no updates yet
+    for key in ("consistency_loss", "reward_loss"):
+        first, last = float(rows[1][key]), float(rows[-1][key])
+        assert last < 0.8 * first, (key, first, last)
+    for key in ("value_loss", "pi_loss", "episode_return", "grad_norm"):
+        assert rows[-1][key] != ""
+    assert (run_dir / "config.json").exists()
+    assert (run_dir / "eval.csv").exists()
+    assert list((run_dir / "tb").iterdir())
+    assert summary["steps"] == 2500
+    model = load_world_model(summary["model"])
+    assert model.cfg.model_size == "tiny"
+    assert model.checkpoint_info["task"] == "walker-walk"
+
+
+def test_resume_matches_uninterrupted_run(full_run, tmp_path):
+    run_dir, _ = full_run
+    stopped = tmp_path / "stopped"
+    pretrain(_cfg(stopped, 2000), progress=False)  # "stops" at step 2000
+    pretrain(_cfg(stopped, 2500), resume=True, progress=False)
+    a = load_world_model(run_dir / "models" / "final.pt").state_dict()
+    b = load_world_model(stopped / "models" / "final.pt").state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    ra, rb = _rows(run_dir / "train.csv"), _rows(stopped / "train.csv")
+    assert [r["episode_return"] for r in ra] == [r["episode_return"] for r in rb]
+
+
+def test_existing_run_dir_is_not_overwritten(full_run):
+    run_dir, _ = full_run
+    with pytest.raises(FileExistsError, match="--resume"):
+        pretrain(_cfg(run_dir, 2500), progress=False)
+
+
+def test_resume_without_checkpoint_is_an_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        pretrain(_cfg(tmp_path / "nothing", 1000), resume=True, progress=False)
+
+
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("task", "dmc:walker-wlak", "walker-walk"),
+        ("steps", 0, "steps"),
+        ("seed_steps", 100, "shorter than one episode"),
+    ],
+)
+def test_bad_pretrain_config(tmp_path, field, value, match):
+    cfg = _cfg(tmp_path / "bad", 1000)
+    setattr(cfg, field, value)
+    with pytest.raises(ValueError, match=match):
+        pretrain(cfg, progress=False)
