@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -77,7 +76,7 @@ def timeit(fn, repeats: int, warmup: int = 2) -> float:
         t = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t)
-    return statistics.median(times)
+    return min(times)
 
 
 def bench_one(size: str, num_envs: int, dtype: str, repeats: int, obs_dim=24, action_dim=6):

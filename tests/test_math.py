@@ -1,4 +1,4 @@
-"""TD-MPC2 maths (facts §2, §3): symlog, two-hot regression, policy prior, RunningScale, discount."""
+"""TD-MPC2 maths (facts §2, §3): symlog, two-hot, policy prior, RunningScale, discount."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """TD-MPC2 world model and layers (facts §1-§3): mish, SimNorm, NormedLinear/mlp, init, parameter
-counts, Q ensemble (dropout per head, detach, min/avg head draws, targets), policy prior, multi-task."""
+counts, Q ensemble (per-head dropout, detach, min/avg head draws, targets), policy, multi-task."""
 
 from __future__ import annotations
 
@@ -273,7 +273,8 @@ def test_q_min_avg_draw_two_distinct_heads():
     q_all = model.two_hot.decode(model.Q(z, a, return_type="all"))[:, 0, 0]
     torch.testing.assert_close(q_all, torch.tensor(HEAD_VALUES), rtol=1e-4, atol=1e-4)
 
-    pair_avgs = {(x + y) / 2: (i, j) for (i, x), (j, y) in itertools.combinations(enumerate(HEAD_VALUES), 2)}
+    pairs = itertools.combinations(enumerate(HEAD_VALUES), 2)
+    pair_avgs = {(x + y) / 2: (i, j) for (i, x), (j, y) in pairs}
     seen_avg, seen_min = set(), set()
     torch.manual_seed(0)
     for _ in range(60):
@@ -409,7 +410,8 @@ def test_task_embedding_max_norm():
     emb = x[:, O:]
     torch.testing.assert_close(emb.norm(dim=-1), torch.ones(4), atol=1e-4, rtol=0)
     # the looked-up rows were renormalised in place
-    torch.testing.assert_close(model._task_emb.weight.norm(dim=-1), torch.ones(3), atol=1e-4, rtol=0)
+    norms = model._task_emb.weight.norm(dim=-1)
+    torch.testing.assert_close(norms, torch.ones(3), atol=1e-4, rtol=0)
     with pytest.raises(ValueError):
         model.encode(torch.zeros(2, O))  # no task given
 
@@ -424,8 +426,7 @@ def test_stacked_linear_shared_input_matches_per_head():
     torch.testing.assert_close(y_shared, y_per, atol=1e-5, rtol=1e-5)
     for h in range(3):
         ref = F.mish(
-            F.layer_norm(F.linear(x, layer.weight[h], layer.bias[h]), (7,))
-            * layer.ln.weight[h]
+            F.layer_norm(F.linear(x, layer.weight[h], layer.bias[h]), (7,)) * layer.ln.weight[h]
             + layer.ln.bias[h]
         )
         torch.testing.assert_close(y_shared[h], ref, atol=1e-5, rtol=1e-5)

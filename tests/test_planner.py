@@ -1,5 +1,5 @@
-"""TD-MPC2's MPPI planner (facts §4): shapes, warm start, fixed policy trajectories, elite weighting,
-std clamping, exploration noise, determinism, multi-task masks, and acting with the prior."""
+"""TD-MPC2's MPPI planner (facts §4): shapes, warm start, fixed policy trajectories, elite
+weighting, std clamping, noise, determinism, multi-task masks, acting with the prior."""
 
 from __future__ import annotations
 

@@ -141,13 +141,9 @@ class StackedLinear(nn.Module):
             w, b = w.detach(), b.detach()
         if heads is not None:
             w, b = w[heads], b[heads]
-        h = w.shape[0]
-        if shared_input:
-            # one GEMM for all heads: (B, in) @ (in, h*out)
-            y = F.linear(x, w.reshape(h * self.out_features, self.in_features))
-            y = y.view(-1, h, self.out_features).transpose(0, 1) + b.unsqueeze(1)
-        else:
-            y = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+        if shared_input:  # the same (B, in) input for every head: a stride-0 batch, no copy
+            x = x.unsqueeze(0).expand(w.shape[0], *x.shape)
+        y = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))  # (h, B, out), contiguous
         if self.ln is None:
             return y
         if self.dropout > 0 and self.training:
@@ -157,7 +153,7 @@ class StackedLinear(nn.Module):
             lw, lb = lw.detach(), lb.detach()
         if heads is not None:
             lw, lb = lw[heads], lb[heads]
-        y = F.layer_norm(y, (self.out_features,)) * lw.unsqueeze(1) + lb.unsqueeze(1)
+        y = torch.addcmul(lb.unsqueeze(1), F.layer_norm(y, (self.out_features,)), lw.unsqueeze(1))
         return mish(y)
 
 

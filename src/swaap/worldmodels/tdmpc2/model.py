@@ -12,7 +12,6 @@ import copy
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from swaap.worldmodels.tdmpc2 import math as tdmath
 from swaap.worldmodels.tdmpc2.config import TDMPC2Config
@@ -118,15 +117,9 @@ class TDMPC2Model(nn.Module):
     def next_and_reward(
         self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(P_psi(z, a), reward logits) with the first layers of both networks fused into one GEMM.
-        Mathematically identical to calling :meth:`next` and :meth:`reward_logits`."""
+        """(P_psi(z, a), reward logits), concatenating the input once for both networks."""
         x = torch.cat([self.with_task(z, task), a], dim=-1)
-        d0, r0 = self._dynamics[0], self._reward[0]
-        h = F.linear(x, torch.cat([d0.weight, r0.weight]), torch.cat([d0.bias, r0.bias]))
-        hd, hr = h.split([d0.out_features, r0.out_features], dim=-1)
-        hd = d0.act(d0.ln(hd))
-        hr = r0.act(r0.ln(hr))
-        return self._dynamics[1:](hd), self._reward[1:](hr)
+        return self._dynamics(x), self._reward(x)
 
     def termination(
         self, z: torch.Tensor, task: int | torch.Tensor | None = None, unnormalized: bool = False
