@@ -395,3 +395,23 @@ def test_agent_act_with_mpc_uses_planner():
     a = agent.act(torch.randn(O), t0=True, eval_mode=True)
     assert a.shape == (A,) and torch.all(a.abs() <= 1)
     assert calls == [(torch.Size([1, O]), True, True)]
+
+
+def test_multitask_plan_with_one_task_per_env():
+    torch.manual_seed(0)
+    cfg = make_config(O, A, preset="tiny", num_tasks=3, task_dim=8, action_dims=[2, 4, 6])
+    model = TDMPC2Model(cfg)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name != "_task_emb.weight" and ".ln." not in name:
+                p.normal_(0.0, 0.3)
+    planner = MPPIPlanner(model.eval())
+    obs = torch.randn(3, O)
+    tasks = torch.tensor([0, 1, 2])
+    for t0 in (True, False):
+        a = planner.plan(obs, t0=t0, eval_mode=False, task=tasks)
+        assert a.shape == (3, A)
+        for e, dim in enumerate([2, 4, 6]):
+            assert torch.all(a[e, dim:] == 0)
+            assert (a[e, :dim] != 0).all()
+            assert torch.all(planner._prev_mean[e, :, dim:] == 0)

@@ -35,16 +35,15 @@ Official files (``shared/specs/tdmpc2-facts.md`` §6)
 
 from __future__ import annotations
 
-import hashlib
 import os
 import pickle
 import re
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from swaap.utils.io import atomic_torch_save, sha256_file
 from swaap.worldmodels.tdmpc2.config import MODEL_SIZES, TDMPC2Config
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 
@@ -141,20 +140,7 @@ def save_checkpoint(
         "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         **extra,
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_torch_save(payload, path)
 
 
 # ---------------------------------------------------------------------------------------- reading
@@ -177,14 +163,6 @@ def _read_file(path: str | os.PathLike) -> Any:
         raise CheckpointError(f"{p} is not a torch checkpoint ({e})") from e
     except Exception as e:  # zip errors, EOF, invalid magic number ...
         raise CheckpointError(f"{p} is not a torch checkpoint ({type(e).__name__}: {e})") from e
-
-
-def _sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _shape(t: Any) -> tuple[int, ...] | str:
@@ -559,7 +537,7 @@ def _parse(
 def _summary(path: str | os.PathLike, cfg: TDMPC2Config, info: dict[str, Any]) -> dict[str, Any]:
     out = {
         "path": str(Path(path).resolve()),
-        "sha256": _sha256(path),
+        "sha256": sha256_file(path),
         "layout": info["layout"],
         "multitask": cfg.multitask,
         "kind": "multi-task" if cfg.multitask else "single-task",

@@ -79,7 +79,13 @@ class MPPIPlanner:
         )
         E = obs.shape[0]
         dev = obs.device
-        mask = model.action_mask(task)
+        task_p = task_n = task  # an int task id, or one id per environment (E,)
+        if isinstance(task, torch.Tensor) and task.dim() > 0:
+            task = task.to(dev)
+            task_p, task_n = task.repeat_interleave(P), task.repeat_interleave(N)
+        mask = model.action_mask(task)  # (A,), or (E, A) per environment
+        if mask is not None and mask.dim() == 2:
+            mask = mask.view(1, E, 1, A)
         z = model.encode(obs, task)  # (E, L)
         L = z.shape[-1]
         actions = torch.empty(H, E, N, A, device=dev)
@@ -87,10 +93,10 @@ class MPPIPlanner:
             with self._autocast():
                 _z = z.unsqueeze(1).expand(E, P, L).reshape(E * P, L)
                 for t in range(H - 1):
-                    a, _ = model.pi(_z, task)
+                    a, _ = model.pi(_z, task_p)
                     actions[t, :, :P] = a.view(E, P, A)
-                    _z = model.next(_z, a, task)
-                a, _ = model.pi(_z, task)
+                    _z = model.next(_z, a, task_p)
+                a, _ = model.pi(_z, task_p)
                 actions[H - 1, :, :P] = a.view(E, P, A)
         zs = z.unsqueeze(1).expand(E, N, L).reshape(E * N, L)
 
@@ -108,7 +114,7 @@ class MPPIPlanner:
             actions[:, :, P:] = (mu + sigma * eps).clamp(-1, 1)
             if mask is not None:
                 actions = actions * mask
-            value = self.estimate_value(zs, actions.view(H, E * N, A), task)
+            value = self.estimate_value(zs, actions.view(H, E * N, A), task_n)
             value = value.view(E, N).nan_to_num(0)
             elite_value, elite_idx = torch.topk(value, K, dim=1)  # (E, K)
             elite_actions = torch.gather(
@@ -123,7 +129,8 @@ class MPPIPlanner:
             mean = mean_h.transpose(0, 1).contiguous()
             std = var_h.sqrt().clamp(cfg.min_std, cfg.max_std).transpose(0, 1).contiguous()
             if mask is not None:
-                mean, std = mean * mask, std * mask
+                m = mask.view(-1, 1, A) if mask.dim() == 4 else mask
+                mean, std = mean * m, std * m
 
         # pick one elite from Categorical(score) by the Gumbel-max trick
         gumbel = -torch.log(torch.empty_like(score).exponential_())
