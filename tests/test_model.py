@@ -11,6 +11,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import helpers
 from swaap.worldmodels.tdmpc2.config import make_config
 from swaap.worldmodels.tdmpc2.layers import NormedLinear, SimNorm, StackedLinear, mish, mlp
 from swaap.worldmodels.tdmpc2.math import gaussian_logprob
@@ -20,17 +21,7 @@ O, A = 10, 3
 
 
 def tiny_model(seed: int = 0, randomize: bool = True, **kw) -> TDMPC2Model:
-    torch.manual_seed(seed)
-    model = TDMPC2Model(make_config(O, A, preset="tiny", **kw))
-    if randomize:
-        with torch.no_grad():
-            for name, p in model.named_parameters():
-                if ".ln." in name and name.endswith("weight"):
-                    p.normal_(1.0, 0.1)
-                elif name != "_task_emb.weight":
-                    p.normal_(0.0, 0.3)
-            model._target_Qs.load_state_dict(model._Qs.state_dict())
-    return model.eval()
+    return helpers.tiny_model(O, A, seed, randomize, **kw).eval()
 
 
 # ---------------------------------------------------------------- mish

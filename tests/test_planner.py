@@ -8,25 +8,16 @@ import math
 import pytest
 import torch
 
+import helpers
 from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
 from swaap.worldmodels.tdmpc2.config import make_config
-from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
 
 O, A = 24, 6
 
 
 def make_planner(seed: int = 0, randomize: bool = True, **kw) -> MPPIPlanner:
-    torch.manual_seed(seed)
-    model = TDMPC2Model(make_config(O, A, preset="tiny", **kw))
-    if randomize:
-        with torch.no_grad():
-            for name, p in model.named_parameters():
-                if ".ln." in name and name.endswith("weight"):
-                    p.normal_(1.0, 0.1)
-                elif name != "_task_emb.weight":
-                    p.normal_(0.0, 0.3)
-    return MPPIPlanner(model.eval())
+    return MPPIPlanner(helpers.tiny_model(O, A, seed, randomize, **kw).eval())
 
 
 class Recorder:
@@ -338,14 +329,7 @@ def test_chosen_action_is_first_action_of_an_elite():
 
 # ---------------------------------------------------------------- multi-task
 def test_multitask_plan_obeys_action_mask():
-    torch.manual_seed(0)
-    cfg = make_config(O, A, preset="tiny", num_tasks=3, task_dim=8, action_dims=[2, 4, 6])
-    model = TDMPC2Model(cfg)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if name != "_task_emb.weight" and ".ln." not in name:
-                p.normal_(0.0, 0.3)
-    planner = MPPIPlanner(model.eval())
+    planner = make_planner(num_tasks=3, task_dim=8, action_dims=[2, 4, 6])
     rec = Recorder(planner)
     obs = torch.randn(2, O)
     for task, dim in enumerate([2, 4, 6]):
@@ -398,14 +382,7 @@ def test_agent_act_with_mpc_uses_planner():
 
 
 def test_multitask_plan_with_one_task_per_env():
-    torch.manual_seed(0)
-    cfg = make_config(O, A, preset="tiny", num_tasks=3, task_dim=8, action_dims=[2, 4, 6])
-    model = TDMPC2Model(cfg)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if name != "_task_emb.weight" and ".ln." not in name:
-                p.normal_(0.0, 0.3)
-    planner = MPPIPlanner(model.eval())
+    planner = make_planner(num_tasks=3, task_dim=8, action_dims=[2, 4, 6])
     obs = torch.randn(3, O)
     tasks = torch.tensor([0, 1, 2])
     for t0 in (True, False):

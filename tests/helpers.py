@@ -1,0 +1,27 @@
+"""Shared test helpers."""
+
+from __future__ import annotations
+
+import torch
+
+from swaap.worldmodels.tdmpc2.config import make_config
+from swaap.worldmodels.tdmpc2.model import TDMPC2Model
+
+
+@torch.no_grad()
+def randomize_(model: TDMPC2Model, std: float = 0.3) -> TDMPC2Model:
+    """Give every network informative random weights (LayerNorm gains near 1, the task embedding
+    untouched) so outputs differ from the zero-initialised heads; targets copy the online Qs."""
+    for name, p in model.named_parameters():
+        if ".ln." in name and name.endswith("weight"):
+            p.normal_(1.0, 0.1)
+        elif name != "_task_emb.weight":
+            p.normal_(0.0, std)
+    model._target_Qs.load_state_dict(model._Qs.state_dict())
+    return model
+
+
+def tiny_model(obs_dim: int, action_dim: int, seed: int = 0, randomize: bool = True, **kw):
+    torch.manual_seed(seed)
+    model = TDMPC2Model(make_config(obs_dim, action_dim, preset="tiny", **kw))
+    return randomize_(model) if randomize else model
