@@ -40,7 +40,9 @@ def evaluate(
     model.eval()
     returns: list[float] = []
     start = time.perf_counter()
-    fork_devices = [device] if device.type == "cuda" else []
+    fork_devices = []
+    if device.type == "cuda":
+        fork_devices = [torch.cuda.current_device() if device.index is None else device.index]
     with torch.random.fork_rng(devices=fork_devices):
         torch.manual_seed(seed)
         planner = MPPIPlanner(model)

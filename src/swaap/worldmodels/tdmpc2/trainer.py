@@ -153,6 +153,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
         buffer.load_state_dict(state["buffer"])
         env.set_state(state["env"])
         torch.set_rng_state(state["torch_rng"])
+        if "cuda_rng" in state and agent.device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"], agent.device)
         step, wall_before = int(state["step"]), float(state["wall_time_s"])
         resume_step = step
         del state
@@ -172,6 +174,11 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
                 "buffer": buffer.state_dict(),
                 "env": env.get_state(),
                 "torch_rng": torch.get_rng_state(),
+                **(
+                    {"cuda_rng": torch.cuda.get_rng_state(agent.device)}
+                    if agent.device.type == "cuda"
+                    else {}
+                ),
             },
             state_path,
         )
