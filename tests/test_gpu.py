@@ -1,4 +1,4 @@
-"""CUDA checks (marker `gpu`, excluded by default): run with `pytest -m gpu` on a machine with a GPU."""
+"""CUDA checks (marker `gpu`, excluded by default): `pytest -m gpu` on a machine with a GPU."""
 
 from __future__ import annotations
 
