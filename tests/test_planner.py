@@ -392,3 +392,18 @@ def test_multitask_plan_with_one_task_per_env():
             assert torch.all(a[e, dim:] == 0)
             assert (a[e, :dim] != 0).all()
             assert torch.all(planner._prev_mean[e, :, dim:] == 0)
+
+
+def test_chunked_value_estimate_equals_one_pass(monkeypatch):
+    planner = make_planner()
+    model = planner.model
+    z = model.encode(torch.randn(7, O)).detach()
+    actions = torch.rand(planner.cfg.horizon, 7, A) * 2 - 1
+    pi = model.pi
+    monkeypatch.setattr(model, "pi", lambda z, task=None: (pi(z, task)[1]["mean"], {}))
+    torch.manual_seed(3)
+    whole = planner.estimate_value(z, actions)  # 7 rows <= chunk_rows: one pass
+    planner.chunk_rows = 3  # 3 + 3 + 1 rows
+    torch.manual_seed(3)
+    chunked = planner.estimate_value(z, actions)
+    torch.testing.assert_close(chunked, whole, rtol=1e-5, atol=1e-5)

@@ -170,17 +170,19 @@ class TDMPC2Model(nn.Module):
         return_type: str = "min",
         target: bool = False,
         detach: bool = False,
+        heads: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Q(z, a). ``all``: logits of every head (num_q, ..., K). ``min`` / ``avg``: draw 2
         distinct random heads, decode both, take the min / mean, shape (..., 1). ``target`` uses
-        the EMA heads; ``detach`` blocks gradients into the Q parameters (not into z or a)."""
+        the EMA heads; ``detach`` blocks gradients into the Q parameters (not into z or a);
+        ``heads`` fixes the two heads of ``min`` / ``avg`` instead of drawing them."""
         if return_type not in ("min", "avg", "all"):
             raise ValueError(f"return_type must be 'min', 'avg' or 'all', got {return_type!r}")
         x = torch.cat([self.with_task(z, task), a], dim=-1)
         net = self._target_Qs if target else self._Qs
         if return_type == "all":
             return net(x, None, detach)
-        logits = net(x, self.random_heads(2), detach)
+        logits = net(x, self.random_heads(2) if heads is None else heads, detach)
         q = self.two_hot.decode(logits)
         return torch.min(q[0], q[1]) if return_type == "min" else (q[0] + q[1]) / 2
 

@@ -34,12 +34,29 @@ class MPPIPlanner:
             return contextlib.nullcontext()
         return torch.autocast(self.model.device.type, dtype=torch.bfloat16)
 
+    #: rows evaluated together; larger batches are split so each chunk's activations stay in the
+    #: CPU's L2 cache (the result does not depend on it: rows are independent)
+    chunk_rows: int = 512
+
     @torch.no_grad()
     def estimate_value(
         self, z: torch.Tensor, actions: torch.Tensor, task: int | torch.Tensor | None = None
     ) -> torch.Tensor:
         """G = sum_t gamma^t (1 - term) R_t + gamma^H (1 - term) Q_avg(z_H, pi(z_H)).
-        z: (B, L), actions: (H, B, A) -> values (B, 1)."""
+        z: (B, L), actions: (H, B, A) -> values (B, 1). The two Q heads of Q_avg are drawn once
+        per call, as in TD-MPC2."""
+        rows = z.shape[0]
+        if z.device.type != "cpu" or rows <= self.chunk_rows:
+            return self._estimate_value(z, actions, task, None)
+        heads = self.model.random_heads(2)
+        out = []
+        for i in range(0, rows, self.chunk_rows):
+            sl = slice(i, i + self.chunk_rows)
+            t = task[sl] if isinstance(task, torch.Tensor) and task.dim() > 0 else task
+            out.append(self._estimate_value(z[sl], actions[:, sl], t, heads))
+        return torch.cat(out)
+
+    def _estimate_value(self, z, actions, task, heads) -> torch.Tensor:
         model, cfg = self.model, self.cfg
         value = torch.zeros(z.shape[0], 1, device=z.device)
         termination = torch.zeros_like(value) if cfg.episodic else None
@@ -55,7 +72,7 @@ class MPPIPlanner:
                     term = (model.termination(z, task) > 0.5).float()
                     termination = torch.clip(termination + term, max=1.0)
             action, _ = model.pi(z, task)
-            q = model.Q(z, action, task, return_type="avg").float()
+            q = model.Q(z, action, task, return_type="avg", heads=heads).float()
         alive = 1.0 if termination is None else 1 - termination
         return value + discount * alive * q
 
