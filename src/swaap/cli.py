@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -92,7 +93,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a checkpoint in its task")
-    p.add_argument("checkpoint", help="path to a checkpoint (swaap or official TD-MPC2 format)")
+    p.add_argument("checkpoint", help="a zoo name or a checkpoint path (swaap or official format)")
     p.add_argument("--task", default=None, help="task (default: the one stored in the checkpoint)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
@@ -109,8 +110,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from swaap.envs import parse_task_name
     from swaap.evaluate import evaluate
     from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.zoo import resolve_checkpoint
 
-    model, info = load_checkpoint(args.checkpoint, device=args.device)
+    model, info = load_checkpoint(resolve_checkpoint(args.checkpoint), device=args.device)
     task = args.task or info.get("task")
     if not task:
         raise SystemExit(
@@ -154,14 +156,69 @@ def _add_inspect(sub: argparse._SubParsersAction) -> None:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     from swaap.worldmodels.tdmpc2.checkpoint import inspect_checkpoint
+    from swaap.zoo import resolve_checkpoint
 
-    info = inspect_checkpoint(args.checkpoint)
+    info = inspect_checkpoint(resolve_checkpoint(args.checkpoint))
     if args.json:
         print(json.dumps(info, indent=2, default=str))
     else:
         width = max(len(k) for k in info)
         for k, v in info.items():
             print(f"{k:<{width}}  {v}")
+    return 0
+
+
+def _add_zoo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("zoo", help="the shipped victim checkpoints: list, path, add")
+    p.add_argument("--json", action="store_true", help="list as JSON")
+    zsub = p.add_subparsers(dest="zoo_verb", metavar="ACTION")
+    pp = zsub.add_parser("path", help="print the (sha256-verified) file of a zoo model")
+    pp.add_argument("name")
+    pa = zsub.add_parser("add", help="add a finished pretrain run to the zoo (evaluates it)")
+    pa.add_argument("run_dir")
+    pa.add_argument("--name", required=True)
+    pa.add_argument("--episodes", type=int, default=10)
+    pa.add_argument("--seed", type=int, default=0)
+    pa.add_argument("--num-envs", type=int, default=2)
+    pa.add_argument("--curves-dir", default="docs/zoo")
+    pa.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_zoo)
+
+
+def cmd_zoo(args: argparse.Namespace) -> int:
+    from swaap import zoo
+
+    if args.zoo_verb == "path":
+        print(zoo.zoo_path(args.name))
+        return 0
+    if args.zoo_verb == "add":
+        entry = zoo.add_to_zoo(
+            args.run_dir,
+            args.name,
+            episodes=args.episodes,
+            seed=args.seed,
+            num_envs=args.num_envs,
+            curves_dir=Path(args.curves_dir),
+            overwrite=args.overwrite,
+        )
+        ev = entry["evaluation"]
+        print(f"added {entry['name']}: {entry['task']}, return {ev['mean']:.1f} ± {ev['std']:.1f}")
+        return 0
+    entries = zoo.list_zoo()
+    if args.json:
+        print(json.dumps(entries, indent=2))
+        return 0
+    if not entries:
+        print(f"the zoo is empty ({zoo.zoo_dir()})")
+        return 0
+    print(f"{'name':<24} {'task':<18} {'size':>4} {'steps':>7} {'return':>15}  file")
+    for m in entries:
+        ev = m["evaluation"]
+        ret = f"{ev['mean']:.1f} ± {ev['std']:.1f}"
+        print(
+            f"{m['name']:<24} {m['task']:<18} {m['model_size']:>4} {m['env_steps']:>7} "
+            f"{ret:>15}  {m['file']}"
+        )
     return 0
 
 
@@ -173,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_pretrain(sub)
     _add_evaluate(sub)
     _add_inspect(sub)
+    _add_zoo(sub)
     return parser
 
 

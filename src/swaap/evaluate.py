@@ -26,10 +26,11 @@ def evaluate(
 ) -> dict:
     """Mean, std and per-episode returns of ``model`` acting in ``task``.
 
-    Episode i runs in an environment seeded ``seed + i``; torch's RNG is forked and seeded with
-    ``seed`` so the same seed (and the same ``num_envs``) gives identical returns and the caller's
-    RNG stream is left untouched. ``mpc=False`` acts with the policy prior (its mean in eval
-    mode)."""
+    Episode i runs in an environment seeded ``seed + i``. Episodes run in batches of ``num_envs``;
+    torch's RNG is forked (the caller's stream is left untouched) and re-seeded with
+    ``seed + i0`` at the start of the batch whose first episode is i0, so the same seed and
+    ``num_envs`` give identical returns, and any batch can be re-run on its own.
+    ``mpc=False`` acts with the policy prior (its mean in eval mode)."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     num_envs = min(episodes, 10) if num_envs is None else num_envs
@@ -44,12 +45,12 @@ def evaluate(
     if device.type == "cuda":
         fork_devices = [torch.cuda.current_device() if device.index is None else device.index]
     with torch.random.fork_rng(devices=fork_devices):
-        torch.manual_seed(seed)
         planner = MPPIPlanner(model)
         done_eps = 0
         bar = tqdm(total=episodes, desc=f"eval {task}", disable=not progress, leave=False)
         while done_eps < episodes:
             n = min(num_envs, episodes - done_eps)
+            torch.manual_seed(seed + done_eps)
             env = BatchedEnv(task, n, seed=seed + done_eps)
             if env.action_dim != model.cfg.action_dim or env.obs_dim != model.cfg.obs_dim:
                 raise ValueError(

@@ -1,0 +1,90 @@
+"""The victim zoo: adding a run, listing, sha256 checks, zoo names in the CLI, shipped entries."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from swaap import zoo
+from swaap.cli import main
+from swaap.evaluate import evaluate
+from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
+
+
+@pytest.fixture(scope="module")
+def tiny_zoo(tmp_path_factory):
+    root = tmp_path_factory.mktemp("zoo")
+    run_dir = root / "run"
+    cfg = PretrainConfig(
+        task="walker-walk", model_size="tiny", preset="tiny", steps=1000, seed=2, mpc=False,
+        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500, run_dir=str(run_dir),
+    )  # fmt: skip
+    pretrain(cfg, progress=False)
+    directory, curves = root / "checkpoints", root / "curves"
+    entry = zoo.add_to_zoo(
+        run_dir, "walker-tiny", episodes=4, num_envs=2, directory=directory, curves_dir=curves
+    )
+    return directory, curves, run_dir, entry
+
+
+def test_manifest_fields(tiny_zoo):
+    directory, curves, _, entry = tiny_zoo
+    assert entry["task"] == "walker-walk" and entry["model_size"] == "tiny"
+    assert entry["env_steps"] == 1000 and entry["seed"] == 2
+    assert entry["sha256"] == zoo.sha256_file(directory / "walker-tiny.pt")
+    assert "swaap pretrain --task walker-walk --model-size tiny" in entry["command"]
+    assert "--no-mpc" in entry["command"]
+    ev = entry["evaluation"]
+    assert len(ev["returns"]) == 4 and ev["seed"] == 0 and ev["mpc"] is True
+    assert zoo.list_zoo(directory) == [entry]
+    assert (curves / "walker-tiny.csv").exists()
+    assert (curves / "walker-tiny.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_accepts_zoo_names(tiny_zoo, monkeypatch, capsys):
+    directory, _, _, entry = tiny_zoo
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(directory))
+    assert main(["zoo", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)[0]["name"] == "walker-tiny"
+    assert main(["zoo", "path", "walker-tiny"]) == 0
+    assert capsys.readouterr().out.strip() == str(directory / "walker-tiny.pt")
+    argv = ["evaluate", "walker-tiny", "--episodes", "2", "--num-envs", "2", "--json"]
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["returns"] == entry["evaluation"]["returns"][:2]  # same seed, same first batch
+
+
+def test_refuses_a_tampered_file(tiny_zoo, tmp_path, monkeypatch, capsys):
+    directory, _, run_dir, _ = tiny_zoo
+    bad = tmp_path / "zoo"
+    bad.mkdir()
+    for f in directory.iterdir():
+        (bad / f.name).write_bytes(f.read_bytes())
+    with open(bad / "walker-tiny.pt", "ab") as fh:
+        fh.write(b"\0")
+    with pytest.raises(zoo.ZooError, match="sha256"):
+        zoo.zoo_path("walker-tiny", bad)
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(bad))
+    assert main(["evaluate", "walker-tiny", "--episodes", "1"]) == 2
+    assert "refusing" in capsys.readouterr().err
+    with pytest.raises(zoo.ZooError, match="already exists"):
+        zoo.add_to_zoo(run_dir, "walker-tiny", directory=bad)
+
+
+def test_unknown_name_lists_the_zoo(tiny_zoo, monkeypatch):
+    directory = tiny_zoo[0]
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(directory))
+    with pytest.raises(zoo.ZooError, match="walker-tiny"):
+        zoo.resolve_checkpoint("cheetah-nope")
+
+
+@pytest.mark.parametrize("entry", zoo.list_zoo(zoo.ZOO_DIR), ids=lambda m: m["name"])
+def test_shipped_checkpoint_matches_its_manifest(entry):
+    """Re-evaluate the first batch of a shipped zoo model: same seed -> the manifest's returns."""
+    ev = entry["evaluation"]
+    model = load_world_model(zoo.zoo_path(entry["name"], zoo.ZOO_DIR))
+    n = ev["num_envs"]
+    res = evaluate(model, entry["task"], episodes=n, seed=ev["seed"], num_envs=n)
+    assert res["returns"] == pytest.approx(ev["returns"][:n], rel=1e-6)
