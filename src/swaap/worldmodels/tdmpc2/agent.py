@@ -27,7 +27,8 @@ class TDMPC2Agent:
         self.model = (model if model is not None else TDMPC2Model(cfg)).to(self.device)
         self.model.eval()
         m = self.model
-        capturable = self.device.type == "cuda"
+        # fused Adam (one kernel for all parameters) is the same update as the per-tensor loop
+        opt_kw = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
         groups = [
             {"params": m._encoder.parameters(), "lr": cfg.lr * cfg.enc_lr_scale},
             {"params": m._dynamics.parameters()},
@@ -38,10 +39,8 @@ class TDMPC2Agent:
             groups.append({"params": m._termination.parameters()})
         if cfg.multitask:
             groups.append({"params": m._task_emb.parameters()})
-        self.optim = torch.optim.Adam(groups, lr=cfg.lr, capturable=capturable)
-        self.pi_optim = torch.optim.Adam(
-            m._pi.parameters(), lr=cfg.lr, eps=1e-5, capturable=capturable
-        )
+        self.optim = torch.optim.Adam(groups, lr=cfg.lr, **opt_kw)
+        self.pi_optim = torch.optim.Adam(m._pi.parameters(), lr=cfg.lr, eps=1e-5, **opt_kw)
         self.scale = RunningScale(cfg.tau, self.device)
         self.discount = cfg.discount
         self.planner = MPPIPlanner(self.model, self.discount)

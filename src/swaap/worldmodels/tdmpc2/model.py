@@ -194,8 +194,7 @@ class TDMPC2Model(nn.Module):
     def soft_update_target_Q(self, tau: float | None = None) -> None:
         """theta_targ <- theta_targ + tau * (theta - theta_targ)."""
         tau = self.cfg.tau if tau is None else tau
-        for p, pt in zip(self._Qs.parameters(), self._target_Qs.parameters(), strict=True):
-            pt.lerp_(p, tau)
+        torch._foreach_lerp_(list(self._target_Qs.parameters()), list(self._Qs.parameters()), tau)
 
     def num_parameters(self) -> int:
         """Learnable parameters, target Qs excluded (the count TD-MPC2 prints)."""
