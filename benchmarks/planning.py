@@ -52,13 +52,13 @@ def gemm_flops(func, specs) -> int:
     return 2 * b * m * k * n
 
 
-def make_replay(calls):
+def make_replay(calls, device: str = "cpu"):
     tensors = []
     for func, specs in calls:
         args = []
         for shape, stride, dt in specs:  # same strides (transposed weights, broadcast biases)
             numel = 1 + sum((n - 1) * st for n, st in zip(shape, stride, strict=True))
-            args.append(torch.randn(numel).to(dt).as_strided(shape, stride))
+            args.append(torch.randn(numel, device=device).to(dt).as_strided(shape, stride))
         tensors.append((func, args))
 
     def run():
@@ -68,27 +68,36 @@ def make_replay(calls):
     return run
 
 
+def _sync() -> None:
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+
+
 def timeit(fn, repeats: int, warmup: int = 2) -> float:
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
+        _sync()
         t = time.perf_counter()
         fn()
+        _sync()
         times.append(time.perf_counter() - t)
     return min(times)
 
 
-def bench_one(size: str, num_envs: int, dtype: str, repeats: int, obs_dim=24, action_dim=6):
+def bench_one(
+    size: str, num_envs: int, dtype: str, repeats: int, obs_dim=24, action_dim=6, device="cpu"
+):
     torch.manual_seed(0)
     cfg = make_config(obs_dim, action_dim, model_size=size, preset="cpu")
     cfg.plan_bf16 = dtype == "bf16"
-    model = TDMPC2Model(cfg).eval()
+    model = TDMPC2Model(cfg).eval().to(device)
     with torch.no_grad():  # give the untrained nets non-trivial weights
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.02)
     planner = MPPIPlanner(model)
-    obs = torch.randn(num_envs, obs_dim)
+    obs = torch.randn(num_envs, obs_dim, device=device)
     planner.plan(obs, t0=True, eval_mode=True)
 
     def step():
@@ -99,7 +108,7 @@ def bench_one(size: str, num_envs: int, dtype: str, repeats: int, obs_dim=24, ac
         with rec:
             step()
         flops = sum(gemm_flops(f, s) for f, s in rec.calls)
-        replay = make_replay(rec.calls)
+        replay = make_replay(rec.calls, device)
         # interleave the two measurements so machine noise hits both alike
         t_plan, t_gemm = [], []
         for _ in range(3):
@@ -125,6 +134,7 @@ def main(argv=None) -> int:
     ap.add_argument("--envs", nargs="+", type=int, default=[1, 10])
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
     print(
@@ -141,7 +151,7 @@ def main(argv=None) -> int:
     for size in args.sizes:
         for envs in args.envs:
             for dtype in args.dtypes:
-                r = bench_one(size, envs, dtype, args.repeats)
+                r = bench_one(size, envs, dtype, args.repeats, device=args.device)
                 rows.append(r)
                 print(
                     f"{r['size']:>5} {r['envs']:>4} {r['dtype']:>5} {r['plan_ms']:9.1f} "
