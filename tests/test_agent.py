@@ -236,7 +236,7 @@ def test_state_dict_round_trip_reproduces_updates():
     torch.save(agent.state_dict(), buf)
     buf.seek(0)
     clone = make_agent(seed=1)  # different initial weights
-    clone.load_state_dict(torch.load(buf, weights_only=False))
+    clone.load_state_dict(torch.load(buf, weights_only=True))
     for (k, v), v2 in zip(
         agent.model.state_dict().items(), clone.model.state_dict().values(), strict=True
     ):
@@ -262,7 +262,7 @@ def test_optimiser_state_is_part_of_round_trip():
     buf = io.BytesIO()
     torch.save(state, buf)
     buf.seek(0)
-    loaded = torch.load(buf, weights_only=False)
+    loaded = torch.load(buf, weights_only=True)
     # model weights only, with fresh optimisers: Adam moments differ, so updates differ
     fresh = make_agent(seed=1)
     fresh.model.load_state_dict(loaded["model"])
