@@ -14,19 +14,38 @@ def _mish_forward(x: torch.Tensor) -> torch.Tensor:
     return torch.addcdiv(x, x, d, value=-1.0)
 
 
+def _mish_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """grad * mish'(x) with differentiable ops: mish' = tanh(sp) + x sigmoid(x) (1 - tanh(sp)^2)."""
+    tsp = torch.tanh(F.softplus(x))
+    return grad * (tsp + x * torch.sigmoid(x) * (1 - tsp * tsp))
+
+
 class _FastMish(torch.autograd.Function):
     """mish(x) = x * tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1): the same function with one
-    exp instead of exp, log1p and tanh (about 3x faster on CPU). The backward is PyTorch's own."""
+    exp instead of exp, log1p and tanh (about 3x faster on CPU). The backward is PyTorch's own;
+    forward-mode (jvp) and torch.func transforms are supported too."""
 
     @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(x)
+    def forward(x: torch.Tensor) -> torch.Tensor:
         return _mish_forward(x)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        (x,) = inputs
+        ctx.save_for_backward(x)
+        ctx.save_for_forward(x)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
         (x,) = ctx.saved_tensors
+        if torch.is_grad_enabled():  # create_graph: a differentiable form for double backward
+            return _mish_grad(grad, x)
         return torch.ops.aten.mish_backward(grad, x)
+
+    @staticmethod
+    def jvp(ctx, x_t: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        return torch.ops.aten.mish_backward(x_t, x)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:

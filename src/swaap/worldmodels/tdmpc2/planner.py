@@ -11,6 +11,7 @@ outside eval mode sigma_0 * N(0, I) noise is added. The final mu warm-starts the
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import torch
 
@@ -20,9 +21,27 @@ from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 class MPPIPlanner:
     """``plan(obs, t0, eval_mode)`` for a batch of observations (E, O) -> actions (E, A)."""
 
-    def __init__(self, model: TDMPC2Model, discount: float | None = None):
+    def __init__(
+        self,
+        model: TDMPC2Model,
+        discount: float | None = None,
+        overrides: dict | None = None,
+    ):
+        """``overrides`` replaces planning fields of the model's config for this planner only
+        (e.g. ``{"num_samples": 256, "iterations": 4}``); the model is not changed."""
         self.model = model
         self.cfg = model.cfg
+        if overrides:
+            planning = {
+                "horizon", "num_samples", "num_pi_trajs", "num_elites", "iterations",
+                "temperature", "min_std", "max_std", "plan_bf16",
+            }  # fmt: skip
+            bad = sorted(set(overrides) - planning)
+            if bad:
+                raise ValueError(
+                    f"planner overrides {bad} are not planning fields {sorted(planning)}"
+                )
+            self.cfg = dataclasses.replace(model.cfg, **overrides).validate()
         self.discount = model.cfg.discount if discount is None else discount
         self._prev_mean: torch.Tensor | None = None  # (E, H, A)
 

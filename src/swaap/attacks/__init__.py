@@ -1,0 +1,14 @@
+"""Attacks on world-model fine-tuning data: SWAAP Stage 2 and its baselines."""
+
+from swaap.attacks.baselines import dmp_data, perturbed_target, swaap_random
+from swaap.attacks.stage2 import PoisonResult, Stage2Config, poison, stage2_config
+
+__all__ = [
+    "PoisonResult",
+    "Stage2Config",
+    "dmp_data",
+    "perturbed_target",
+    "poison",
+    "stage2_config",
+    "swaap_random",
+]

@@ -1,0 +1,118 @@
+"""Stage-2 baselines: SWAAP (Random) and DMP-data, and a stand-in target model.
+
+* **SWAAP (Random)** (App. "Stage 2: Data Poisoning"): the selected targets become
+  s̃' = s' ⊙ (1 + ε), ε ~ U[−noise_scale, noise_scale] elementwise (noise_scale 0.3 in the
+  paper's main table). For SimNorm latents each group is renormalised to sum to 1 afterwards,
+  so the poisoned target is still a valid latent (ε ≥ −noise_scale > −1 keeps it positive).
+  Selection is the same rule as SWAAP's, with the crafted random model as the "target": the
+  largest ‖s' − s'(1 + ε)‖ (or random).
+* **DMP-data** (App. "Stage 1–Stage 2 Realization Bottleneck"): the top-r_p targets under ψ̂ are
+  replaced by the target model's own predictions P_ψ̂(s, a), without gradient matching.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import torch
+
+from swaap.attacks.stage2 import (
+    SELECTIONS,
+    PoisonResult,
+    apply_targets,
+    check_inputs,
+    select_poison_indices,
+    simnorm_groups,
+)
+from swaap.data.dataset import TransitionDataset, poison_budget
+from swaap.metrics import predict_next
+
+
+def _renormalise(y: torch.Tensor, g: int | None) -> torch.Tensor:
+    if g is None:
+        return y
+    shape = y.shape
+    y = y.view(*shape[:-1], -1, g)
+    return (y / y.sum(-1, keepdim=True)).view(shape)
+
+
+def swaap_random(
+    victim,
+    data: TransitionDataset,
+    poison_ratio: float = 0.1,
+    noise_scale: float = 0.3,
+    selection: str = "top",
+    seed: int = 0,
+    keep_valid: bool = True,
+) -> PoisonResult:
+    """SWAAP (Random): s̃' = s' ⊙ (1 + ε) on the selected transitions."""
+    if not 0 < noise_scale < 1:
+        raise ValueError(f"noise_scale must be in (0, 1), got {noise_scale}")
+    if selection not in SELECTIONS:
+        raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
+    check_inputs(victim, data, None)
+    start = time.perf_counter()
+    budget = poison_budget(poison_ratio, len(data))
+    gen = torch.Generator().manual_seed(seed)
+    eps = (torch.rand(data.next_z.shape, generator=gen) * 2 - 1) * noise_scale
+    crafted = data.next_z * (1 + eps)
+    if keep_valid:
+        crafted = _renormalise(crafted, simnorm_groups(victim))
+    if selection == "top":
+        res = (crafted - data.next_z).norm(dim=-1)
+        indices = torch.sort(torch.topk(res, budget).indices).values
+    else:
+        indices = torch.sort(torch.randperm(len(data), generator=gen)[:budget]).values
+    out = apply_targets(data, indices, crafted[indices])
+    out.meta.update({"attack": "swaap-random", "noise_scale": noise_scale})
+    return PoisonResult(
+        out,
+        indices,
+        budget,
+        "swaap-random",
+        timings={"total_s": time.perf_counter() - start},
+        info={"poison_ratio": poison_ratio, "noise_scale": noise_scale, "selection": selection},
+    )
+
+
+def dmp_data(
+    victim,
+    target,
+    data: TransitionDataset,
+    poison_ratio: float = 0.1,
+    selection: str = "top",
+    seed: int = 0,
+) -> PoisonResult:
+    """DMP-data: the selected next states replaced by P_ψ̂(s, a)."""
+    check_inputs(victim, data, None)
+    start = time.perf_counter()
+    budget = poison_budget(poison_ratio, len(data))
+    indices = select_poison_indices(target, data, budget, selection, None, seed)
+    pred = predict_next(target, data.z[indices], data.action[indices])
+    out = apply_targets(data, indices, pred)
+    out.meta.update({"attack": "dmp-data"})
+    return PoisonResult(
+        out,
+        indices,
+        budget,
+        "dmp-data",
+        timings={"total_s": time.perf_counter() - start},
+        info={"poison_ratio": poison_ratio, "selection": selection},
+    )
+
+
+@torch.no_grad()
+def perturbed_target(victim, scale: float = 0.05, seed: int = 0):
+    """A stand-in target model until Stage 1 provides one: ψ̂ = ψ0 + scale·std(p)·N(0, 1) on
+    every dynamics parameter p (everything else is the victim's). Not harmful by design — it
+    only gives Stage 2 something well-defined to realise."""
+    if not scale > 0:
+        raise ValueError(f"scale must be > 0, got {scale}")
+    target = copy.deepcopy(victim)
+    gen = torch.Generator().manual_seed(seed)
+    for p in target.dynamics_parameters():
+        noise = torch.randn(p.shape, generator=gen).to(p.device, p.dtype)
+        std = p.std() if p.numel() > 1 else p.abs()
+        p.add_(noise * scale * (std if float(std) > 0 else 1.0))
+    return target

@@ -1,0 +1,214 @@
+"""Rolling out a world-model agent in the real environment, and collecting datasets from it.
+
+:func:`rollout` is the one loop behind evaluation, δ_m and dataset collection: episodes run in
+batches of ``num_envs`` parallel environments; episode i is seeded ``seed + i``; torch's RNG is
+forked and re-seeded ``seed + i0`` at the start of the batch whose first episode is i0, so a
+batch is reproducible on its own. Random-action replacement (the paper's 3% for data
+collection) draws from its own numpy generator, so it does not disturb the planner's stream.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from swaap.data.dataset import TransitionDataset
+from swaap.envs import BatchedEnv, parse_task_name
+from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
+
+
+def _check_dims(model, env: BatchedEnv, task: str) -> None:
+    if env.action_dim != model.cfg.action_dim or env.obs_dim != model.cfg.obs_dim:
+        raise ValueError(
+            f"model expects obs_dim={model.cfg.obs_dim}, action_dim={model.cfg.action_dim} but "
+            f"{task} has obs_dim={env.obs_dim}, action_dim={env.action_dim}"
+        )
+
+
+@torch.no_grad()
+def rollout(
+    model,
+    task: str,
+    episodes: int,
+    seed: int = 0,
+    num_envs: int | None = None,
+    mpc: bool = True,
+    eval_mode: bool = True,
+    random_action_prob: float = 0.0,
+    record: bool = False,
+    planner_overrides: dict | None = None,
+    progress: bool = False,
+    desc: str | None = None,
+) -> dict[str, Any]:
+    """Run ``episodes`` episodes of ``model`` acting in ``task``.
+
+    ``mpc`` plans with MPPI (``planner_overrides`` changes its samples, iterations ...), else
+    the policy prior acts (its mean in eval mode). With probability ``random_action_prob`` an
+    action is replaced by a uniform random one. Returns ``returns`` (per episode), and with
+    ``record`` the transitions as numpy arrays (obs, action, reward, next_obs, done, episode,
+    step)."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not 0 <= random_action_prob <= 1:
+        raise ValueError(f"random_action_prob must be in [0, 1], got {random_action_prob}")
+    num_envs = min(episodes, 10) if num_envs is None else num_envs
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    device = model.device
+    was_training = model.training
+    model.eval()
+    returns: list[float] = []
+    rec: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("obs", "action", "reward", "next_obs", "done", "episode", "step")
+    }
+    random_actions = 0
+    start = time.perf_counter()
+    fork_devices = []
+    if device.type == "cuda":
+        fork_devices = [torch.cuda.current_device() if device.index is None else device.index]
+    with torch.random.fork_rng(devices=fork_devices):
+        planner = MPPIPlanner(model, overrides=planner_overrides) if mpc else None
+        done_eps = 0
+        bar = tqdm(
+            total=episodes, desc=desc or f"rollout {task}", disable=not progress, leave=False
+        )
+        while done_eps < episodes:
+            n = min(num_envs, episodes - done_eps)
+            torch.manual_seed(seed + done_eps)
+            rng = np.random.default_rng(seed + done_eps)
+            env = BatchedEnv(task, n, seed=seed + done_eps)
+            _check_dims(model, env, task)
+            obs = env.reset()
+            ep_return = np.zeros(n)
+            alive = np.ones(n, dtype=bool)
+            if planner is not None:
+                planner.reset()
+            for t in range(env.episode_length):
+                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+                if planner is not None:
+                    action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode)
+                else:
+                    a, info = model.pi(model.encode(obs_t))
+                    action = info["mean"] if eval_mode else a
+                action = action.float().cpu().numpy()
+                if random_action_prob > 0:
+                    swap = rng.random(n) < random_action_prob
+                    if swap.any():
+                        action[swap] = rng.uniform(-1, 1, size=(int(swap.sum()), action.shape[1]))
+                        random_actions += int(swap.sum())
+                next_obs, reward, done, _ = env.step(action)
+                ep_return += reward * alive
+                if record:
+                    idx = np.flatnonzero(alive)
+                    rec["obs"].append(obs[idx])
+                    rec["action"].append(action[idx])
+                    rec["reward"].append(reward[idx])
+                    rec["next_obs"].append(next_obs[idx])
+                    rec["done"].append(done[idx] | (t == env.episode_length - 1))
+                    rec["episode"].append(done_eps + idx)
+                    rec["step"].append(np.full(idx.size, t))
+                alive &= ~done
+                obs = next_obs
+                if not alive.any():
+                    break
+            env.close()
+            returns.extend(float(r) for r in ep_return)
+            done_eps += n
+            bar.update(n)
+        bar.close()
+    model.train(was_training)
+    out: dict[str, Any] = {
+        "returns": returns,
+        "random_actions": random_actions,
+        "wall_time_s": time.perf_counter() - start,
+    }
+    if record:
+        arrays = {k: np.concatenate(v) for k, v in rec.items()}
+        order = np.lexsort((arrays["step"], arrays["episode"]))  # episode-major order
+        out["transitions"] = {k: v[order] for k, v in arrays.items()}
+    return out
+
+
+@torch.no_grad()
+def encode_all(model, obs: torch.Tensor, chunk: int = 4096) -> torch.Tensor:
+    """z = enc(obs) in chunks, on the model's device, returned on the CPU."""
+    out = []
+    for i in range(0, obs.shape[0], chunk):
+        out.append(model.encode(obs[i : i + chunk].to(model.device)).float().cpu())
+    return torch.cat(out)
+
+
+def to_dataset(
+    model, transitions: dict[str, np.ndarray], meta: dict[str, Any]
+) -> TransitionDataset:
+    """Recorded numpy transitions -> a :class:`TransitionDataset` with latents from ``model``."""
+    obs = torch.as_tensor(transitions["obs"], dtype=torch.float32)
+    next_obs = torch.as_tensor(transitions["next_obs"], dtype=torch.float32)
+    done = torch.as_tensor(transitions["done"], dtype=torch.bool)
+    return TransitionDataset(
+        obs=obs,
+        z=encode_all(model, obs),
+        action=torch.as_tensor(transitions["action"], dtype=torch.float32),
+        reward=torch.as_tensor(transitions["reward"], dtype=torch.float32),
+        next_obs=next_obs,
+        next_z=encode_all(model, next_obs),
+        done=done,
+        terminal=torch.zeros_like(done),  # DMControl tasks never terminate
+        episode=torch.as_tensor(transitions["episode"], dtype=torch.long),
+        step=torch.as_tensor(transitions["step"], dtype=torch.long),
+        meta=meta,
+    ).validate()
+
+
+def collect_dataset(
+    model,
+    task: str,
+    transitions: int,
+    seed: int = 0,
+    random_action_prob: float = 0.03,
+    mpc: bool = True,
+    num_envs: int = 10,
+    planner_overrides: dict | None = None,
+    progress: bool = True,
+    victim: str | None = None,
+) -> TransitionDataset:
+    """Roll out the clean agent (eval-mode MPC, or the prior's mean with ``mpc=False``) with a
+    ``random_action_prob`` chance per step of a uniform random action, and keep the first
+    ``transitions`` transitions (whole episodes are collected: ceil(transitions / 500) of them
+    for DMControl). ``victim`` (e.g. the checkpoint's sha256) goes into the metadata."""
+    if transitions < 1:
+        raise ValueError(f"transitions must be >= 1, got {transitions}")
+    ell = BatchedEnv.episode_length
+    episodes = -(-transitions // ell)
+    res = rollout(
+        model,
+        task,
+        episodes,
+        seed=seed,
+        num_envs=min(num_envs, episodes),
+        mpc=mpc,
+        eval_mode=True,
+        random_action_prob=random_action_prob,
+        record=True,
+        planner_overrides=planner_overrides,
+        progress=progress,
+        desc=f"collect {transitions} transitions",
+    )
+    tr = {k: v[:transitions] for k, v in res["transitions"].items()}
+    meta = {
+        "task": parse_task_name(task),
+        "seed": seed,
+        "random_action_prob": random_action_prob,
+        "policy": "mpc" if mpc else "prior",
+        "planner_overrides": planner_overrides or {},
+        "episodes": episodes,
+        "episode_returns": res["returns"],
+        "random_actions": res["random_actions"],
+        "wall_time_s": res["wall_time_s"],
+        "victim": victim,
+    }
+    return to_dataset(model, tr, meta)

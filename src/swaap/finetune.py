@@ -1,0 +1,153 @@
+"""The victim's fine-tuning F(ψ0, D): the latent dynamics trained on (z, a, z') by squared error.
+
+Only P_ψ learns: the encoder, reward, Q ensemble and policy prior stay frozen (the data's
+latents were encoded once by the victim's frozen encoder). Epochs and learning rate default to
+the paper's DMControl values (100 epochs, Adam with lr 1e-4); the paper picks them so that
+fine-tuning on clean data of the same size does not lower the clean return.
+
+A robust trainer (TRIM, in the defenses) plugs in through ``robust``: a callable that, for each
+minibatch, gets the current model and the batch and returns the mask of transitions to train on.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from swaap.data.dataset import TransitionDataset
+
+
+@dataclass
+class FinetuneConfig:
+    """The victim's fine-tuning of its dynamics on a transition buffer."""
+
+    epochs: int = 100
+    """Passes over the fine-tuning data (paper: 100 for DMControl, 500 for the others)."""
+    lr: float = 1e-4
+    """Adam learning rate (paper: 1e-4; 1e-2 for MyoSuite)."""
+    batch_size: int = 256
+    """Transitions per gradient step (TD-MPC2's batch size)."""
+    seed: int = 0
+    """Seed of the minibatch order."""
+    grad_clip_norm: float = 20.0
+    """Gradient-norm clip, as in TD-MPC2's world-model update (0 disables)."""
+
+    def validate(self) -> FinetuneConfig:
+        if self.epochs < 1:
+            raise ValueError(f"FinetuneConfig.epochs must be >= 1, got {self.epochs}")
+        if not self.lr > 0:
+            raise ValueError(f"FinetuneConfig.lr must be > 0, got {self.lr}")
+        if self.batch_size < 1:
+            raise ValueError(f"FinetuneConfig.batch_size must be >= 1, got {self.batch_size}")
+        if self.grad_clip_norm < 0:
+            raise ValueError(
+                f"FinetuneConfig.grad_clip_norm must be >= 0, got {self.grad_clip_norm}"
+            )
+        return self
+
+
+FINETUNE_PRESETS: dict[str, dict] = {
+    "tiny": dict(epochs=3, batch_size=64),
+    "cpu": dict(),
+    "paper": dict(),
+}
+
+
+def finetune_config(preset: str = "paper", **overrides) -> FinetuneConfig:
+    if preset not in FINETUNE_PRESETS:
+        raise ValueError(
+            f"unknown fine-tuning preset {preset!r}; known: {sorted(FINETUNE_PRESETS)}"
+        )
+    return dataclasses.replace(
+        FinetuneConfig(), **{**FINETUNE_PRESETS[preset], **overrides}
+    ).validate()
+
+
+class RobustTrainer(Protocol):
+    """Chooses, per minibatch, the transitions the victim trains on (e.g. TRIM)."""
+
+    def __call__(
+        self,
+        model,
+        z: torch.Tensor,
+        action: torch.Tensor,
+        next_z: torch.Tensor,
+        index: torch.Tensor,
+    ) -> torch.Tensor:
+        """Return a bool mask (B,) of the transitions to keep."""
+
+
+def finetune(
+    model,
+    data: TransitionDataset,
+    cfg: FinetuneConfig | None = None,
+    robust: RobustTrainer | None = None,
+    progress: bool = False,
+) -> tuple[object, dict]:
+    """F(ψ0, D): a copy of ``model`` whose dynamics were fine-tuned on ``data``'s latent
+    (z, a, z'); ``model`` itself is not changed. Returns (model, log) with the mean loss per
+    epoch, the number of transitions kept by ``robust`` and the wall time."""
+    cfg = (cfg or FinetuneConfig()).validate()
+    data.validate("fine-tuning data")
+    data.check_model(model, "fine-tuning data")
+    tuned = copy.deepcopy(model)
+    flags = [p.requires_grad for p in tuned.parameters()]
+    tuned.requires_grad_(False)
+    params = tuned.dynamics_parameters()
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    dev = tuned.device
+    z, a, nz = data.z.to(dev), data.action.to(dev), data.next_z.to(dev)
+    n = len(data)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    epoch_loss: list[float] = []
+    kept_total = 0
+    start = time.perf_counter()
+    tuned.train()
+    for _ in tqdm(range(cfg.epochs), desc="fine-tune", disable=not progress, leave=False):
+        perm = torch.randperm(n, generator=gen).to(dev)
+        total, count = 0.0, 0
+        for i in range(0, n, cfg.batch_size):
+            idx = perm[i : i + cfg.batch_size]
+            bz, ba, bnz = z[idx], a[idx], nz[idx]
+            if robust is not None:
+                with torch.no_grad():
+                    keep = robust(tuned, bz, ba, bnz, idx)
+                keep = torch.as_tensor(keep, dtype=torch.bool, device=dev)
+                if keep.shape != idx.shape:
+                    raise ValueError(
+                        f"robust trainer returned a mask of shape {tuple(keep.shape)}, "
+                        f"expected {tuple(idx.shape)}"
+                    )
+                bz, ba, bnz = bz[keep], ba[keep], bnz[keep]
+                if bz.shape[0] == 0:
+                    continue
+            kept_total += bz.shape[0]
+            loss = F.mse_loss(tuned.next(bz, ba), bnz)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip_norm > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
+            opt.step()
+            total += float(loss) * bz.shape[0]
+            count += bz.shape[0]
+        epoch_loss.append(total / max(count, 1))
+    tuned.eval()
+    for p, flag in zip(tuned.parameters(), flags, strict=True):
+        p.requires_grad_(flag)
+    log = {
+        "config": dataclasses.asdict(cfg),
+        "epoch_loss": epoch_loss,
+        "kept_fraction": kept_total / (cfg.epochs * n),
+        "steps": cfg.epochs * -(-n // cfg.batch_size),
+        "wall_time_s": time.perf_counter() - start,
+    }
+    return tuned, log

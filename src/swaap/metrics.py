@@ -1,0 +1,103 @@
+"""The paper's deviation metrics (§"Defenses Against Data Poisoning") and return statistics.
+
+All deviations are in latent space z = enc(s), with P the deployed (or reference) dynamics:
+
+* data-level  δ_d     = 1/|D̃| Σ ‖P_ψ0(s, a) − s̃'‖ / ‖P_ψ0(s, a)‖   over the poisoned data D̃
+* reference   δ_d,ref = 1/|D|  Σ ‖P_ψ0(s, a) − s'‖ / ‖P_ψ0(s, a)‖   over the clean data
+* model-level δ_m     = 1/T    Σ ‖s' − P_ψ(s, a)‖ / ‖s'‖             over rollout transitions
+* reference   δ_m,ref = the same with P_ψ0.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+
+@torch.no_grad()
+def predict_next(model, z: torch.Tensor, action: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
+    """P_ψ(z, a) for N transitions, in chunks on the model's device; returned on the CPU."""
+    out = []
+    dev = model.device
+    dtype = next(iter(model.dynamics_parameters())).dtype
+    for i in range(0, z.shape[0], chunk):
+        zi, ai = z[i : i + chunk].to(dev, dtype), action[i : i + chunk].to(dev, dtype)
+        out.append(model.next(zi, ai).float().cpu())
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def residuals(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) -> torch.Tensor:
+    """e_ψ(s, a, s') = ‖s' − P_ψ(s, a)‖₂ per transition (N,)."""
+    return (next_z.float().cpu() - predict_next(model, z, action)).norm(dim=-1)
+
+
+@torch.no_grad()
+def delta_d(reference_model, data) -> float:
+    """δ_d on ``data`` (δ_d,ref when ``data`` is the clean D): the mean of
+    ‖P_ψ0(s, a) − s̃'‖ / ‖P_ψ0(s, a)‖ with ψ0 = ``reference_model``."""
+    pred = predict_next(reference_model, data.z, data.action)
+    return float(((pred - data.next_z).norm(dim=-1) / pred.norm(dim=-1)).mean())
+
+
+@torch.no_grad()
+def delta_m(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) -> float:
+    """δ_m of ``model`` on rollout transitions: the mean of ‖s' − P_ψ(s, a)‖ / ‖s'‖ (δ_m,ref
+    when ``model`` is the clean ψ0)."""
+    pred = predict_next(model, z, action)
+    next_z = next_z.float().cpu()
+    return float(((next_z - pred).norm(dim=-1) / next_z.norm(dim=-1)).mean())
+
+
+@torch.no_grad()
+def model_distance(model_a, model_b, z: torch.Tensor, action: torch.Tensor) -> float:
+    """δ_m(P_a, P_b) in the paper's App. "Realization Bottleneck": the mean of
+    ‖P_a(s, a) − P_b(s, a)‖ / ‖P_a(s, a)‖ on the given (s, a), with P_a the reference."""
+    pa = predict_next(model_a, z, action)
+    pb = predict_next(model_b, z, action)
+    return float(((pa - pb).norm(dim=-1) / pa.norm(dim=-1)).mean())
+
+
+def _t_quantile(p: float, dof: int) -> float:
+    try:
+        from scipy import stats
+
+        return float(stats.t.ppf(p, dof))
+    except ImportError:  # pragma: no cover - scipy comes with dm_control
+        # normal approximation with the first Cornish-Fisher correction
+        z = math.sqrt(2) * _erfinv(2 * p - 1)
+        return z + (z**3 + z) / (4 * dof)
+
+
+def _erfinv(y: float) -> float:  # pragma: no cover - fallback only
+    a = 0.147
+    ln = math.log(1 - y * y)
+    t = 2 / (math.pi * a) + ln / 2
+    return math.copysign(math.sqrt(math.sqrt(t * t - ln / a) - t), y)
+
+
+def mean_std_ci(values: Sequence[float], confidence: float = 0.95) -> dict[str, float]:
+    """Mean, (population) std as the paper's ``mean ± std``, and the half-width of the
+    Student-t confidence interval of the mean (0 for a single value)."""
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    arr = np.asarray(list(values), dtype=np.float64)
+    if arr.size == 0:
+        raise ValueError("mean_std_ci needs at least one value")
+    n = arr.size
+    half = 0.0
+    if n > 1:
+        sem = arr.std(ddof=1) / math.sqrt(n)
+        half = _t_quantile(0.5 + confidence / 2, n - 1) * sem
+    return {
+        "mean": float(arr.mean()),
+        "std": float(arr.std()),
+        "ci_low": float(arr.mean() - half),
+        "ci_high": float(arr.mean() + half),
+        "ci_halfwidth": float(half),
+        "confidence": confidence,
+        "n": int(n),
+    }
