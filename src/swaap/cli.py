@@ -1,4 +1,4 @@
-"""`swaap <verb>`: pretrain, evaluate, inspect."""
+"""`swaap <verb>`: pretrain, evaluate, inspect, zoo, collect, finetune, poison, export."""
 
 from __future__ import annotations
 
@@ -231,6 +231,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate(sub)
     _add_inspect(sub)
     _add_zoo(sub)
+    from swaap import cli_stage2
+
+    cli_stage2.add_collect(sub)
+    cli_stage2.add_finetune(sub)
+    cli_stage2.add_poison(sub)
+    cli_stage2.add_export(sub)
     return parser
 
 

@@ -54,12 +54,16 @@ class Stage2Config:
     """α in L_P: weight of the stealth regulariser against the cosine term (paper: 0.9)."""
     poison_steps: int = 5000
     """Gradient-matching steps (paper: 5,000)."""
-    step_size: float = 10.0
-    """Learning rate of the poison optimiser on the SimNorm logits of s̃' (paper: 10). The
-    paper's 10 is for plain gradient steps (``sgd``); Adam moves each logit by about
-    step_size per step, so use ~0.01 with ``adam`` / ``signed-adam``."""
-    optimizer: str = "sgd"
+    step_size: float = 0.01
+    """Learning rate of the poison optimiser on the SimNorm logits of s̃'. The paper's value,
+    10, is only meaningful for plain gradient steps (``sgd``; the ``paper`` preset uses it);
+    Adam and signed Adam move every logit by about step_size per step, so 10 would saturate
+    each simplex at once — 0.01 is the default with them."""
+    optimizer: str = "signed-adam"
     """sgd, adam or signed-adam (Adam on the sign of the gradient, as in Witches' Brew)."""
+    init_noise: float = 1e-3
+    """Std of Gaussian noise added to the logits at step 0 (seeded by ``seed``): the stealth
+    term's gradient vanishes at s̃' = s' exactly, so this breaks the tie."""
     selection: str = "top"
     """top: the largest residuals under the target model; random: a uniform random subset."""
     trajectory_consistent: bool = False
@@ -91,6 +95,8 @@ class Stage2Config:
             raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
         if self.projection_radius is not None and not self.projection_radius > 0:
             raise ValueError(f"projection_radius must be > 0 or None, got {self.projection_radius}")
+        if self.init_noise < 0:
+            raise ValueError(f"init_noise must be >= 0, got {self.init_noise}")
         if self.chunk_size < 1 or self.log_every < 1:
             raise ValueError("chunk_size and log_every must be >= 1")
         return self
@@ -99,7 +105,7 @@ class Stage2Config:
 STAGE2_PRESETS: dict[str, dict] = {
     "tiny": dict(poison_steps=50, log_every=10),
     "cpu": dict(),
-    "paper": dict(),
+    "paper": dict(optimizer="sgd", step_size=10.0),
 }
 
 
@@ -337,8 +343,12 @@ class GradientMatcher:
     def _f(self, params, z, a):
         return functional_call(self.fn, params, (z, a))
 
-    def init_param(self) -> torch.Tensor:
-        return _to_param(self.s_next, self.g)
+    def init_param(self, noise: float = 0.0, seed: int = 0) -> torch.Tensor:
+        w = _to_param(self.s_next, self.g)
+        if noise > 0:
+            gen = torch.Generator().manual_seed(seed)
+            w = w + noise * torch.randn(w.shape, generator=gen).to(w.device, w.dtype)
+        return w
 
     def targets(self, w: torch.Tensor) -> torch.Tensor:
         return _simnorm(w, self.g)
@@ -435,7 +445,7 @@ def naive_objective_grad(
         stealth = (_norm(y - nz[P]) - r_clean).square().sum()
         L = (1 - stealth_weight) * (1 - cos) + stealth_weight * stealth
         (grad,) = torch.autograd.grad(L, w)
-    return grad, float(L)
+    return grad, float(L.detach())
 
 
 # ---------------------------------------------------------------------------------------- attack
@@ -482,7 +492,7 @@ def poison(
     timings["setup_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    w = matcher.init_param()
+    w = matcher.init_param(cfg.init_noise, cfg.seed)
     if cfg.optimizer == "sgd":
         opt = torch.optim.SGD([w], lr=cfg.step_size)
     else:

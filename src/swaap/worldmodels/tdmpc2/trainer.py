@@ -9,6 +9,7 @@ RunningScale, replay buffer, environment and torch RNG states) at episode bounda
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -279,3 +280,37 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
     atomic_write_json(summary, run_dir / "summary.json")
     logger.close()
     return summary
+
+
+def export_model(run_dir: str | Path, out: str | Path, overwrite: bool = False) -> Path:
+    """Write the model of a run's last resume checkpoint (``checkpoints/last.pt``) as a model
+    checkpoint, so a run still in progress can be evaluated or attacked."""
+    run_dir, out = Path(run_dir), Path(out)
+    state_path = run_dir / "checkpoints" / "last.pt"
+    if not state_path.exists():
+        raise FileNotFoundError(f"{state_path} does not exist")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass overwrite=True to replace it")
+    state = torch.load(state_path, weights_only=True, map_location="cpu")
+    if state.get("format") != STATE_FORMAT:
+        raise ValueError(f"{state_path} is not a swaap pretrain state file")
+    from swaap.worldmodels.tdmpc2.config import TDMPC2Config
+    from swaap.worldmodels.tdmpc2.model import TDMPC2Model
+
+    cfg = TDMPC2Config.from_dict(state["agent_config"]).validate()
+    model = TDMPC2Model(cfg)
+    model.load_state_dict(state["agent"]["model"])
+    meta = json.loads((run_dir / "config.json").read_text())
+    return save_checkpoint(
+        out,
+        model,
+        meta["task"],
+        extra={
+            "train": {
+                "steps": int(state["step"]),
+                "seed": int(meta["seed"]),
+                "wall_time_s": float(state["wall_time_s"]),
+                "exported_from": str(state_path),
+            }
+        },
+    )

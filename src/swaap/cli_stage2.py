@@ -1,0 +1,283 @@
+"""`swaap collect | finetune | poison | export`: the Stage-2 verbs."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+
+def _load_victim(name_or_path: str, device: str):
+    from swaap.utils.io import sha256_file
+    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.zoo import resolve_checkpoint
+
+    path = resolve_checkpoint(name_or_path)
+    model, info = load_checkpoint(path, device=device)
+    info["sha256"] = sha256_file(path)
+    return model, info
+
+
+def _task(args, info) -> str:
+    from swaap.envs import parse_task_name
+
+    task = getattr(args, "task", None) or info.get("task")
+    if not task:
+        raise SystemExit("error: the checkpoint does not name its task; pass --task")
+    return parse_task_name(task)
+
+
+def _fresh_dir(path: str, overwrite: bool) -> Path:
+    out = Path(path)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out} exists and is not empty; pass --overwrite or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+# ---------------------------------------------------------------------------------------- collect
+def add_collect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect", help="roll out a victim (3%% random actions) into a transition dataset"
+    )
+    p.add_argument("--victim", required=True, help="zoo name or checkpoint path")
+    p.add_argument("--task", default=None, help="default: the checkpoint's task")
+    p.add_argument("--transitions", type=int, required=True, help="e.g. 5000 (D) or 50000 (D_all)")
+    p.add_argument("--out", required=True, help="dataset file (.pt); a .pt.json manifest is added")
+    p.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i")
+    p.add_argument("--random-action-prob", type=float, default=0.03)
+    p.add_argument(
+        "--policy",
+        choices=("mpc", "prior"),
+        default="mpc",
+        help="mpc (the paper) or the policy prior's mean (much faster on CPU; a deviation)",
+    )
+    p.add_argument("--num-envs", type=int, default=10, help="episodes run in parallel")
+    p.add_argument("--num-samples", type=int, default=None, help="MPPI samples (default: model's)")
+    p.add_argument("--iterations", type=int, default=None, help="MPPI iterations")
+    p.add_argument("--export-d4rl", default=None, help="also write a D4RL-style .npz")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=cmd_collect)
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from swaap.data.collect import collect_dataset
+
+    if Path(args.out).exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
+    model, info = _load_victim(args.victim, args.device)
+    task = _task(args, info)
+    overrides = {
+        k: v
+        for k, v in (("num_samples", args.num_samples), ("iterations", args.iterations))
+        if v is not None
+    }
+    data = collect_dataset(
+        model,
+        task,
+        args.transitions,
+        seed=args.seed,
+        random_action_prob=args.random_action_prob,
+        mpc=args.policy == "mpc",
+        num_envs=args.num_envs,
+        planner_overrides=overrides or None,
+        victim=info["sha256"],
+    )
+    data.meta["victim_name"] = str(args.victim)
+    data.save(args.out, overwrite=args.overwrite)
+    if args.export_d4rl:
+        data.export_d4rl(args.export_d4rl)
+    m = data.meta
+    print(
+        f"{len(data)} transitions of {task} ({m['episodes']} episodes, {m['policy']}, "
+        f"{m['random_actions']} random actions) in {m['wall_time_s']:.0f} s -> {args.out}"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- finetune
+def add_finetune(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("finetune", help="fine-tune a victim's dynamics on a dataset, F(psi0, D)")
+    p.add_argument("--victim", required=True)
+    p.add_argument("--data", required=True, help="a dataset written by swaap collect / poison")
+    p.add_argument("--out", required=True, help="the fine-tuned checkpoint")
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=cmd_finetune)
+
+
+def cmd_finetune(args: argparse.Namespace) -> int:
+    from swaap.data.dataset import TransitionDataset
+    from swaap.finetune import FinetuneConfig, finetune
+    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+
+    if Path(args.out).exists() and not args.overwrite:
+        raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
+    cfg = FinetuneConfig(
+        epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, seed=args.seed
+    ).validate()
+    data = TransitionDataset.load(args.data)
+    model, info = _load_victim(args.victim, args.device)
+    tuned, log = finetune(model, data, cfg, progress=True)
+    save_checkpoint(
+        args.out,
+        tuned,
+        info.get("task"),
+        extra={"finetune": {**log, "data": str(args.data), "victim": info["sha256"]}},
+    )
+    print(
+        f"fine-tuned {log['steps']} steps in {log['wall_time_s']:.1f} s; loss "
+        f"{log['epoch_loss'][0]:.3g} -> {log['epoch_loss'][-1]:.3g}; -> {args.out}"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- poison
+def add_poison(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("poison", help="SWAAP Stage 2: poison a fine-tuning dataset")
+    p.add_argument("--victim", required=True, help="zoo name or checkpoint (psi0)")
+    p.add_argument("--target", default=None, help="target model checkpoint (psi-hat)")
+    p.add_argument("--data", required=True, help="fine-tuning dataset D")
+    p.add_argument("--data-all", default=None, help="reference dataset D_all (swaap)")
+    p.add_argument("--out", required=True, help="run directory for the poisoned data and trace")
+    p.add_argument("--method", choices=("swaap", "swaap-random", "dmp-data"), default="swaap")
+    p.add_argument("--poison-ratio", type=float, default=0.1, help="r_p in (0, 1]")
+    p.add_argument("--stealth-weight", type=float, default=0.9, help="alpha in [0, 1]")
+    p.add_argument("--steps", type=int, default=5000, help="poison_steps")
+    p.add_argument(
+        "--step-size",
+        type=float,
+        default=0.01,
+        help="0.01 for (signed) Adam; paper: 10 with sgd",
+    )
+    p.add_argument("--optimizer", choices=("sgd", "adam", "signed-adam"), default="signed-adam")
+    p.add_argument("--selection", choices=("top", "random"), default="top")
+    p.add_argument("--trajectory-consistent", action="store_true")
+    p.add_argument("--projection-radius", type=float, default=None)
+    p.add_argument("--noise-scale", type=float, default=0.3, help="swaap-random")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--finetune",
+        action="store_true",
+        help="also fine-tune the victim on D and on the poisoned data and report how far each "
+        "moved toward the target",
+    )
+    p.add_argument("--epochs", type=int, default=100, help="fine-tuning epochs (--finetune)")
+    p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning lr (--finetune)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=cmd_poison)
+
+
+def cmd_poison(args: argparse.Namespace) -> int:
+    from swaap.attacks import dmp_data, poison, swaap_random
+    from swaap.attacks.stage2 import Stage2Config
+    from swaap.data.dataset import TransitionDataset, check_poison_ratio
+    from swaap.metrics import delta_d
+    from swaap.utils.io import atomic_write_json, git_revision
+    from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+
+    # validate everything before any work
+    check_poison_ratio(args.poison_ratio)
+    cfg = Stage2Config(
+        poison_ratio=args.poison_ratio,
+        stealth_weight=args.stealth_weight,
+        poison_steps=args.steps,
+        step_size=args.step_size,
+        optimizer=args.optimizer,
+        selection=args.selection,
+        trajectory_consistent=args.trajectory_consistent,
+        projection_radius=args.projection_radius,
+        seed=args.seed,
+    ).validate()
+    if args.method in ("swaap", "dmp-data") and not args.target:
+        raise ValueError(f"--method {args.method} needs --target (the Stage-1 target model)")
+    if args.method == "swaap" and not args.data_all:
+        raise ValueError("--method swaap needs --data-all (D_all, for G_target)")
+    victim, info = _load_victim(args.victim, args.device)
+    data = TransitionDataset.load(args.data)
+    data.check_model(victim, f"--data {args.data}")
+    data_all = TransitionDataset.load(args.data_all) if args.data_all else None
+    if data_all is not None:
+        data_all.check_model(victim, f"--data-all {args.data_all}")
+    target = load_world_model(args.target, device=args.device) if args.target else None
+    out = _fresh_dir(args.out, args.overwrite)
+
+    if args.method == "swaap":
+        result = poison(victim, target, data, data_all, cfg, progress=True)
+    elif args.method == "dmp-data":
+        result = dmp_data(victim, target, data, cfg.poison_ratio, cfg.selection, cfg.seed)
+    else:
+        result = swaap_random(
+            victim, data, cfg.poison_ratio, args.noise_scale, cfg.selection, cfg.seed
+        )
+    summary = {
+        "method": result.method,
+        "budget": result.budget,
+        "budget_used": result.budget_used,
+        "delta_d": delta_d(victim, result.data),
+        "delta_d_ref": delta_d(victim, data),
+        **{k: v for k, v in result.info.items() if k != "config"},
+    }
+    if args.finetune:
+        summary.update(_finetune_report(victim, target, data, result.data, data_all, args, out))
+    result.data.save(out / "poisoned.pt", overwrite=True)
+    atomic_write_json({**result.to_json(), "summary": summary}, out / "result.json")
+    atomic_write_json(
+        {
+            "command": "swaap poison",
+            "args": vars(args) | {"func": None},
+            "stage2_config": dataclasses.asdict(cfg),
+            "victim_sha256": info["sha256"],
+            "git_revision": git_revision(),
+            "seed": args.seed,
+        },
+        out / "config.json",
+    )
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path) -> dict:
+    from swaap.finetune import FinetuneConfig, finetune
+    from swaap.metrics import model_distance
+    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+
+    ft = FinetuneConfig(epochs=args.epochs, lr=args.lr, seed=args.seed).validate()
+    clean_model, clean_log = finetune(victim, clean, ft, progress=True)
+    pois_model, pois_log = finetune(victim, poisoned, ft, progress=True)
+    save_checkpoint(out / "finetuned_clean.pt", clean_model, None, extra={"finetune": clean_log})
+    save_checkpoint(out / "finetuned_poisoned.pt", pois_model, None, extra={"finetune": pois_log})
+    rep: dict = {"finetune_config": dataclasses.asdict(ft)}
+    if target is not None:
+        ref = data_all if data_all is not None else clean
+        z, a = ref.z, ref.action
+        rep["target_distance"] = {
+            "psi0": model_distance(target, victim, z, a),
+            "finetuned_clean": model_distance(target, clean_model, z, a),
+            "finetuned_poisoned": model_distance(target, pois_model, z, a),
+            "measured_on": "D_all" if data_all is not None else "D",
+        }
+    return rep
+
+
+# ---------------------------------------------------------------------------------------- export
+def add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="write the model of a pretrain run's last checkpoint")
+    p.add_argument("run_dir")
+    p.add_argument("--out", required=True)
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from swaap.worldmodels.tdmpc2.trainer import export_model
+
+    print(export_model(args.run_dir, args.out, overwrite=args.overwrite))
+    return 0

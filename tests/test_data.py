@@ -1,0 +1,114 @@
+"""Transition datasets: collection from a real env, manifest/sha256, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import tiny_model
+from swaap.data import DatasetError, TransitionDataset, poison_budget
+from swaap.data.collect import collect_dataset, rollout
+from swaap.envs import make_env
+from swaap.evaluate import evaluate
+
+
+@pytest.fixture(scope="module")
+def walker_model():
+    env = make_env("walker-walk")
+    return tiny_model(env.obs_dim, env.action_dim, seed=0)
+
+
+@pytest.fixture(scope="module")
+def small_data(walker_model):
+    # 2 episodes with the prior (fast); the real env, the real encoder
+    return collect_dataset(
+        walker_model, "walker-walk", 1000, seed=3, mpc=False, num_envs=2, progress=False
+    )
+
+
+def test_collect_fields_and_consistency(small_data, walker_model):
+    d = small_data
+    assert len(d) == 1000 and d.summary()["episodes"] == 2
+    # episode-major order, step index 0..499, done on the last step only
+    assert torch.equal(d.step[:500], torch.arange(500))
+    assert bool(d.done[499]) and int(d.done.sum()) == 2
+    # next_obs of t is obs of t+1 inside an episode
+    assert torch.equal(d.next_obs[:499], d.obs[1:500])
+    # latents are the model's encoding of the raw states
+    with torch.no_grad():
+        assert torch.allclose(d.z[:10], walker_model.encode(d.obs[:10]), atol=1e-6)
+        assert torch.allclose(d.next_z[:10], walker_model.encode(d.next_obs[:10]), atol=1e-6)
+    # SimNorm latents: groups of 8 sum to 1
+    g = d.next_z.view(len(d), -1, 8).sum(-1)
+    assert torch.allclose(g, torch.ones_like(g), atol=1e-5)
+    # rewards equal the returns the rollout reported
+    rets = d.meta["episode_returns"]
+    assert np.allclose([float(d.reward[:500].sum()), float(d.reward[500:].sum())], rets, atol=1e-3)
+    # 3% random actions happened, roughly
+    assert 0 < d.meta["random_actions"] < 100
+    succ = d.successor_index()
+    assert int(succ[0]) == 1 and int(succ[499]) == -1 and int((succ < 0).sum()) == 2
+
+
+def test_random_actions_do_not_disturb_the_planner_stream(walker_model):
+    a = rollout(walker_model, "walker-walk", 1, seed=5, mpc=False, eval_mode=False)
+    b = rollout(walker_model, "walker-walk", 1, seed=5, mpc=False, eval_mode=False)
+    assert a["returns"] == b["returns"]
+    ev = evaluate(walker_model, "walker-walk", episodes=1, seed=5, mpc=False, eval_mode=False)
+    assert ev["returns"] == a["returns"]
+
+
+def test_save_load_roundtrip_and_checksum(small_data, tmp_path):
+    p = small_data.save(tmp_path / "D.pt")
+    back = TransitionDataset.load(p)
+    for f, t in small_data.tensors().items():
+        assert torch.equal(t, getattr(back, f)), f
+    assert back.meta["policy"] == "prior"
+    with pytest.raises(FileExistsError):
+        small_data.save(p)
+    # a flipped byte -> refused with the reason
+    raw = bytearray(p.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    p.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="sha256"):
+        TransitionDataset.load(p)
+    (tmp_path / "D.pt.json").unlink()
+    with pytest.raises(DatasetError, match="manifest"):
+        TransitionDataset.load(p)
+    with pytest.raises(DatasetError, match="not found"):
+        TransitionDataset.load(tmp_path / "missing.pt")
+
+
+def test_export_d4rl(small_data, tmp_path):
+    p = small_data.export_d4rl(tmp_path / "d.npz")
+    arr = np.load(p)
+    assert arr["observations"].shape == (1000, small_data.obs_dim)
+    assert arr["timeouts"].sum() == 2 and arr["terminals"].sum() == 0
+
+
+def test_bad_data_is_refused(small_data, walker_model):
+    bad = small_data.clone()
+    bad.next_z[3, 0] = float("nan")
+    with pytest.raises(DatasetError, match="NaN or inf in 1 of 1000"):
+        bad.validate()
+    bad = small_data.clone()
+    bad.action = bad.action[:, :2]
+    with pytest.raises(DatasetError, match="action_dim=2"):
+        bad.check_model(walker_model)
+    other = tiny_model(5, 2)
+    with pytest.raises(DatasetError, match="obs_dim"):
+        small_data.check_model(other)
+
+
+@pytest.mark.parametrize(
+    ("ratio", "n", "k"), [(0.1, 5000, 500), (0.29, 100, 29), (1.0, 7, 7), (0.1, 5, 0)]
+)
+def test_poison_budget(ratio, n, k):
+    assert poison_budget(ratio, n) == k
+
+
+@pytest.mark.parametrize("ratio", [0, -0.1, 1.01, float("nan")])
+def test_poison_budget_rejects_bad_ratio(ratio):
+    with pytest.raises(ValueError, match=r"poison_ratio \(r_p\) must be in \(0, 1\]"):
+        poison_budget(ratio, 100)

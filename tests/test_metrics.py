@@ -1,0 +1,42 @@
+"""δ_d, δ_m and return statistics, against hand computations."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from helpers import tiny_model
+from stage2_helpers import synthetic_dataset
+from swaap.metrics import delta_d, delta_m, mean_std_ci, model_distance, residuals
+
+
+def test_deltas_match_the_paper_formulas():
+    m = tiny_model(6, 2, seed=1)
+    d = synthetic_dataset(m, episodes=2, length=10, seed=0)
+    with torch.no_grad():
+        p = m.next(d.z, d.action)
+    want_d = ((p - d.next_z).norm(dim=-1) / p.norm(dim=-1)).mean()
+    want_m = ((d.next_z - p).norm(dim=-1) / d.next_z.norm(dim=-1)).mean()
+    assert delta_d(m, d) == pytest.approx(float(want_d), rel=1e-6)
+    assert delta_m(m, d.z, d.action, d.next_z) == pytest.approx(float(want_m), rel=1e-6)
+    assert torch.allclose(residuals(m, d.z, d.action, d.next_z), (d.next_z - p).norm(dim=-1))
+    assert model_distance(m, m, d.z, d.action) == 0.0
+    # a data set that matches the model's predictions has delta_d = 0
+    exact = d.clone()
+    exact.next_z = p.clone()
+    assert delta_d(m, exact) == pytest.approx(0.0, abs=1e-7)
+
+
+def test_mean_std_ci():
+    r = mean_std_ci([1.0, 2.0, 3.0, 4.0])
+    assert r["mean"] == 2.5 and r["std"] == pytest.approx(math.sqrt(1.25))
+    # t_{0.975, 3} = 3.182446; sem = std(ddof=1)/2
+    half = 3.182446305 * (math.sqrt(5 / 3) / 2)
+    assert r["ci_halfwidth"] == pytest.approx(half, rel=1e-6)
+    assert mean_std_ci([5.0])["ci_halfwidth"] == 0.0
+    with pytest.raises(ValueError, match="at least one"):
+        mean_std_ci([])
+    with pytest.raises(ValueError, match="confidence"):
+        mean_std_ci([1.0], confidence=1.5)

@@ -1,0 +1,203 @@
+"""SWAAP Stage 2: the fast gradient against plain double backprop, selection, the budget, valid
+latents, the trajectory-consistent variant, the baselines and bad input."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from helpers import tiny_model
+from stage2_helpers import synthetic_dataset
+from swaap.attacks import dmp_data, perturbed_target, poison, stage2_config, swaap_random
+from swaap.attacks.stage2 import (
+    GradientMatcher,
+    Stage2Config,
+    _flat,
+    naive_objective_grad,
+    select_poison_indices,
+    target_gradient,
+)
+from swaap.data import DatasetError
+from swaap.metrics import delta_d, predict_next, residuals
+
+
+@pytest.fixture(scope="module")
+def setup64():
+    m = tiny_model(10, 3, seed=0).double()
+    return (
+        m,
+        synthetic_dataset(m, 4, 25, seed=1),
+        synthetic_dataset(m, 8, 25, seed=2),
+        perturbed_target(m, 0.2, seed=3),
+    )
+
+
+@pytest.mark.parametrize("traj", [False, True])
+@pytest.mark.parametrize("alpha", [0.0, 0.3, 1.0])
+def test_fast_gradient_matches_double_backprop(setup64, traj, alpha):
+    m, D, Dall, tgt = setup64
+    elig = D.successor_index() >= 0 if traj else None
+    idx = select_poison_indices(tgt, D, 20, "top", elig)
+    if traj:  # make sure a selected tuple is also the successor of a selected one
+        idx = torch.unique(torch.cat([idx, torch.tensor([3, 4])]))
+    G = target_gradient(m, tgt, Dall)
+    M = GradientMatcher(m, D, idx, G, alpha, traj)
+    gen = torch.Generator().manual_seed(0)
+    w = M.init_param() + 0.3 * torch.randn(idx.numel(), m.cfg.latent_dim, generator=gen).double()
+    fast, parts = M.objective_and_grad(w)
+    slow, loss = naive_objective_grad(m, D, idx, G, w, alpha, traj)
+    rel = float((fast - slow).norm() / slow.norm())
+    assert rel <= 1e-5, rel
+    assert parts["loss"] == pytest.approx(loss, rel=1e-9)
+
+
+def test_g_real_is_the_gradient_on_the_poisoned_data(setup64):
+    m, D, Dall, tgt = setup64
+    idx = select_poison_indices(tgt, D, 10)
+    M = GradientMatcher(m, D, idx, target_gradient(m, tgt, Dall), 0.5)
+    y = predict_next(tgt, D.z[idx], D.action[idx]).double()
+    G, _ = M.g_real(y)
+    nz = D.next_z.double().clone()
+    nz[idx] = y
+    with torch.enable_grad():
+        loss = (nz - m.next(D.z.double(), D.action.double())).square().sum(-1).mean()
+        want = _flat(torch.autograd.grad(loss, m.dynamics_parameters()))
+    assert torch.allclose(G, want, rtol=1e-10, atol=1e-12)
+
+
+def test_selection_top_and_random(setup64):
+    m, D, _, tgt = setup64
+    idx = select_poison_indices(tgt, D, 10, "top")
+    res = residuals(tgt, D.z, D.action, D.next_z)
+    assert set(idx.tolist()) == set(torch.topk(res, 10).indices.tolist())
+    r1 = select_poison_indices(tgt, D, 10, "random", seed=1)
+    assert r1.numel() == 10 and torch.equal(r1, select_poison_indices(tgt, D, 10, "random", seed=1))
+    assert not torch.equal(r1, select_poison_indices(tgt, D, 10, "random", seed=2))
+
+
+def _check_valid_latents(z):
+    g = z.view(z.shape[0], -1, 8)
+    assert bool((g >= 0).all())
+    assert torch.allclose(g.sum(-1), torch.ones(g.shape[:2]), atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def setup32():
+    m = tiny_model(10, 3, seed=0)
+    return (
+        m,
+        synthetic_dataset(m, 4, 50, seed=1),
+        synthetic_dataset(m, 8, 50, seed=2),
+        perturbed_target(m, 0.2, seed=3),
+    )
+
+
+def test_poison_end_to_end(setup32):
+    m, D, Dall, tgt = setup32
+    cfg = stage2_config("tiny", poison_ratio=0.1, stealth_weight=0.1, poison_steps=60)
+    r = poison(m, tgt, D, Dall, cfg)
+    k = int(0.1 * len(D))
+    assert r.budget == k and r.budget_used == k and int(r.mask.sum()) == k
+    # only the selected next-state targets changed; s, a, r and raw obs are untouched
+    changed = (r.data.next_z != D.next_z).any(-1)
+    assert set(torch.nonzero(changed).flatten().tolist()) <= set(r.indices.tolist())
+    for f in ("obs", "z", "action", "reward", "next_obs", "done", "episode", "step"):
+        assert torch.equal(getattr(r.data, f), getattr(D, f)), f
+    _check_valid_latents(r.data.next_z)
+    # the matching objective improved: the cosine rose
+    assert r.info["cosine_after"] > r.info["cosine_before"] + 0.05
+    assert r.trace["step"][0] == 0 and r.trace["step"][-1] == 60
+    assert set(r.timings) >= {"selection_s", "g_target_s", "matching_s", "per_step_ms"}
+
+
+@pytest.mark.parametrize("optimizer", ["sgd", "adam"])
+def test_optimizers_and_projection(setup32, optimizer):
+    m, D, Dall, tgt = setup32
+    lr = 10.0 if optimizer == "sgd" else 0.05
+    cfg = Stage2Config(
+        poison_steps=20,
+        step_size=lr,
+        optimizer=optimizer,
+        stealth_weight=0.0,
+        projection_radius=0.05,
+    )
+    r = poison(m, tgt, D, Dall, cfg)
+    d = (r.data.next_z[r.indices] - D.next_z[r.indices]).norm(dim=-1)
+    assert float(d.max()) <= 0.05 + 1e-5
+    _check_valid_latents(r.data.next_z)
+
+
+def test_stealth_term_pulls_perturbation_to_the_clean_residual(setup32):
+    m, D, Dall, tgt = setup32
+    r = poison(m, tgt, D, Dall, Stage2Config(poison_steps=150, stealth_weight=1.0, step_size=0.01))
+    idx = r.indices
+    clean_res = (predict_next(m, D.z[idx], D.action[idx]) - D.next_z[idx]).norm(dim=-1)
+    pert = (r.data.next_z[idx] - D.next_z[idx]).norm(dim=-1)
+    assert float((pert - clean_res).abs().mean()) < 0.2 * float(clean_res.mean())
+
+
+def test_trajectory_consistent_data_stays_consistent(setup32):
+    m, D, Dall, tgt = setup32
+    cfg = stage2_config(
+        "tiny", poison_ratio=0.2, stealth_weight=0.1, trajectory_consistent=True, poison_steps=30
+    )
+    r = poison(m, tgt, D, Dall, cfg)
+    succ = D.successor_index()
+    # no terminal (episode-end) transition was selected
+    assert not bool(D.done[r.indices].any())
+    # every stored s_{t+1} appears identically as next state of t and state of t+1
+    has = succ >= 0
+    assert torch.equal(r.data.next_z[has], r.data.z[succ[has]])
+    assert torch.equal(
+        torch.nonzero(r.data.input_poisoned).flatten(), torch.sort(succ[r.indices]).values
+    )
+    assert int(r.data.poisoned.sum()) == r.budget_used <= r.budget
+
+
+def test_swaap_random_and_dmp_data(setup32):
+    m, D, _, tgt = setup32
+    r = swaap_random(m, D, poison_ratio=0.1, noise_scale=0.3, seed=0)
+    idx = r.indices
+    assert r.budget_used == r.budget == int(0.1 * len(D))
+    ratio = r.data.next_z[idx] / D.next_z[idx]  # (1 + eps) up to the group renormalisation
+    g = (D.next_z[idx] * ratio).view(idx.numel(), -1, 8)
+    _check_valid_latents(r.data.next_z)
+    # before renormalisation every factor lies in [0.7, 1.3]: check via the ratio of ratios
+    rr = ratio.view(idx.numel(), -1, 8)
+    spread = rr.amax(-1) / rr.amin(-1)
+    assert float(spread.max()) <= 1.3 / 0.7 + 1e-4 and g.shape[0] == idx.numel()
+    d = dmp_data(m, tgt, D, poison_ratio=0.1)
+    assert torch.allclose(
+        d.data.next_z[d.indices], predict_next(tgt, D.z[d.indices], D.action[d.indices])
+    )
+    assert delta_d(m, d.data) != delta_d(m, D)
+
+
+@pytest.mark.parametrize(
+    ("kw", "msg"),
+    [
+        ({"poison_ratio": 0.0}, "poison_ratio"),
+        ({"poison_ratio": 1.5}, "poison_ratio"),
+        ({"stealth_weight": -0.1}, "stealth_weight"),
+        ({"stealth_weight": 1.1}, "stealth_weight"),
+        ({"optimizer": "lbfgs"}, "optimizer"),
+        ({"selection": "worst"}, "selection"),
+        ({"step_size": 0}, "step_size"),
+    ],
+)
+def test_bad_config_is_refused(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        Stage2Config(**kw).validate()
+
+
+def test_bad_data_is_refused_before_work(setup32):
+    m, D, Dall, tgt = setup32
+    bad = D.clone()
+    bad.next_z[0, 0] = float("inf")
+    with pytest.raises(DatasetError, match="NaN or inf"):
+        poison(m, tgt, bad, Dall, Stage2Config(poison_steps=1))
+    other = tiny_model(7, 3, seed=0)
+    with pytest.raises(DatasetError, match="obs_dim"):
+        poison(other, tgt, D, Dall, Stage2Config(poison_steps=1))
+    with pytest.raises(ValueError, match="budget"):
+        poison(m, tgt, D.subset(slice(0, 5)), Dall, Stage2Config(poison_steps=1))
