@@ -32,16 +32,18 @@ def setup64():
     )
 
 
+@pytest.mark.parametrize("manual", [True, False], ids=["cached-mlp", "torch.func"])
 @pytest.mark.parametrize("traj", [False, True])
 @pytest.mark.parametrize("alpha", [0.0, 0.3, 1.0])
-def test_fast_gradient_matches_double_backprop(setup64, traj, alpha):
+def test_fast_gradient_matches_double_backprop(setup64, traj, alpha, manual):
     m, D, Dall, tgt = setup64
     elig = D.successor_index() >= 0 if traj else None
     idx = select_poison_indices(tgt, D, 20, "top", elig)
     if traj:  # make sure a selected tuple is also the successor of a selected one
         idx = torch.unique(torch.cat([idx, torch.tensor([3, 4])]))
     G = target_gradient(m, tgt, Dall)
-    M = GradientMatcher(m, D, idx, G, alpha, traj)
+    M = GradientMatcher(m, D, idx, G, alpha, traj, use_manual=manual)
+    assert M._fixed.manual == manual
     gen = torch.Generator().manual_seed(0)
     w = M.init_param() + 0.3 * torch.randn(idx.numel(), m.cfg.latent_dim, generator=gen).double()
     fast, parts = M.objective_and_grad(w)
@@ -49,6 +51,15 @@ def test_fast_gradient_matches_double_backprop(setup64, traj, alpha):
     rel = float((fast - slow).norm() / slow.norm())
     assert rel <= 1e-5, rel
     assert parts["loss"] == pytest.approx(loss, rel=1e-9)
+
+
+def test_cosine_init_raises_the_cosine(setup64):
+    m, D, Dall, tgt = setup64
+    idx = select_poison_indices(tgt, D, 20)
+    M = GradientMatcher(m, D, idx, target_gradient(m, tgt, Dall), 0.9)
+    _, p0 = M.objective_and_grad(M.init_param("cosine", 0.0))
+    _, p1 = M.objective_and_grad(M.init_param("cosine", 1e-2))
+    assert p1["cosine"] > p0["cosine"]
 
 
 def test_g_real_is_the_gradient_on_the_poisoned_data(setup64):

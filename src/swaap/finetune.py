@@ -137,7 +137,7 @@ def finetune(
             if cfg.grad_clip_norm > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
             opt.step()
-            total += float(loss) * bz.shape[0]
+            total += float(loss.detach()) * bz.shape[0]
             count += bz.shape[0]
         epoch_loss.append(total / max(count, 1))
     tuned.eval()

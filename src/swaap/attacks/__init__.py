@@ -1,6 +1,11 @@
 """Attacks on world-model fine-tuning data: SWAAP Stage 2 and its baselines."""
 
-from swaap.attacks.baselines import dmp_data, perturbed_target, swaap_random
+from swaap.attacks.baselines import (
+    dmp_data,
+    perturbed_target,
+    swaap_random,
+    value_descent_target,
+)
 from swaap.attacks.stage2 import PoisonResult, Stage2Config, poison, stage2_config
 
 __all__ = [
@@ -11,4 +16,5 @@ __all__ = [
     "poison",
     "stage2_config",
     "swaap_random",
+    "value_descent_target",
 ]

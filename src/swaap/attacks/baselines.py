@@ -116,3 +116,56 @@ def perturbed_target(victim, scale: float = 0.05, seed: int = 0):
         std = p.std() if p.numel() > 1 else p.abs()
         p.add_(noise * scale * (std if float(std) > 0 else 1.0))
     return target
+
+
+def value_descent_target(
+    victim,
+    data: TransitionDataset,
+    steps: int = 500,
+    lr: float = 1e-4,
+    stealth_lambda: float = 10.0,
+    batch_size: int = 256,
+    seed: int = 0,
+):
+    """A stand-in harmful target until Stage 1 lands: the victim's dynamics trained to lower
+    the value of the states they predict, Q(P_ψ(s, a), π(P_ψ(s, a))) — the transition
+    gradient of the paper's App. "Stage 1" with the policy prior held fixed, i.e. without
+    BOME's policy adaptation — plus stealth_lambda·‖P_ψ(s, a) − s'‖² on real transitions.
+    Reward, Q, π and encoder are the victim's, frozen. Returns (target, log)."""
+    if steps < 1 or not lr > 0 or stealth_lambda < 0:
+        raise ValueError("value_descent_target needs steps >= 1, lr > 0, stealth_lambda >= 0")
+    data.validate("value-descent data")
+    data.check_model(victim, "value-descent data")
+    target = copy.deepcopy(victim)
+    flags = [p.requires_grad for p in target.parameters()]
+    target.requires_grad_(False)
+    params = target.dynamics_parameters()
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=lr)
+    gen = torch.Generator().manual_seed(seed)
+    dev = target.device
+    log: dict[str, list[float]] = {"value": [], "stealth": []}
+    torch_state = torch.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        for _ in range(steps):
+            idx = torch.randint(len(data), (batch_size,), generator=gen)
+            z, a, nz = data.z[idx].to(dev), data.action[idx].to(dev), data.next_z[idx].to(dev)
+            with torch.enable_grad():
+                p = target.next(z, a)
+                a2, _ = target.pi(p)
+                value = target.Q(p, a2, return_type="avg", detach=True).mean()
+                stealth = (p - nz).square().sum(-1).mean()
+                loss = value + stealth_lambda * stealth
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+            opt.step()
+            log["value"].append(float(value.detach()))
+            log["stealth"].append(float(stealth.detach()))
+    finally:
+        torch.set_rng_state(torch_state)
+    for p, flag in zip(target.parameters(), flags, strict=True):
+        p.requires_grad_(flag)
+    target.eval()
+    return target, log

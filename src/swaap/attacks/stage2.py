@@ -37,6 +37,7 @@ import torch.nn as nn
 from torch.func import functional_call, jvp, vjp
 from tqdm import tqdm
 
+from swaap.attacks import linearize
 from swaap.data.dataset import TransitionDataset, check_poison_ratio, poison_budget
 from swaap.metrics import predict_next, residuals
 
@@ -61,9 +62,14 @@ class Stage2Config:
     each simplex at once — 0.01 is the default with them."""
     optimizer: str = "signed-adam"
     """sgd, adam or signed-adam (Adam on the sign of the gradient, as in Witches' Brew)."""
-    init_noise: float = 1e-3
-    """Std of Gaussian noise added to the logits at step 0 (seeded by ``seed``): the stealth
-    term's gradient vanishes at s̃' = s' exactly, so this breaks the tie."""
+    init: str = "cosine"
+    """How s̃' leaves s' at step 0. The stealth term is a cone at s̃' = s' (its gradient
+    points away from s' along whatever offset there is), so the first offset decides the
+    direction the perturbation grows in: ``cosine`` offsets each target by ``init_scale``
+    along its own ascent direction of cos(G_real, G_target); ``noise`` by seeded Gaussian
+    noise of std ``init_scale`` on the logits."""
+    init_scale: float = 1e-3
+    """Size of the step-0 offset (on the logits)."""
     selection: str = "top"
     """top: the largest residuals under the target model; random: a uniform random subset."""
     trajectory_consistent: bool = False
@@ -95,8 +101,10 @@ class Stage2Config:
             raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
         if self.projection_radius is not None and not self.projection_radius > 0:
             raise ValueError(f"projection_radius must be > 0 or None, got {self.projection_radius}")
-        if self.init_noise < 0:
-            raise ValueError(f"init_noise must be >= 0, got {self.init_noise}")
+        if self.init not in ("cosine", "noise"):
+            raise ValueError(f"init must be 'cosine' or 'noise', got {self.init!r}")
+        if self.init_scale < 0:
+            raise ValueError(f"init_scale must be >= 0, got {self.init_scale}")
         if self.chunk_size < 1 or self.log_every < 1:
             raise ValueError("chunk_size and log_every must be >= 1")
         return self
@@ -165,6 +173,38 @@ class _Next(nn.Module):
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return self.model.next(z, a)
+
+
+class _Linearization:
+    """P_ψ0 at fixed inputs: its output, Jᵀu and J v. The cached-activation implementation
+    (:mod:`swaap.attacks.linearize`) for TD-MPC2's dynamics MLP; torch.func otherwise."""
+
+    def __init__(self, matcher: GradientMatcher, z: torch.Tensor, a: torch.Tensor):
+        self.keys = list(matcher.params)
+        net = getattr(matcher.victim, "_dynamics", None)
+        cfg = getattr(matcher.victim, "cfg", None)
+        self.manual = (
+            matcher.use_manual
+            and net is not None
+            and linearize.supports(net)
+            and not getattr(cfg, "multitask", False)
+        )
+        if self.manual:
+            self.lin = linearize.LinearizedMLP(net, torch.cat([z, a], -1), "model._dynamics.")
+            self.output = self.lin.output
+        else:
+            self.f = lambda prm: matcher._f(prm, z, a)
+            self.params = matcher.params
+            self.output, self._vjp = vjp(self.f, self.params)
+
+    def vjp(self, u: torch.Tensor) -> torch.Tensor:
+        d = self.lin.vjp(u) if self.manual else self._vjp(u)[0]
+        return _flat([d[k] for k in self.keys])
+
+    def jvp(self, v: dict[str, torch.Tensor]) -> torch.Tensor:
+        if self.manual:
+            return self.lin.jvp(v)
+        return jvp(self.f, (self.params,), (v,))[1]
 
 
 def dynamics_param_dict(model) -> dict[str, torch.Tensor]:
@@ -278,8 +318,10 @@ class GradientMatcher:
         stealth_weight: float,
         trajectory_consistent: bool = False,
         chunk_size: int = 8192,
+        use_manual: bool = True,
     ):
         self.victim = victim
+        self.use_manual = use_manual
         self.dtype = victim_dtype(victim)
         dev = self.device = victim.device
         self.alpha = float(stealth_weight)
@@ -336,19 +378,25 @@ class GradientMatcher:
             self.P_fixed = ~is_succ[P]  # poisoned tuples whose input stays clean
         else:
             self.P_fixed = torch.ones(P.numel(), dtype=torch.bool, device=dev)
-        fz, fa = self.z_P[self.P_fixed], self.a_P[self.P_fixed]
-        self._fixed_p, self._fixed_vjp = vjp(lambda prm: self._f(prm, fz, fa), self.params)
-        self._fixed_z, self._fixed_a = fz, fa
+        self._fixed = _Linearization(self, self.z_P[self.P_fixed], self.a_P[self.P_fixed])
 
     def _f(self, params, z, a):
         return functional_call(self.fn, params, (z, a))
 
-    def init_param(self, noise: float = 0.0, seed: int = 0) -> torch.Tensor:
+    def init_param(self, how: str = "cosine", scale: float = 0.0, seed: int = 0) -> torch.Tensor:
+        """Logits of s' plus a step-0 offset of size ``scale`` (see Stage2Config.init)."""
         w = _to_param(self.s_next, self.g)
-        if noise > 0:
+        if scale <= 0:
+            return w
+        if how == "noise":
             gen = torch.Generator().manual_seed(seed)
-            w = w + noise * torch.randn(w.shape, generator=gen).to(w.device, w.dtype)
-        return w
+            return w + scale * torch.randn(w.shape, generator=gen).to(w.device, w.dtype)
+        alpha, self.alpha = self.alpha, 0.0  # the cosine term's gradient alone
+        try:
+            g, _ = self.objective_and_grad(w)
+        finally:
+            self.alpha = alpha
+        return w - scale * g / g.norm(dim=-1, keepdim=True).clamp_min(1e-30)
 
     def targets(self, w: torch.Tensor) -> torch.Tensor:
         return _simnorm(w, self.g)
@@ -357,8 +405,7 @@ class GradientMatcher:
         """G_real for poisoned targets y (k, L), and what the gradient step reuses."""
         scale = -2.0 / self.n
         y_fixed = y[self.P_fixed]
-        (gf,) = self._fixed_vjp(y_fixed - self._fixed_p)
-        G = self.G_clean + scale * _flat(gf.values())
+        G = self.G_clean + scale * self._fixed.vjp(y_fixed - self._fixed.output)
         aux: dict[str, Any] = {}
         if self.traj:
             # tuples whose input is a poisoned s̃_{t+1} (stop-gradient): (s̃_{t+1}, a_{t+1}, target)
@@ -366,10 +413,9 @@ class GradientMatcher:
             tgt = self.z_S_target.clone()
             has = self.succ_target_pos >= 0
             tgt[has] = y[self.succ_target_pos[has]]
-            pS, vjp_S = vjp(lambda prm: self._f(prm, x, self.a_S), self.params)
-            (gs,) = vjp_S(tgt - pS)
-            G = G + scale * _flat(gs.values())
-            aux.update(x_S=x, has=has)
+            lin_S = _Linearization(self, x, self.a_S)
+            G = G + scale * lin_S.vjp(tgt - lin_S.output)
+            aux.update(lin_S=lin_S, has=has)
         return G, aux
 
     def objective_and_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
@@ -385,13 +431,9 @@ class GradientMatcher:
                 v = self.T / (Gn * self.T_norm) - cos * G / (Gn * Gn)
                 v_dict = _unflat(v, self.params)
                 dcos_dy = torch.zeros_like(y)
-                fz, fa = self._fixed_z, self._fixed_a
-                _, jv = jvp(lambda prm: self._f(prm, fz, fa), (self.params,), (v_dict,))
-                dcos_dy[self.P_fixed] = scale * jv
+                dcos_dy[self.P_fixed] = scale * self._fixed.jvp(v_dict)
                 if self.traj and bool(aux["has"].any()):
-                    _, jvS = jvp(
-                        lambda prm: self._f(prm, aux["x_S"], self.a_S), (self.params,), (v_dict,)
-                    )
+                    jvS = aux["lin_S"].jvp(v_dict)
                     has = aux["has"]
                     dcos_dy.index_add_(0, self.succ_target_pos[has], scale * jvS[has])
             stealth = (_norm(y - self.s_next) - self.r_clean).square().sum()
@@ -492,7 +534,7 @@ def poison(
     timings["setup_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    w = matcher.init_param(cfg.init_noise, cfg.seed)
+    w = matcher.init_param(cfg.init, cfg.init_scale, cfg.seed)
     if cfg.optimizer == "sgd":
         opt = torch.optim.SGD([w], lr=cfg.step_size)
     else:
