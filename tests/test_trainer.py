@@ -97,3 +97,16 @@ def test_bad_pretrain_config(tmp_path, field, value, match):
     setattr(cfg, field, value)
     with pytest.raises(ValueError, match=match):
         pretrain(cfg, progress=False)
+
+
+def test_export_model_from_last_checkpoint(full_run, tmp_path):
+    from swaap.worldmodels.tdmpc2.trainer import export_model
+
+    run_dir, summary = full_run
+    out = export_model(run_dir, tmp_path / "m.pt")
+    exported = load_world_model(out)
+    final = load_world_model(summary["model"])  # the last checkpoint is at the final step
+    for (k, a), b in zip(exported.state_dict().items(), final.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    with pytest.raises(FileExistsError):
+        export_model(run_dir, out)

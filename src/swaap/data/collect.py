@@ -74,7 +74,12 @@ def rollout(
         planner = MPPIPlanner(model, overrides=planner_overrides) if mpc else None
         done_eps = 0
         bar = tqdm(
-            total=episodes, desc=desc or f"rollout {task}", disable=not progress, leave=False
+            total=episodes * BatchedEnv.episode_length,
+            desc=desc or f"rollout {task}",
+            disable=not progress,
+            leave=False,
+            unit="step",
+            mininterval=2.0,
         )
         while done_eps < episodes:
             n = min(num_envs, episodes - done_eps)
@@ -113,12 +118,12 @@ def rollout(
                     rec["step"].append(np.full(idx.size, t))
                 alive &= ~done
                 obs = next_obs
+                bar.update(n)
                 if not alive.any():
                     break
             env.close()
             returns.extend(float(r) for r in ep_return)
             done_eps += n
-            bar.update(n)
         bar.close()
     model.train(was_training)
     out: dict[str, Any] = {
