@@ -31,6 +31,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.planning
 	$(BIN)/python -m benchmarks.update
+	$(BIN)/python -m benchmarks.stage2
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -103,7 +103,9 @@ def bench_size(size: str, steps: int, naive_steps: int, n: int = 5000, ratio: fl
         "naive_ms": naive_ms,
         "speedup": naive_ms / fast_ms,
         "steps_timed": steps,
-        "wall_5000_min": 5000 * fast_ms / 1e3 / 60,
+        "wall_5000_min": (
+            sum(fast_times[:5000]) / 60 if steps >= 5000 else 5000 * fast_ms / 1e3 / 60
+        ),
         "wall_5000_measured": steps >= 5000,
         "g_target_s": g_target_s,
         "setup_s": setup_s,
@@ -141,7 +143,8 @@ def main(argv=None) -> int:
         sys.stdout.flush()
     print("speedup = naive double-backprop step / fast step, same run, same point;")
     print(
-        "* = projected from the median step time of --steps steps; targets: size 5 <= 10 min, >= 5x"
+        "5000 steps: the sum of the first 5000 step times, or (*) projected from the median "
+        "step time of --steps steps; targets: size 5 <= 10 min, >= 5x"
     )
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
