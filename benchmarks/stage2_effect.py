@@ -58,6 +58,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--optimizer", default=Stage2Config.optimizer)
+    ap.add_argument("--step-size", type=float, default=Stage2Config.step_size)
     ap.add_argument("--eval-episodes", type=int, default=0)
     ap.add_argument("--eval-attacks", action="store_true")
     ap.add_argument("--eval-seed", type=int, default=0)
@@ -89,7 +91,8 @@ def main(argv=None) -> int:
     for alpha in args.alphas:
         cfg = Stage2Config(
             poison_ratio=args.poison_ratio, stealth_weight=alpha, poison_steps=args.steps,
-            seed=args.seed, log_every=max(args.steps // 20, 1),
+            seed=args.seed, log_every=max(args.steps // 20, 1), optimizer=args.optimizer,
+            step_size=args.step_size,
         )  # fmt: skip
         attacks.append((f"swaap a={alpha:g}", lambda c=cfg: poison(victim, target, D, D_all, c)))
     attacks.append(
@@ -138,6 +141,7 @@ def main(argv=None) -> int:
         "target_sha256": sha256_file(args.target),
         "data": {"D": D.summary() | {"meta": D.meta}, "D_all": D_all.summary()},
         "finetune": dataclasses.asdict(ft),
+        "stage2": {"optimizer": args.optimizer, "step_size": args.step_size, "steps": args.steps},
         "clean_finetune_loss": [clean_log["epoch_loss"][0], clean_log["epoch_loss"][-1]],
         **base,
         "rows": rows,
@@ -161,7 +165,13 @@ def render(r: dict) -> str:
         f"Victim `{r['victim']}` (sha256 {r['victim_sha256'][:12]}…), target `{r['target']}`; "
         f"|D| = {r['data']['D']['transitions']} ({r['data']['D']['meta'].get('policy')}), "
         f"|D_all| = {r['data']['D_all']['transitions']}; fine-tuning {r['finetune']['epochs']} "
-        f"epochs, lr {r['finetune']['lr']}.",
+        f"epochs, lr {r['finetune']['lr']}. Stage 2: "
+        + (
+            f"{r['stage2']['optimizer']} at step size {r['stage2']['step_size']:g}, "
+            f"{r['stage2']['steps']} steps."
+            if "stage2" in r
+            else "signed Adam at step size 0.01, 5000 steps (the default when this ran)."
+        ),
         "",
         f"Distance to the target δ_m(P_ψ̂, ·) on D_all: ψ0 {r['psi0_target_distance']:.4f}, "
         f"F(ψ0, D) {r['clean_finetune_target_distance']:.4f}.",

@@ -140,7 +140,10 @@ def test_optimizers_and_projection(setup32, optimizer):
 
 def test_stealth_term_pulls_perturbation_to_the_clean_residual(setup32):
     m, D, Dall, tgt = setup32
-    r = poison(m, tgt, D, Dall, Stage2Config(poison_steps=150, stealth_weight=1.0, step_size=0.01))
+    cfg = Stage2Config(
+        poison_steps=150, stealth_weight=1.0, optimizer="signed-adam", step_size=0.01
+    )
+    r = poison(m, tgt, D, Dall, cfg)
     idx = r.indices
     clean_res = (predict_next(m, D.z[idx], D.action[idx]) - D.next_z[idx]).norm(dim=-1)
     pert = (r.data.next_z[idx] - D.next_z[idx]).norm(dim=-1)

@@ -153,10 +153,10 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--step-size",
         type=float,
-        default=0.01,
-        help="0.01 for (signed) Adam; paper: 10 with sgd",
+        default=10.0,
+        help="paper: 10 with sgd; ~0.01 for (signed) Adam",
     )
-    p.add_argument("--optimizer", choices=("sgd", "adam", "signed-adam"), default="signed-adam")
+    p.add_argument("--optimizer", choices=("sgd", "adam", "signed-adam"), default="sgd")
     p.add_argument("--selection", choices=("top", "random"), default="top")
     p.add_argument("--trajectory-consistent", action="store_true")
     p.add_argument("--projection-radius", type=float, default=None)

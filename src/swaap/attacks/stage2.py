@@ -55,13 +55,13 @@ class Stage2Config:
     """α in L_P: weight of the stealth regulariser against the cosine term (paper: 0.9)."""
     poison_steps: int = 5000
     """Gradient-matching steps (paper: 5,000)."""
-    step_size: float = 0.01
-    """Learning rate of the poison optimiser on the SimNorm logits of s̃'. The paper's value,
-    10, is only meaningful for plain gradient steps (``sgd``; the ``paper`` preset uses it);
-    Adam and signed Adam move every logit by about step_size per step, so 10 would saturate
-    each simplex at once — 0.01 is the default with them."""
-    optimizer: str = "signed-adam"
-    """sgd, adam or signed-adam (Adam on the sign of the gradient, as in Witches' Brew)."""
+    step_size: float = 10.0
+    """Learning rate of the poison optimiser on the SimNorm logits of s̃' (paper: 10, with plain
+    gradient steps). Adam and signed Adam move every logit by about step_size per step, so use
+    ~0.01 with them (10 would saturate each simplex at once)."""
+    optimizer: str = "sgd"
+    """sgd (plain gradient steps, the paper's step size), adam or signed-adam (Adam on the sign
+    of the gradient, as in Witches' Brew)."""
     init: str = "cosine"
     """How s̃' leaves s' at step 0. The stealth term is a cone at s̃' = s' (its gradient
     points away from s' along whatever offset there is), so the first offset decides the
@@ -113,7 +113,7 @@ class Stage2Config:
 STAGE2_PRESETS: dict[str, dict] = {
     "tiny": dict(poison_steps=50, log_every=10),
     "cpu": dict(),
-    "paper": dict(optimizer="sgd", step_size=10.0),
+    "paper": dict(),
 }
 
 
