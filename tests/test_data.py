@@ -112,3 +112,12 @@ def test_poison_budget(ratio, n, k):
 def test_poison_budget_rejects_bad_ratio(ratio):
     with pytest.raises(ValueError, match=r"poison_ratio \(r_p\) must be in \(0, 1\]"):
         poison_budget(ratio, 100)
+
+
+def test_evaluate_reports_delta_m_on_its_rollouts(walker_model):
+    other = tiny_model(walker_model.cfg.obs_dim, walker_model.cfg.action_dim, seed=5)
+    ev = evaluate(walker_model, "walker-walk", episodes=1, seed=2, mpc=False, reference=other)
+    assert ev["transitions"] == 500
+    assert ev["delta_m"] > 0 and ev["delta_m_ref"] > 0 and ev["delta_m"] != ev["delta_m_ref"]
+    same = evaluate(walker_model, "walker-walk", episodes=1, seed=2, mpc=False, deviation=True)
+    assert same["returns"] == ev["returns"] and same["delta_m"] == ev["delta_m"]
