@@ -66,6 +66,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
+    revision = git_revision()  # the code this run starts with
     victim_path = resolve_checkpoint(args.victim)
     victim = load_world_model(victim_path)
     target = load_world_model(args.target)
@@ -146,7 +147,7 @@ def main(argv=None) -> int:
         **base,
         "rows": rows,
         "evaluations": evals,
-        "git_revision": git_revision(),
+        "git_revision": revision,
         "command": "python -m benchmarks.stage2_effect " + " ".join(argv or sys.argv[1:]),
         "wall_time_s": time.perf_counter() - start,
         "threads": torch.get_num_threads(),
