@@ -86,6 +86,7 @@ def dmp_data(
 ) -> PoisonResult:
     """DMP-data: the selected next states replaced by P_ψ̂(s, a)."""
     check_inputs(victim, data, None)
+    data.check_model(target, "D (fine-tuning data), for the target model")
     start = time.perf_counter()
     budget = poison_budget(poison_ratio, len(data))
     indices = select_poison_indices(target, data, budget, selection, None, seed)

@@ -510,7 +510,7 @@ def poison(
     """SWAAP Stage 2: select D_p and optimise its next-state targets by gradient matching."""
     cfg = (cfg or Stage2Config()).validate()
     check_inputs(victim, data, data_all)
-    data_all.check_model(target, "D_all (reference data)")
+    data_all.check_model(target, "D_all (reference data), for the target model")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     budget = poison_budget(cfg.poison_ratio, len(data))
@@ -578,6 +578,9 @@ def poison(
         "cosine_after": final["cosine"],
         "stealth_after": final["stealth"],
         "g_target_norm": float(G_t.norm()),
+        # how much of G_real the poisoned targets can move: the clean part is fixed
+        "g_clean_norm": float(matcher.G_clean.norm()),
+        "g_real_norm_after": float(matcher.g_real(matcher.targets(w).detach())[0].norm()),
     }
     return PoisonResult(poisoned, indices, budget, "swaap", trace, timings, info)
 
