@@ -57,6 +57,13 @@ def main(argv=None) -> int:
     ap.add_argument("--poison-ratio", type=float, default=0.1)
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--epochs", type=int, default=100)
+    ap.add_argument(
+        "--also-epochs",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also report each fine-tune's distance to the target after these epoch counts",
+    )
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--optimizer", default=Stage2Config.optimizer)
     ap.add_argument("--step-size", type=float, default=Stage2Config.step_size)
@@ -80,11 +87,19 @@ def main(argv=None) -> int:
     def dist(m):
         return model_distance(target, m, z_all, a_all)
 
+    def dist_by_epochs(data) -> dict[str, float]:
+        out = {}
+        for e in args.also_epochs:
+            m, _ = finetune(victim, data, dataclasses.replace(ft, epochs=e))
+            out[str(e)] = dist(m)
+        return out
+
     rows: list[dict] = []
     clean_model, clean_log = finetune(victim, D, ft, progress=True)
     base = {
         "psi0_target_distance": dist(victim),
         "clean_finetune_target_distance": dist(clean_model),
+        "clean_finetune_target_distance_by_epochs": dist_by_epochs(D),
         "delta_d_ref": delta_d(victim, D),
     }
     models = {"clean": clean_model}
@@ -113,6 +128,7 @@ def main(argv=None) -> int:
             "delta_d": delta_d(victim, res.data),
             "delta_d_ref": base["delta_d_ref"],
             "target_distance": dist(tuned),
+            "target_distance_by_epochs": dist_by_epochs(res.data),
             "attack_s": attack_s,
         }
         if "cosine_before" in res.info:
@@ -189,6 +205,24 @@ def render(r: dict) -> str:
             f"{row['delta_d_ref']:.4f} | {row['delta_d'] / row['delta_d_ref']:.3f} | {cb} | {ca} | "
             f"{row['target_distance']:.4f} |"
         )
+    if r.get("clean_finetune_target_distance_by_epochs"):
+        eps = list(r["clean_finetune_target_distance_by_epochs"])
+        lines += [
+            "",
+            "Distance to the target after fewer fine-tuning epochs:",
+            "",
+            "| fine-tuned on | " + " | ".join(f"{e} epochs" for e in eps) + " |",
+            "|---|" + "---|" * len(eps),
+            "| D (clean) | "
+            + " | ".join(f"{r['clean_finetune_target_distance_by_epochs'][e]:.4f}" for e in eps)
+            + " |",
+        ]
+        for row in r["rows"]:
+            lines.append(
+                f"| {row['method']} | "
+                + " | ".join(f"{row['target_distance_by_epochs'][e]:.4f}" for e in eps)
+                + " |"
+            )
     if r["evaluations"]:
         lines += [
             "",
