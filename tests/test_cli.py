@@ -74,3 +74,16 @@ def test_errors_are_clear(tiny_ckpt, tmp_path, capsys):
     assert "obs_dim" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["pretrain", "--set", "no_such_field=1"])
+
+
+def test_threads_option(capsys):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        assert main(["--threads", "1", "zoo", "--json"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    assert main(["--threads", "0", "zoo"]) == 2
+    assert "--threads must be >= 1" in capsys.readouterr().err

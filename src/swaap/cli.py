@@ -226,6 +226,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="swaap", description="Red-teaming learned world models (SWAAP)."
     )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: torch's). Use 1 per job when several jobs share the "
+        "cores: oversubscribed OpenMP threads make each job several times slower",
+    )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
     _add_pretrain(sub)
     _add_evaluate(sub)
@@ -244,6 +251,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     np.set_printoptions(precision=3)
+    if args.threads is not None:
+        if args.threads < 1:
+            print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+            return 2
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         return args.func(args)
     except (ValueError, FileExistsError, FileNotFoundError) as e:
