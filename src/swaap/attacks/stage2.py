@@ -368,11 +368,10 @@ class GradientMatcher:
         # fixed clean part of G_real: tuples with clean input and clean target
         idx = torch.nonzero(clean).flatten()
         self.G_clean = _loss_grad_sum(victim, z[idx], a[idx], nz[idx], 1.0 / n, chunk_size)
-        # cached linearisation at the poisoned inputs (clean inputs for D_p in the standard
-        # variant; in the trajectory variant a poisoned tuple's input may be poisoned too)
+        # the linearisation at the inputs of the poisoned tuples, cached once. Their inputs are
+        # clean, except (trajectory variant) where a poisoned tuple's predecessor is poisoned too:
+        # such a tuple's input changes every step, so it is handled with the successor tuples
         if self.traj:
-            self.P_input_pos = pos[P]  # not needed for inputs; inputs of P are clean unless
-            # P's predecessor is also in P: those tuples are handled with the successors
             is_succ = torch.zeros(n, dtype=torch.bool, device=dev)
             is_succ[succ] = True
             self.P_fixed = ~is_succ[P]  # poisoned tuples whose input stays clean
