@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from swaap.data.collect import encode_all, rollout
+from swaap.data.collect import rollout, to_dataset
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 
 
@@ -67,12 +67,9 @@ def evaluate(
     if planner_overrides:
         out["planner_overrides"] = dict(planner_overrides)
     if record:
-        tr = res["transitions"]
-        z = encode_all(model, torch.as_tensor(tr["obs"], dtype=torch.float32))
-        nz = encode_all(model, torch.as_tensor(tr["next_obs"], dtype=torch.float32))
-        a = torch.as_tensor(tr["action"], dtype=torch.float32)
-        out["delta_m"] = delta_m(model, z, a, nz)
+        d = to_dataset(model, res["transitions"], {})
+        out["delta_m"] = delta_m(model, d.z, d.action, d.next_z)
         if reference is not None:
-            out["delta_m_ref"] = delta_m(reference, z, a, nz)
-        out["transitions"] = int(z.shape[0])
+            out["delta_m_ref"] = delta_m(reference, d.z, d.action, d.next_z)
+        out["transitions"] = len(d)
     return out

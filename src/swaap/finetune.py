@@ -14,6 +14,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -70,6 +71,24 @@ def finetune_config(preset: str = "paper", **overrides) -> FinetuneConfig:
     ).validate()
 
 
+def dynamics_copy(model) -> tuple[object, list[torch.nn.Parameter], Callable[[], None]]:
+    """A deep copy of ``model`` in which only the dynamics parameters require grad. Returns
+    (copy, its dynamics parameters, restore); ``restore()`` puts the copy's original
+    requires_grad flags back (the EMA target Qs keep theirs off)."""
+    tuned = copy.deepcopy(model)
+    flags = [p.requires_grad for p in tuned.parameters()]
+    tuned.requires_grad_(False)
+    params = tuned.dynamics_parameters()
+    for p in params:
+        p.requires_grad_(True)
+
+    def restore() -> None:
+        for p, flag in zip(tuned.parameters(), flags, strict=True):
+            p.requires_grad_(flag)
+
+    return tuned, params, restore
+
+
 class RobustTrainer(Protocol):
     """Chooses, per minibatch, the transitions the victim trains on (e.g. TRIM)."""
 
@@ -97,12 +116,7 @@ def finetune(
     cfg = (cfg or FinetuneConfig()).validate()
     data.validate("fine-tuning data")
     data.check_model(model, "fine-tuning data")
-    tuned = copy.deepcopy(model)
-    flags = [p.requires_grad for p in tuned.parameters()]
-    tuned.requires_grad_(False)
-    params = tuned.dynamics_parameters()
-    for p in params:
-        p.requires_grad_(True)
+    tuned, params, restore = dynamics_copy(model)
     opt = torch.optim.Adam(params, lr=cfg.lr)
     dev = tuned.device
     z, a, nz = data.z.to(dev), data.action.to(dev), data.next_z.to(dev)
@@ -141,8 +155,7 @@ def finetune(
             count += bz.shape[0]
         epoch_loss.append(total / max(count, 1))
     tuned.eval()
-    for p, flag in zip(tuned.parameters(), flags, strict=True):
-        p.requires_grad_(flag)
+    restore()
     log = {
         "config": dataclasses.asdict(cfg),
         "epoch_loss": epoch_loss,

@@ -26,6 +26,7 @@ from swaap.attacks.stage2 import (
     simnorm_groups,
 )
 from swaap.data.dataset import TransitionDataset, poison_budget
+from swaap.finetune import dynamics_copy
 from swaap.metrics import predict_next
 
 
@@ -137,12 +138,7 @@ def value_descent_target(
         raise ValueError("value_descent_target needs steps >= 1, lr > 0, stealth_lambda >= 0")
     data.validate("value-descent data")
     data.check_model(victim, "value-descent data")
-    target = copy.deepcopy(victim)
-    flags = [p.requires_grad for p in target.parameters()]
-    target.requires_grad_(False)
-    params = target.dynamics_parameters()
-    for p in params:
-        p.requires_grad_(True)
+    target, params, restore = dynamics_copy(victim)
     opt = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     dev = target.device
@@ -166,7 +162,6 @@ def value_descent_target(
             log["stealth"].append(float(stealth.detach()))
     finally:
         torch.set_rng_state(torch_state)
-    for p, flag in zip(target.parameters(), flags, strict=True):
-        p.requires_grad_(flag)
+    restore()
     target.eval()
     return target, log

@@ -183,18 +183,12 @@ class TransitionDataset:
         """For each transition t, the index of transition t+1 of the same episode (the tuple
         whose input is s_{t+1}), or -1 where there is none (episode end or not in the data)."""
         n = len(self)
-        key = {
-            (int(e), int(s)): i
-            for i, (e, s) in enumerate(zip(self.episode, self.step, strict=True))
-        }
-        out = torch.full((n,), -1, dtype=torch.long)
-        for i in range(n):
-            if bool(self.done[i]):
-                continue
-            j = key.get((int(self.episode[i]), int(self.step[i]) + 1))
-            if j is not None:
-                out[i] = j
-        return out
+        key = self.episode * (int(self.step.max()) + 2) + self.step  # unique per (episode, t)
+        order = torch.argsort(key, stable=True)
+        sorted_key = key[order]
+        pos = torch.searchsorted(sorted_key, key + 1).clamp(max=n - 1)
+        found = (sorted_key[pos] == key + 1) & ~self.done
+        return torch.where(found, order[pos], torch.full_like(pos, -1))
 
     def summary(self) -> dict[str, Any]:
         return {
