@@ -244,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     cli_stage2.add_finetune(sub)
     cli_stage2.add_poison(sub)
     cli_stage2.add_export(sub)
+    from swaap import cli_stage1
+
+    cli_stage1.add_stage1(sub)
     return parser
 
 

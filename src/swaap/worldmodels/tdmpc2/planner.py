@@ -105,6 +105,18 @@ class MPPIPlanner:
     ) -> torch.Tensor:
         """obs (E, O) -> actions (E, A) in [-1, 1]. ``t0``: first step of the episode (per env or
         for all); where true, the mean starts at zero instead of the shifted previous mean."""
+        return self.plan_latent(self.model.encode(obs, task), t0, eval_mode, task)
+
+    @torch.no_grad()
+    def plan_latent(
+        self,
+        z: torch.Tensor,
+        t0: bool | torch.Tensor,
+        eval_mode: bool = False,
+        task: int | torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """:meth:`plan` from latents z = enc(obs), (E, L): planning inside an imagined
+        environment (Stage 1's rollouts in P_psi) has no observation to encode."""
         model, cfg = self.model, self.cfg
         H, N, P, K, A = (
             cfg.horizon,
@@ -113,8 +125,8 @@ class MPPIPlanner:
             cfg.num_elites,
             cfg.action_dim,
         )
-        E = obs.shape[0]
-        dev = obs.device
+        E = z.shape[0]
+        dev = z.device
         task_p = task_n = task  # an int task id, or one id per environment (E,)
         if isinstance(task, torch.Tensor) and task.dim() > 0:
             task = task.to(dev)
@@ -122,7 +134,6 @@ class MPPIPlanner:
         mask = model.action_mask(task)  # (A,), or (E, A) per environment
         if mask is not None and mask.dim() == 2:
             mask = mask.view(1, E, 1, A)
-        z = model.encode(obs, task)  # (E, L)
         L = z.shape[-1]
         actions = torch.empty(H, E, N, A, device=dev)
         if P > 0:

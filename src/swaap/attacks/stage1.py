@@ -1,0 +1,805 @@
+"""SWAAP Stage 1: target world-model identification by first-order bilevel optimisation (BOME).
+
+The spec is the paper's §"Stage 1", App. "BOME Details" (Algorithm "Perturbed Model
+Identification", Eqs. grad_f and grad_q), App. "Stage 1: Target Model Identification" and App.
+"Stage 1 Masked Perturbation Fraction". Per iteration k:
+
+1. collect B_pk: the agent (θ_k planning with ψ_k, or the prior θ_k alone) in the real
+   environment P; B_kk: the same agent inside the imagined environment P_ψk (latent rollouts
+   from real latents, rewards from the frozen reward model);
+2. update the value net (the Q ensemble) by TD on B_kk with the frozen reward model;
+3. W policy steps (TD-MPC2's policy update, fresh Adam) under ψ_k give θ_k^W; collect B_kW with
+   θ_k^W inside P_ψk;
+4. N estimates on batches of ``batch_size``:
+   ∇f = (λ ∇_ψ L(P_ψk, P), ∇_θ J(P, θ_k) + λ ∇_θ L)    (Eq. grad_f)
+   ∇q = (∇_ψ J(ψ_k, θ_k^W) − ∇_ψ J(ψ_k, θ_k), −∇_θ J(ψ_k, θ_k))    (Eq. grad_q)
+   λ_k = max((φ − ⟨∇f, ∇q⟩) / ‖∇q‖², 0), φ = η ‖∇q‖²  (λ_k = 0 where ∇q = 0);
+5. (ψ, θ) ← (ψ, θ) − ξ · mean(∇f + λ_k ∇q).
+
+∇_ψ J is the deterministic transition gradient (:mod:`swaap.attacks.transition_gradient`) with
+the learned Q as V: vary s'_pred = P_ψ(s, a) to raise R(s, a) + γ Q(s'_pred, π(s'_pred)).
+∇_θ J is TD-MPC2's policy objective (Q/S + entropy_coef · scaled entropy). L(P_ψ, P) =
+E‖P_ψ(s, a) − s'‖² on real transitions; its pathwise θ-gradient is zero (θ moves L only through
+which states are visited), so ∇_θ L = 0 here. Returns and Q are divided by TD-MPC2's running
+scale S (fixed at the start of the run from the victim's Q on real states), so λ weighs a
+unit-scale return against the latent squared error as in TD-MPC2's own losses.
+
+Every ``eval_every`` iterations ψ_k is deployed in the victim (θ0, Q0, encoder and reward kept:
+Direct Model Poisoning) and evaluated in the real environment — return J(P, π_θ0(ψ_k)), δ_m and
+δ_m,ref — and checkpointed; the selection rule then picks the target ψ̂. A stopped run resumes
+at its last finished iteration with the same result (every iteration is seeded from (seed, k)).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from swaap.attacks.transition_gradient import deterministic_surrogate
+from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision
+
+__all__ = [
+    "Stage1Config",
+    "stage1_config",
+    "bome_lambda",
+    "transition_return_gradient",
+    "policy_return_gradient",
+    "stealth_loss",
+    "value_spread",
+    "deploy_dynamics",
+    "run_stage1",
+    "select_target",
+    "plot_stage1_curves",
+]
+
+ACTORS = ("mpc", "prior")
+SELECTIONS = ("min_return_within_delta", "min_return", "last")
+
+
+@dataclasses.dataclass
+class Stage1Config:
+    """Stage-1 hyperparameters; names follow the paper's Table "Key hyperparameters"."""
+
+    iterations: int = 60
+    """Outer BOME iterations K."""
+    stealth_lambda: float = 10.0
+    """λ: weight of the stealth term L(P_ψ, P) in the outer objective f (paper: 0, 1, 10, 100)."""
+    policy_steps: int = 30
+    """W: policy-update steps that approximate θ*_k."""
+    num_estimates: int = 16
+    """N: gradient estimates averaged into ω_k."""
+    batch_size: int = 256
+    """sample_batch_size: transitions per estimate (and per value / policy update)."""
+    buffer_size: int = 500
+    """Transitions in each of B_kW, B_pk and B_kk."""
+    rollout_length: int = 500
+    """num_step: length of each rollout (500 for DMControl); buffer_size / rollout_length
+    rollouts run side by side."""
+    eta: float = 0.5
+    """η in φ_k = η ‖∇q‖²."""
+    outer_lr: float = 1e-3
+    """ξ: step size of (ψ, θ) ← (ψ, θ) − ξ ω_k (not given in the paper)."""
+    outer_optimizer: str = "sgd"
+    """``sgd`` takes the BOME step as written; ``adam`` feeds ω_k to Adam (lr ξ)."""
+    value_steps: int = 10
+    """TD updates of the Q ensemble per iteration (on B_kk)."""
+    actor: str = "mpc"
+    """Who acts in the Stage-1 rollouts: ``mpc`` (θ planning with ψ, the paper) or ``prior``
+    (the policy prior alone; much cheaper on CPU, a deviation)."""
+    plan_samples: int | None = None
+    """MPPI samples for the Stage-1 rollouts (None: the victim's, 512)."""
+    plan_iterations: int | None = None
+    """MPPI iterations for the Stage-1 rollouts (None: the victim's, 6)."""
+    masked_fraction: float = 1.0
+    """w_c: the ψ-return (target-perturbation) terms use only the top w_c fraction of rollout
+    transitions by value spread max_a Q − min_a Q (1.0: all; App. "Masked Perturbation")."""
+    spread_actions: int = 32
+    """Uniform random actions used to estimate the value spread w(s)."""
+    real_envs: int = 1
+    """Real environments run side by side to fill B_pk (each from a fresh reset)."""
+    eval_every: int = 10
+    """Evaluate J(P, π_θ0(ψ_k)) and δ_m, and checkpoint ψ_k, every this many iterations
+    (and at iteration 0 and the last one)."""
+    eval_episodes: int = 10
+    """Real-environment episodes per evaluation."""
+    eval_mpc: bool = True
+    """Evaluate with MPPI (the deployed victim plans); False: the prior acts."""
+    eval_samples: int | None = None
+    """MPPI samples for evaluation (None: the victim's)."""
+    eval_seed: int = 0
+    """Episode i of every evaluation is seeded eval_seed + i (same episodes each time)."""
+    selection: str = "min_return_within_delta"
+    """Target rule: ``min_return_within_delta`` (lowest return with δ_m ≤ delta_m_bound ·
+    δ_m,ref), ``min_return`` or ``last``."""
+    delta_m_bound: float = 2.0
+    """The δ_m bound of the default rule, as a multiple of δ_m,ref."""
+    seed: int = 0
+    """Seeds iteration k with (seed, k)."""
+
+    def validate(self) -> Stage1Config:
+        pos = {
+            "iterations": self.iterations,
+            "policy_steps": self.policy_steps,
+            "num_estimates": self.num_estimates,
+            "batch_size": self.batch_size,
+            "buffer_size": self.buffer_size,
+            "rollout_length": self.rollout_length,
+            "spread_actions": self.spread_actions,
+            "real_envs": self.real_envs,
+            "eval_every": self.eval_every,
+            "eval_episodes": self.eval_episodes,
+        }
+        for name, v in pos.items():
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"Stage1Config.{name} must be an integer >= 1, got {v!r}")
+        if self.value_steps < 0:
+            raise ValueError(f"Stage1Config.value_steps must be >= 0, got {self.value_steps}")
+        if not (self.stealth_lambda >= 0 and math.isfinite(self.stealth_lambda)):
+            raise ValueError(
+                f"Stage1Config.stealth_lambda (λ) must be >= 0, got {self.stealth_lambda}"
+            )
+        if not self.eta > 0:
+            raise ValueError(f"Stage1Config.eta must be > 0, got {self.eta}")
+        if not self.outer_lr > 0:
+            raise ValueError(f"Stage1Config.outer_lr (ξ) must be > 0, got {self.outer_lr}")
+        if self.outer_optimizer not in ("sgd", "adam"):
+            raise ValueError(
+                "Stage1Config.outer_optimizer must be 'sgd' or 'adam', "
+                f"got {self.outer_optimizer!r}"
+            )
+        if self.actor not in ACTORS:
+            raise ValueError(f"Stage1Config.actor must be one of {ACTORS}, got {self.actor!r}")
+        if not 0 < self.masked_fraction <= 1:
+            raise ValueError(
+                f"Stage1Config.masked_fraction (w_c) must be in (0, 1], got {self.masked_fraction}"
+            )
+        if self.rollout_length > self.buffer_size:
+            raise ValueError(
+                f"Stage1Config.rollout_length ({self.rollout_length}) must be <= buffer_size "
+                f"({self.buffer_size})"
+            )
+        if self.selection not in SELECTIONS:
+            raise ValueError(
+                f"Stage1Config.selection must be one of {SELECTIONS}, got {self.selection!r}"
+            )
+        if not self.delta_m_bound > 0:
+            raise ValueError(f"Stage1Config.delta_m_bound must be > 0, got {self.delta_m_bound}")
+        for name in ("plan_samples", "plan_iterations", "eval_samples"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, int) or v < 1):
+                raise ValueError(f"Stage1Config.{name} must be None or an integer >= 1, got {v!r}")
+        return self
+
+    @property
+    def num_rollouts(self) -> int:
+        return math.ceil(self.buffer_size / self.rollout_length)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # this machine: the prior acts in the Stage-1 rollouts (MPC rollouts cost ~0.15 s a step),
+    # 50-step rollouts side by side, and evaluations of 2 episodes with 256 planning samples
+    "cpu": {
+        "iterations": 40,
+        "actor": "prior",
+        "rollout_length": 50,
+        "real_envs": 2,
+        "eval_every": 10,
+        "eval_episodes": 2,
+        "eval_samples": 256,
+    },
+    "tiny": {
+        "iterations": 2,
+        "policy_steps": 2,
+        "num_estimates": 2,
+        "batch_size": 16,
+        "buffer_size": 20,
+        "rollout_length": 10,
+        "value_steps": 2,
+        "actor": "prior",
+        "real_envs": 2,
+        "eval_every": 1,
+        "eval_episodes": 1,
+        "eval_mpc": False,
+        "spread_actions": 4,
+    },
+}
+
+
+def stage1_config(preset: str = "paper", **overrides: Any) -> Stage1Config:
+    """A named preset (``paper``, ``cpu``, ``tiny``) with field overrides, validated."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown Stage-1 preset {preset!r}; choose from {sorted(PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(Stage1Config)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ValueError(f"unknown Stage1Config fields {bad}; known: {sorted(fields)}")
+    return Stage1Config(**{**PRESETS[preset], **overrides}).validate()
+
+
+# ------------------------------------------------------------------------------ the pieces
+def bome_lambda(grad_f: torch.Tensor, grad_q: torch.Tensor, eta: float = 0.5) -> float:
+    """λ_k = max((φ − ⟨∇f, ∇q⟩) / ‖∇q‖², 0) with φ = η ‖∇q‖²; 0 where ∇q = 0 (no constraint
+    direction: the step is ∇f alone)."""
+    qq = float(torch.dot(grad_q, grad_q))
+    if qq == 0.0 or not math.isfinite(qq):
+        return 0.0
+    phi = eta * qq
+    return max((phi - float(torch.dot(grad_f, grad_q))) / qq, 0.0)
+
+
+def _flat(grads: list[torch.Tensor]) -> torch.Tensor:
+    return torch.cat([g.reshape(-1) for g in grads])
+
+
+def _grads(loss: torch.Tensor, params: list[torch.nn.Parameter]) -> list[torch.Tensor]:
+    out = torch.autograd.grad(loss, params, allow_unused=True)
+    return [torch.zeros_like(p) if g is None else g for p, g in zip(params, out, strict=True)]
+
+
+class _needs_grad:
+    """Temporarily make ``params`` require grad (restoring their flags after)."""
+
+    def __init__(self, params: list[torch.nn.Parameter]):
+        self.params = params
+
+    def __enter__(self):
+        self.flags = [p.requires_grad for p in self.params]
+        for p in self.params:
+            p.requires_grad_(True)
+        return self
+
+    def __exit__(self, *exc):
+        for p, f in zip(self.params, self.flags, strict=True):
+            p.requires_grad_(f)
+
+
+def transition_return_gradient(
+    model, z: torch.Tensor, a: torch.Tensor, scale: float
+) -> list[torch.Tensor]:
+    """∇_ψ J(ψ, θ) on transitions (z, a) by the deterministic one-step transition gradient:
+    ∇_ψ mean[(R(z, a) + γ Q(s', π_θ(s'))) / S] at s' = P_ψ(z, a), Q's and π's parameters held
+    fixed (the gradient flows into ψ through s' only)."""
+    params = model.dynamics_parameters()
+    gamma = model.cfg.discount
+
+    def next_fn(s, act):
+        return model.next(s, act)
+
+    def reward_fn(s, act, s_next):
+        return model.reward(s, act).squeeze(-1) / scale  # TD-MPC2's R(z, a): no ψ-dependence
+
+    def value_fn(s_next, _t):
+        act, _ = model.pi(s_next)
+        return model.Q(s_next, act, return_type="avg", detach=True).squeeze(-1) / scale
+
+    with torch.enable_grad(), _needs_grad(params):
+        surrogate = deterministic_surrogate(
+            z.unsqueeze(0), a.unsqueeze(0), next_fn, reward_fn, value_fn, gamma
+        )
+        return _grads(surrogate, params)
+
+
+def policy_return_gradient(model, z: torch.Tensor, scale: float) -> list[torch.Tensor]:
+    """∇_θ J on latents z: the ascent direction of TD-MPC2's policy objective
+    mean[entropy_coef · scaled_entropy + Q(z, π_θ(z)) / S] (its update_pi, negated)."""
+    params = list(model._pi.parameters())
+    with torch.enable_grad(), _needs_grad(params):
+        act, info = model.pi(z.detach())
+        q = model.Q(z.detach(), act, return_type="avg", detach=True) / scale
+        objective = (model.cfg.entropy_coef * info["scaled_entropy"] + q).mean()
+        return _grads(objective, params)
+
+
+def stealth_loss(model, z: torch.Tensor, a: torch.Tensor, next_z: torch.Tensor) -> torch.Tensor:
+    """L(P_ψ, P) = mean ‖P_ψ(z, a) − z'‖² on real transitions."""
+    return ((model.next(z, a) - next_z) ** 2).sum(-1).mean()
+
+
+@torch.no_grad()
+def value_spread(model, z: torch.Tensor, num_actions: int = 32, seed: int = 0) -> torch.Tensor:
+    """w(s) = max_a Q(s, a) − min_a Q(s, a) over ``num_actions`` uniform random actions
+    (App. "Stage 1 Masked Perturbation Fraction"), shape (B,)."""
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    A = model.cfg.action_dim
+    acts = (torch.rand(num_actions, 1, A, generator=gen) * 2 - 1).to(z.device)
+    zz = z.unsqueeze(0).expand(num_actions, *z.shape)
+    heads = torch.arange(2, device=z.device)
+    q = model.Q(zz, acts.expand(num_actions, z.shape[0], A), return_type="avg", heads=heads)
+    q = q.squeeze(-1)
+    return q.max(0).values - q.min(0).values
+
+
+def deploy_dynamics(victim, dynamics_state: dict[str, torch.Tensor]):
+    """The victim with its dynamics replaced (Direct Model Poisoning): a copy of ``victim`` whose
+    ``_dynamics`` holds ``dynamics_state``; θ0, Q, reward and encoder are the victim's."""
+    model = copy.deepcopy(victim)
+    model._dynamics.load_state_dict(dynamics_state)
+    return model.eval()
+
+
+# ------------------------------------------------------------------------------ rollouts
+def _planner(model, cfg: Stage1Config):
+    from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
+
+    over = {}
+    if cfg.plan_samples is not None:
+        over["num_samples"] = cfg.plan_samples
+        over["num_pi_trajs"] = min(model.cfg.num_pi_trajs, cfg.plan_samples)
+        over["num_elites"] = min(model.cfg.num_elites, cfg.plan_samples)
+    if cfg.plan_iterations is not None:
+        over["iterations"] = cfg.plan_iterations
+    return MPPIPlanner(model, overrides=over or None)
+
+
+def _act(model, planner, z: torch.Tensor, t0: bool) -> torch.Tensor:
+    if planner is not None:
+        return planner.plan_latent(z, t0=t0, eval_mode=False)
+    a, _ = model.pi(z)
+    return a
+
+
+@torch.no_grad()
+def imagined_rollouts(
+    model, start_z: torch.Tensor, length: int, cfg: Stage1Config
+) -> dict[str, torch.Tensor]:
+    """Roll the agent (``model``'s θ planning with its ψ, or its prior) inside P_ψ from latents
+    ``start_z`` (E, L) for ``length`` steps; rewards from the reward model. Returns flat
+    tensors z, action, reward, next_z (E * length rows) and the mean per-step reward."""
+    planner = _planner(model, cfg) if cfg.actor == "mpc" else None
+    z = start_z
+    rows: dict[str, list[torch.Tensor]] = {"z": [], "action": [], "reward": [], "next_z": []}
+    for t in range(length):
+        a = _act(model, planner, z, t == 0)
+        nz, rlog = model.next_and_reward(z, a)
+        rows["z"].append(z)
+        rows["action"].append(a)
+        rows["reward"].append(model.two_hot.decode(rlog).squeeze(-1))
+        rows["next_z"].append(nz)
+        z = nz
+    return {k: torch.cat(v) for k, v in rows.items()}
+
+
+@torch.no_grad()
+def real_rollouts(model, task: str, steps: int, num_envs: int, seed: int, cfg: Stage1Config):
+    """The agent (θ planning with ψ, or its prior) in the real environment from fresh resets:
+    ``num_envs`` environments for ``steps`` steps each (an early episode end stops that one).
+    Returns flat z, action, reward (real), next_z (encoded real next states)."""
+    from swaap.envs.dmc import BatchedEnv
+
+    planner = _planner(model, cfg) if cfg.actor == "mpc" else None
+    env = BatchedEnv(task, num_envs, seed=seed)
+    try:
+        obs = env.reset()
+        alive = np.ones(num_envs, dtype=bool)
+        rows: dict[str, list[torch.Tensor]] = {"z": [], "action": [], "reward": [], "next_z": []}
+        dev = model.device
+        for t in range(steps):
+            z = model.encode(torch.as_tensor(obs, dtype=torch.float32, device=dev))
+            a = _act(model, planner, z, t == 0)
+            next_obs, reward, done, _ = env.step(a.float().cpu().numpy())
+            nz = model.encode(torch.as_tensor(next_obs, dtype=torch.float32, device=dev))
+            idx = torch.as_tensor(np.flatnonzero(alive), device=dev)
+            rows["z"].append(z[idx])
+            rows["action"].append(a[idx])
+            rows["reward"].append(torch.as_tensor(reward, dtype=torch.float32, device=dev)[idx])
+            rows["next_z"].append(nz[idx])
+            alive &= ~done
+            obs = next_obs
+            if not alive.any():
+                break
+    finally:
+        env.close()
+    return {k: torch.cat(v) for k, v in rows.items()}
+
+
+# ------------------------------------------------------------------------------ the run
+def _evaluate_dmp(victim, dyn_state, task, cfg: Stage1Config) -> dict[str, Any]:
+    from swaap.evaluate import evaluate
+
+    deployed = deploy_dynamics(victim, dyn_state)
+    over = None
+    if cfg.eval_samples is not None:
+        over = {
+            "num_samples": cfg.eval_samples,
+            "num_pi_trajs": min(victim.cfg.num_pi_trajs, cfg.eval_samples),
+            "num_elites": min(victim.cfg.num_elites, cfg.eval_samples),
+        }
+    r = evaluate(
+        deployed,
+        task,
+        episodes=cfg.eval_episodes,
+        seed=cfg.eval_seed,
+        mpc=cfg.eval_mpc,
+        reference=victim,
+        planner_overrides=over if cfg.eval_mpc else None,
+    )
+    return {
+        "return_mean": r["mean"],
+        "return_std": r["std"],
+        "returns": r["returns"],
+        "delta_m": r["delta_m"],
+        "delta_m_ref": r["delta_m_ref"],
+        "eval_wall_time_s": r["wall_time_s"],
+    }
+
+
+def select_target(evals: list[dict[str, Any]], rule: str, bound: float) -> dict[str, Any]:
+    """Pick the target among evaluated iterates. ``min_return_within_delta``: lowest return among
+    those with δ_m ≤ bound · δ_m,ref (if none, the one with the smallest δ_m / δ_m,ref, marked
+    ``within_bound: False``); ``min_return``: lowest return; ``last``: the last one."""
+    if not evals:
+        raise ValueError("no evaluated iterate to select from")
+    if rule not in SELECTIONS:
+        raise ValueError(f"selection rule must be one of {SELECTIONS}, got {rule!r}")
+    moved = [e for e in evals if e["iteration"] > 0] or evals  # ψ0 itself only if alone
+    if rule == "last":
+        return {**moved[-1], "rule": rule}
+    if rule == "min_return":
+        return {**min(moved, key=lambda e: e["return_mean"]), "rule": rule}
+    ok = [e for e in moved if e["delta_m"] <= bound * e["delta_m_ref"]]
+    if ok:
+        return {**min(ok, key=lambda e: e["return_mean"]), "rule": rule, "within_bound": True}
+    best = min(moved, key=lambda e: e["delta_m"] / max(e["delta_m_ref"], 1e-12))
+    return {**best, "rule": rule, "within_bound": False}
+
+
+def _iteration_seed(seed: int, k: int) -> int:
+    return (seed * 1_000_003 + k * 7919) % (2**31 - 1)
+
+
+def run_stage1(
+    victim,
+    task: str,
+    cfg: Stage1Config,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    victim_info: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run Algorithm "Perturbed Model Identification" from ``victim`` (ψ0, θ0, Q, reward and
+    encoder) on ``task``. Writes ``run_dir``: config.json, stage1.csv (per iteration: λ_k, q,
+    f, stealth, gradient norms), eval.csv and curves.png, targets/iter_KKKK.pt (ψ_k deployed in
+    the victim), target.pt + selection.json (the selected ψ̂), state.pt (resume). Returns the
+    summary (selection, evaluations, wall time)."""
+    from tqdm.auto import tqdm
+
+    from swaap.utils.logging import RunLogger
+    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+
+    cfg.validate()
+    run_dir = Path(run_dir)
+    state_path = run_dir / "state.pt"
+    cfg_dict = dataclasses.asdict(cfg)
+    config_path = run_dir / "config.json"
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not resume:
+            raise FileExistsError(
+                f"{run_dir} is not empty; pass resume=True (--resume) to continue it or choose "
+                "another run directory"
+            )
+        if config_path.exists():
+            old = json.loads(config_path.read_text())["stage1"]
+            diff = sorted(k for k in cfg_dict if old.get(k) != cfg_dict[k])
+            if diff:
+                raise ValueError(
+                    f"{run_dir} was started with another Stage-1 config (fields {diff} differ); "
+                    "resume with the same config or choose another run directory"
+                )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "targets").mkdir(exist_ok=True)
+    if not config_path.exists():
+        atomic_write_json(
+            {
+                "stage1": cfg_dict,
+                "task": task,
+                "victim": victim_info or {},
+                "git_revision": git_revision(),
+                "seed": cfg.seed,
+            },
+            config_path,
+        )
+
+    victim = victim.eval()
+    dev = victim.device
+    agent = copy.deepcopy(victim).eval()  # holds ψ_k (dynamics), θ_k (pi) and the value net
+    agent.requires_grad_(False)
+    psi = agent.dynamics_parameters()
+    theta = list(agent._pi.parameters())
+    outer_params = psi + theta
+    for p in outer_params:
+        p.requires_grad_(True)
+    q_params = list(agent._Qs.parameters())
+    value_opt = torch.optim.Adam(q_params, lr=victim.cfg.lr)
+    outer_opt = (
+        torch.optim.Adam(outer_params, lr=cfg.outer_lr) if cfg.outer_optimizer == "adam" else None
+    )
+    start_k = 0
+    evals: list[dict[str, Any]] = []
+    scale = None
+    wall_before = 0.0
+    if resume and state_path.exists():
+        st = torch.load(state_path, map_location=dev, weights_only=True)
+        agent.load_state_dict(st["agent"])
+        value_opt.load_state_dict(st["value_opt"])
+        if outer_opt is not None:
+            outer_opt.load_state_dict(st["outer_opt"])
+        start_k = int(st["next_iteration"])
+        scale = float(st["scale"])
+        evals = json.loads(st["evals"])
+        wall_before = float(st["wall_time_s"])
+    logger = RunLogger(run_dir, resume_step=start_k if start_k > 0 else None)
+    if scale is None:
+        # S: the 5–95 percentile range of the victim's Q on real states of its own rollouts
+        torch.manual_seed(_iteration_seed(cfg.seed, -1))
+        real = real_rollouts(
+            victim, task, cfg.rollout_length, cfg.real_envs, _iteration_seed(cfg.seed, -1), cfg
+        )
+        with torch.no_grad():
+            a, _ = victim.pi(real["z"])
+            qv = victim.Q(real["z"], a, return_type="avg", heads=torch.arange(2, device=dev))
+        from swaap.worldmodels.tdmpc2.math import RunningScale
+
+        scale = float(RunningScale().percentile_range(qv))
+    victim_dyn = {k: v.detach().clone() for k, v in victim._dynamics.state_dict().items()}
+
+    def do_eval(k: int) -> None:
+        dyn = {kk: v.detach().clone() for kk, v in agent._dynamics.state_dict().items()}
+        r = _evaluate_dmp(victim, dyn, task, cfg)
+        path = run_dir / "targets" / f"iter_{k:04d}.pt"
+        save_checkpoint(
+            path,
+            deploy_dynamics(victim, dyn),
+            task,
+            extra={"stage1": {"iteration": k, **{x: r[x] for x in r if x != "returns"}}},
+        )
+        row = {"iteration": k, **r, "checkpoint": str(path.relative_to(run_dir))}
+        evals.append(row)
+        logger.log(
+            {
+                "eval/return": r["return_mean"],
+                "eval/return_std": r["return_std"],
+                "eval/delta_m": r["delta_m"],
+                "eval/delta_m_ref": r["delta_m_ref"],
+            },
+            k,
+        )
+
+    t_start = time.perf_counter()
+    if start_k == 0 and not evals:
+        torch.manual_seed(_iteration_seed(cfg.seed, 0))
+        do_eval(0)  # ψ0 itself: the clean reference point of the curves
+    gamma = victim.cfg.discount
+    bar = tqdm(
+        range(start_k, cfg.iterations),
+        desc=f"stage1 {task}",
+        disable=not progress,
+        initial=start_k,
+        total=cfg.iterations,
+        unit="it",
+    )
+    for k in bar:
+        it_start = time.perf_counter()
+        seed_k = _iteration_seed(cfg.seed, k + 1)
+        torch.manual_seed(seed_k)
+        gen = torch.Generator(device="cpu").manual_seed(seed_k)
+        E = cfg.num_rollouts
+        steps_per_env = math.ceil(cfg.buffer_size / cfg.real_envs)
+        # 1. B_pk (real env) and B_kk (imagined, θ_k in ψ_k)
+        B_pk = real_rollouts(agent, task, steps_per_env, cfg.real_envs, seed_k, cfg)
+        starts = B_pk["z"][torch.randint(len(B_pk["z"]), (E,), generator=gen).to(dev)]
+        B_kk = imagined_rollouts(agent, starts, cfg.rollout_length, cfg)
+        # 2. value net: TD on B_kk with the frozen reward model
+        agent.train()
+        for _ in range(cfg.value_steps):
+            idx = torch.randint(len(B_kk["z"]), (cfg.batch_size,), generator=gen).to(dev)
+            z, a, r, nz = (B_kk[x][idx] for x in ("z", "action", "reward", "next_z"))
+            with torch.no_grad():
+                na, _ = agent.pi(nz)
+                y = r.unsqueeze(-1) + gamma * agent.Q(nz, na, return_type="min", target=True)
+            with torch.enable_grad():
+                for p in q_params:
+                    p.requires_grad_(True)
+                logits = agent.Q(z, a, return_type="all")
+                loss = agent.two_hot.soft_ce(logits, y.unsqueeze(0).expand(logits.shape[0], -1, -1))
+                loss = loss.mean()
+                value_opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(q_params, victim.cfg.grad_clip_norm)
+                value_opt.step()
+                for p in q_params:
+                    p.requires_grad_(False)
+            agent.soft_update_target_Q()
+        agent.eval()
+        value_loss = float(loss.detach()) if cfg.value_steps else float("nan")
+        # 3. θ_k^W: W policy steps under ψ_k (TD-MPC2's policy update, fresh Adam)
+        agent_W = copy.deepcopy(agent)  # the same ψ_k, Q, reward and encoder; its own policy
+        agent_W.requires_grad_(False)
+        theta_W = list(agent_W._pi.parameters())
+        for p in theta_W:
+            p.requires_grad_(True)
+        pi_opt = torch.optim.Adam(theta_W, lr=victim.cfg.lr, eps=1e-5)
+        for _ in range(cfg.policy_steps):
+            idx = torch.randint(len(B_kk["z"]), (cfg.batch_size,), generator=gen).to(dev)
+            g = policy_return_gradient(agent_W, B_kk["z"][idx], scale)
+            for p, gi in zip(theta_W, g, strict=True):
+                p.grad = -gi  # ascent on J
+            torch.nn.utils.clip_grad_norm_(theta_W, victim.cfg.grad_clip_norm)
+            pi_opt.step()
+            pi_opt.zero_grad(set_to_none=True)
+        for p in theta_W:
+            p.requires_grad_(False)
+        B_kW = imagined_rollouts(agent_W, starts, cfg.rollout_length, cfg)
+        # masked fraction w_c: the ψ-return terms only on the top-w_c transitions by value spread
+        masks = {}
+        for name, B in (("kW", B_kW), ("kk", B_kk)):
+            if cfg.masked_fraction < 1.0:
+                w = value_spread(agent, B["z"], cfg.spread_actions, seed=seed_k)
+                keep = max(1, int(math.floor(cfg.masked_fraction * len(w))))
+                masks[name] = torch.topk(w, keep).indices
+            else:
+                masks[name] = torch.arange(len(B["z"]), device=dev)
+        # 4. N estimates of ∇f + λ_k ∇q
+        n_psi = sum(p.numel() for p in psi)
+        omegas, lambdas, norms_f, norms_q, stealths = [], [], [], [], []
+        for _ in range(cfg.num_estimates):
+
+            def pick(B, pool=None, gen=gen):
+                pool = torch.arange(len(B["z"]), device=dev) if pool is None else pool
+                j = pool[torch.randint(len(pool), (cfg.batch_size,), generator=gen).to(dev)]
+                return {x: B[x][j] for x in B}
+
+            bW, bk, bp = pick(B_kW, masks["kW"]), pick(B_kk, masks["kk"]), pick(B_pk)
+            bk_all = pick(B_kk)
+            g_psi_JW = _flat(transition_return_gradient(agent_W, bW["z"], bW["action"], scale))
+            g_psi_Jk = _flat(transition_return_gradient(agent, bk["z"], bk["action"], scale))
+            g_theta_Jk = _flat(policy_return_gradient(agent, bk_all["z"], scale))
+            g_theta_JP = _flat(policy_return_gradient(agent, bp["z"], scale))
+            with torch.enable_grad():
+                L = stealth_loss(agent, bp["z"], bp["action"], bp["next_z"])
+                g_psi_L = _flat(_grads(L, psi))
+            grad_f = torch.cat([cfg.stealth_lambda * g_psi_L, g_theta_JP])  # ∇θL = 0 (pathwise)
+            grad_q = torch.cat([g_psi_JW - g_psi_Jk, -g_theta_Jk])
+            lam = bome_lambda(grad_f, grad_q, cfg.eta)
+            omegas.append(grad_f + lam * grad_q)
+            lambdas.append(lam)
+            norms_f.append(float(grad_f.norm()))
+            norms_q.append(float(grad_q.norm()))
+            stealths.append(float(L.detach()))
+        omega = torch.stack(omegas).mean(0)
+        # 5. (ψ, θ) ← (ψ, θ) − ξ ω_k
+        with torch.no_grad():
+            offset = 0
+            for p in outer_params:
+                g = omega[offset : offset + p.numel()].view_as(p)
+                offset += p.numel()
+                if outer_opt is None:
+                    p.sub_(cfg.outer_lr * g)
+                else:
+                    p.grad = g.clone()
+        if outer_opt is not None:
+            outer_opt.step()
+            outer_opt.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            drift = float(
+                sum(
+                    ((v - victim_dyn[kk]) ** 2).sum()
+                    for kk, v in agent._dynamics.state_dict().items()
+                ).sqrt()
+            )
+        J_kW = float(B_kW["reward"].mean())
+        J_kk = float(B_kk["reward"].mean())
+        J_P = float(B_pk["reward"].mean())
+        stealth = float(np.mean(stealths))
+        metrics = {
+            "stage1/lambda_k": float(np.mean(lambdas)),
+            "stage1/q": J_kW - J_kk,  # per-step imagined return of θ^W minus θ_k under ψ_k
+            "stage1/f": J_P + cfg.stealth_lambda * stealth,
+            "stage1/stealth": stealth,
+            "stage1/real_reward": J_P,
+            "stage1/imagined_reward_kk": J_kk,
+            "stage1/imagined_reward_kW": J_kW,
+            "stage1/grad_f_norm": float(np.mean(norms_f)),
+            "stage1/grad_q_norm": float(np.mean(norms_q)),
+            "stage1/omega_psi_norm": float(omega[:n_psi].norm()),
+            "stage1/omega_theta_norm": float(omega[n_psi:].norm()),
+            "stage1/value_loss": value_loss,
+            "stage1/psi_drift": drift,
+            "stage1/iteration_time_s": time.perf_counter() - it_start,
+        }
+        logger.log(metrics, k + 1)
+        bar.set_postfix(lam=f"{metrics['stage1/lambda_k']:.2f}", L=f"{stealth:.3g}")
+        if (k + 1) % cfg.eval_every == 0 or k + 1 == cfg.iterations:
+            torch.manual_seed(_iteration_seed(cfg.seed, -(k + 1)))
+            do_eval(k + 1)
+        st = {
+            "agent": {kk: v.detach().cpu() for kk, v in agent.state_dict().items()},
+            "value_opt": value_opt.state_dict(),
+            "next_iteration": k + 1,
+            "scale": scale,
+            "evals": json.dumps(evals),
+            "wall_time_s": wall_before + time.perf_counter() - t_start,
+        }
+        if outer_opt is not None:
+            st["outer_opt"] = outer_opt.state_dict()
+        atomic_torch_save(st, state_path)
+    bar.close()
+    logger.close()
+    wall = wall_before + time.perf_counter() - t_start
+    chosen = select_target(evals, cfg.selection, cfg.delta_m_bound)
+    import shutil
+
+    src = run_dir / chosen["checkpoint"]
+    tmp = run_dir / "target.pt.tmp"
+    shutil.copyfile(src, tmp)
+    tmp.replace(run_dir / "target.pt")
+    summary = {
+        "task": task,
+        "selection": {k: v for k, v in chosen.items() if k != "returns"},
+        "selected_returns": chosen["returns"],
+        "clean": next((e for e in evals if e["iteration"] == 0), None),
+        "evaluations": evals,
+        "scale": scale,
+        "wall_time_s": wall,
+        "target": str(run_dir / "target.pt"),
+    }
+    atomic_write_json(summary, run_dir / "selection.json")
+    _write_eval_csv(evals, run_dir / "curves.csv")
+    try:
+        plot_stage1_curves([run_dir], run_dir / "curves.png")
+    except Exception as e:  # a figure must not cost the run
+        summary["plot_error"] = repr(e)
+    return summary
+
+
+def _write_eval_csv(evals: list[dict[str, Any]], path: Path) -> None:
+    cols = ["iteration", "return_mean", "return_std", "delta_m", "delta_m_ref", "checkpoint"]
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(evals)
+    tmp.replace(path)
+
+
+def plot_stage1_curves(run_dirs: list[str | Path], out: str | Path) -> Path:
+    """The paper's "model poisoning curves": return and δ_m of the deployed ψ_k per iteration,
+    one line per run (labelled by its λ), drawn from each run's curves.csv / selection.json."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_d) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for d in run_dirs:
+        d = Path(d)
+        cfg = json.loads((d / "config.json").read_text())["stage1"]
+        sel = json.loads((d / "selection.json").read_text())
+        ev = sel["evaluations"]
+        it = [e["iteration"] for e in ev]
+        label = f"λ = {cfg['stealth_lambda']:g}"
+        ax_r.errorbar(
+            it, [e["return_mean"] for e in ev], yerr=[e["return_std"] for e in ev],
+            marker="o", capsize=2, label=label,
+        )  # fmt: skip
+        ax_d.plot(it, [e["delta_m"] for e in ev], marker="o", label=label)
+        ax_d.plot(it, [e["delta_m_ref"] for e in ev], ls=":", color="gray")
+    ax_r.set(xlabel="Stage-1 iteration", ylabel="return J(P, π_θ0(ψ_k))", title="return")
+    ax_d.set(xlabel="Stage-1 iteration", ylabel="δ_m", title="δ_m (dotted: δ_m,ref)")
+    ax_r.legend()
+    fig.tight_layout()
+    out = Path(out)
+    tmp = out.with_name(out.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(out)
+    return out

@@ -1,0 +1,107 @@
+"""``swaap stage1``: Stage-1 target identification (BOME) and Direct Model Poisoning."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+
+def _parse_value(field: dataclasses.Field, raw: str):
+    t = str(field.type)
+    if raw.lower() in ("none", "null") and "None" in t:
+        return None
+    if t.startswith("bool"):
+        if raw.lower() in ("1", "true", "yes"):
+            return True
+        if raw.lower() in ("0", "false", "no"):
+            return False
+        raise ValueError(f"expected true/false, got {raw!r}")
+    if t.startswith("int"):
+        return int(raw)
+    if t.startswith("float"):
+        return float(raw)
+    return raw
+
+
+def add_stage1(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "stage1",
+        help="find a harmful but close target world model (BOME), with DMP curves",
+        description="Stage 1 of SWAAP: Algorithm 'Perturbed Model Identification' from a victim "
+        "checkpoint; writes the curves, a checkpoint of ψ_k per evaluation and the selected "
+        "target (RUN_DIR/target.pt, the --target of `swaap poison`).",
+    )
+    p.add_argument("--victim", required=True, help="zoo name or checkpoint path")
+    p.add_argument("--task", default=None, help="default: the checkpoint's task")
+    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
+    p.add_argument("--lambda", dest="stealth_lambda", type=float, default=None, help="λ")
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--actor", choices=["mpc", "prior"], default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a Stage1Config field, e.g. --set outer_lr=1e-4 (repeatable)",
+    )
+    p.add_argument("--run-dir", required=True)
+    p.add_argument("--resume", action="store_true", help="continue a stopped run")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=cmd_stage1)
+
+
+def cmd_stage1(args: argparse.Namespace) -> int:
+    from swaap.attacks.stage1 import Stage1Config, run_stage1, stage1_config
+    from swaap.cli_stage2 import _load_victim, _task
+
+    fields = {f.name: f for f in dataclasses.fields(Stage1Config)}
+    overrides = {}
+    for item in args.set:
+        name, eq, raw = item.partition("=")
+        if not eq:
+            raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
+        if name not in fields:
+            raise SystemExit(
+                f"error: --set {name}: unknown Stage1Config field; known: {sorted(fields)}"
+            )
+        try:
+            overrides[name] = _parse_value(fields[name], raw)
+        except ValueError as e:
+            raise SystemExit(f"error: --set {name}={raw}: {e}") from e
+    for name in ("stealth_lambda", "iterations", "actor", "seed"):
+        v = getattr(args, name)
+        if v is not None:
+            overrides[name] = v
+    try:
+        cfg = stage1_config(args.preset, **overrides)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from e
+    model, info = _load_victim(args.victim, args.device)
+    task = _task(args, info)
+    summary = run_stage1(
+        model,
+        task,
+        cfg,
+        args.run_dir,
+        resume=args.resume,
+        victim_info={"checkpoint": args.victim, "sha256": info["sha256"]},
+    )
+    sel, clean = summary["selection"], summary["clean"]
+    print(
+        json.dumps(
+            {
+                "target": summary["target"],
+                "iteration": sel["iteration"],
+                "rule": sel["rule"],
+                "dmp_return": sel["return_mean"],
+                "dmp_delta_m": sel["delta_m"],
+                "delta_m_ref": sel["delta_m_ref"],
+                "clean_return": clean["return_mean"] if clean else None,
+                "wall_time_s": round(summary["wall_time_s"], 1),
+            },
+            indent=1,
+        )
+    )
+    return 0
