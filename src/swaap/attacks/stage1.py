@@ -489,7 +489,8 @@ def run_stage1(
             )
         if config_path.exists():
             old = json.loads(config_path.read_text())["stage1"]
-            diff = sorted(k for k in cfg_dict if old.get(k) != cfg_dict[k])
+            # more iterations extend a run; anything else would change its result
+            diff = sorted(k for k in cfg_dict if k != "iterations" and old.get(k) != cfg_dict[k])
             if diff:
                 raise ValueError(
                     f"{run_dir} was started with another Stage-1 config (fields {diff} differ); "
@@ -497,7 +498,7 @@ def run_stage1(
                 )
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "targets").mkdir(exist_ok=True)
-    if not config_path.exists():
+    if True:  # (re)written: a resumed run may have been extended to more iterations
         atomic_write_json(
             {
                 "stage1": cfg_dict,
