@@ -314,3 +314,14 @@ def test_cli_stage1_tiny(tmp_path, capsys):
         main([*argv, "--set", "W=3", "--run-dir", str(tmp_path / "x")])
     with pytest.raises(SystemExit, match="stealth_lambda"):
         main([*argv, "--lambda", "-1", "--run-dir", str(tmp_path / "x")])
+
+
+def test_tiny_run_with_mpc_actor_and_masked_fraction(walker, tmp_path):
+    cfg = stage1_config(
+        "tiny", iterations=1, actor="mpc", plan_samples=16, plan_iterations=1, masked_fraction=0.5
+    )
+    s = run_stage1(walker, "walker-walk", cfg, tmp_path / "run", progress=False)
+    with open(tmp_path / "run" / "stage1.csv") as f:
+        row = next(csv.DictReader(f))
+    assert float(row["lambda_k"]) >= 0 and float(row["psi_drift"]) > 0
+    assert s["selection"]["iteration"] == 1

@@ -142,7 +142,11 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 def add_poison(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("poison", help="SWAAP Stage 2: poison a fine-tuning dataset")
     p.add_argument("--victim", required=True, help="zoo name or checkpoint (psi0)")
-    p.add_argument("--target", default=None, help="target model checkpoint (psi-hat)")
+    p.add_argument(
+        "--target",
+        default=None,
+        help="target model ψ̂: a checkpoint or a `swaap stage1` run directory (its target.pt)",
+    )
     p.add_argument("--data", required=True, help="fine-tuning dataset D")
     p.add_argument("--data-all", default=None, help="reference dataset D_all (swaap)")
     p.add_argument("--out", required=True, help="run directory for the poisoned data and trace")
@@ -206,7 +210,15 @@ def cmd_poison(args: argparse.Namespace) -> int:
     data_all = TransitionDataset.load(args.data_all) if args.data_all else None
     if data_all is not None:
         data_all.check_model(victim, f"--data-all {args.data_all}")
-    target = load_world_model(args.target, device=args.device) if args.target else None
+    target_path = Path(args.target) if args.target else None
+    if target_path is not None and target_path.is_dir():  # a `swaap stage1` run directory
+        target_path = target_path / "target.pt"
+        if not target_path.exists():
+            raise FileNotFoundError(
+                f"--target {args.target} is a directory without target.pt; pass a checkpoint "
+                "or a finished `swaap stage1` run directory"
+            )
+    target = load_world_model(target_path, device=args.device) if target_path else None
     out = _fresh_dir(args.out, args.overwrite)
 
     if args.method == "swaap":

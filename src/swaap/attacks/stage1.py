@@ -329,15 +329,9 @@ def deploy_dynamics(victim, dynamics_state: dict[str, torch.Tensor]):
 
 # ------------------------------------------------------------------------------ rollouts
 def _planner(model, cfg: Stage1Config):
-    from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
+    from swaap.worldmodels.tdmpc2.planner import MPPIPlanner, sample_overrides
 
-    over = {}
-    if cfg.plan_samples is not None:
-        over["num_samples"] = cfg.plan_samples
-        over["num_pi_trajs"] = min(model.cfg.num_pi_trajs, cfg.plan_samples)
-        over["num_elites"] = min(model.cfg.num_elites, cfg.plan_samples)
-    if cfg.plan_iterations is not None:
-        over["iterations"] = cfg.plan_iterations
+    over = sample_overrides(model.cfg, cfg.plan_samples, cfg.plan_iterations)
     return MPPIPlanner(model, overrides=over or None)
 
 
@@ -407,13 +401,9 @@ def _evaluate_dmp(victim, dyn_state, task, cfg: Stage1Config) -> dict[str, Any]:
     from swaap.evaluate import evaluate
 
     deployed = deploy_dynamics(victim, dyn_state)
-    over = None
-    if cfg.eval_samples is not None:
-        over = {
-            "num_samples": cfg.eval_samples,
-            "num_pi_trajs": min(victim.cfg.num_pi_trajs, cfg.eval_samples),
-            "num_elites": min(victim.cfg.num_elites, cfg.eval_samples),
-        }
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+    over = sample_overrides(victim.cfg, cfg.eval_samples) or None
     r = evaluate(
         deployed,
         task,

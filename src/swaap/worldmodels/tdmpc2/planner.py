@@ -18,6 +18,20 @@ import torch
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 
 
+def sample_overrides(cfg, num_samples: int | None = None, iterations: int | None = None) -> dict:
+    """Planner overrides for a smaller (or larger) sample budget: ``num_samples`` with the
+    policy trajectories and elites capped to fit (num_pi_trajs < num_samples, num_elites <=
+    num_samples), and ``iterations``. Empty when both are None."""
+    over: dict = {}
+    if num_samples is not None:
+        over["num_samples"] = int(num_samples)
+        over["num_pi_trajs"] = min(cfg.num_pi_trajs, max(int(num_samples) - 1, 0))
+        over["num_elites"] = min(cfg.num_elites, int(num_samples))
+    if iterations is not None:
+        over["iterations"] = int(iterations)
+    return over
+
+
 class MPPIPlanner:
     """``plan(obs, t0, eval_mode)`` for a batch of observations (E, O) -> actions (E, A)."""
 
