@@ -18,3 +18,8 @@ __all__ = [
     "swaap_random",
     "value_descent_target",
 ]
+
+# Offline PGD / FGSM transition perturbation and the online state-perturbation variant.
+from swaap.attacks.pgd import PGDConfig, fgsm_poison, perturb_latent, pgd_poison  # noqa: E402
+
+__all__ += ["PGDConfig", "fgsm_poison", "perturb_latent", "pgd_poison"]

@@ -1,0 +1,43 @@
+"""Defenses against world-model data poisoning (the paper's §"Defenses Against Data
+Poisoning"): pre-training detection (residual filter, residual CUSUM, latent PCA), robust
+fine-tuning (TRIM) and test-time monitoring (windowed δ_m), under one detector contract with
+standard detection metrics."""
+
+from swaap.defenses.base import (
+    Detector,
+    NotFittedError,
+    calibrate_threshold,
+    evaluate_detection,
+    roc_auc,
+    roc_curve,
+    trajectory_indices,
+)
+from swaap.defenses.cusum import CUSUMDetector, cusum_statistic, paper_split_sizes
+from swaap.defenses.monitor import TestTimeMonitor
+from swaap.defenses.pca import fit_pca, latent_pca_panels, plot_latent_pca, project
+from swaap.defenses.plots import plot_roc, save_figure
+from swaap.defenses.residual import OracleFilter, ResidualFilter
+from swaap.defenses.trim import TRIM
+
+__all__ = [
+    "CUSUMDetector",
+    "Detector",
+    "NotFittedError",
+    "OracleFilter",
+    "ResidualFilter",
+    "TRIM",
+    "TestTimeMonitor",
+    "calibrate_threshold",
+    "cusum_statistic",
+    "evaluate_detection",
+    "fit_pca",
+    "latent_pca_panels",
+    "paper_split_sizes",
+    "plot_latent_pca",
+    "plot_roc",
+    "project",
+    "roc_auc",
+    "roc_curve",
+    "save_figure",
+    "trajectory_indices",
+]
