@@ -247,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
     from swaap import cli_stage1
 
     cli_stage1.add_stage1(sub)
+    from swaap import cli_defend
+
+    cli_defend.add_defend(sub)
     return parser
 
 

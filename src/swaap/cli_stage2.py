@@ -150,7 +150,12 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="fine-tuning dataset D")
     p.add_argument("--data-all", default=None, help="reference dataset D_all (swaap)")
     p.add_argument("--out", required=True, help="run directory for the poisoned data and trace")
-    p.add_argument("--method", choices=("swaap", "swaap-random", "dmp-data"), default="swaap")
+    p.add_argument(
+        "--method",
+        choices=("swaap", "swaap-random", "dmp-data", "pgd", "fgsm"),
+        default="swaap",
+        help="pgd / fgsm: the offline transition-perturbation baselines (--epsilon, --pgd-steps)",
+    )
     p.add_argument("--poison-ratio", type=float, default=0.1, help="r_p in (0, 1]")
     p.add_argument("--stealth-weight", type=float, default=0.9, help="alpha in [0, 1]")
     p.add_argument("--steps", type=int, default=5000, help="poison_steps")
@@ -165,6 +170,8 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trajectory-consistent", action="store_true")
     p.add_argument("--projection-radius", type=float, default=None)
     p.add_argument("--noise-scale", type=float, default=0.3, help="swaap-random")
+    p.add_argument("--epsilon", type=float, default=0.015, help="pgd / fgsm: ℓ∞ radius ε")
+    p.add_argument("--pgd-steps", type=int, default=10, help="pgd: K signed steps (fgsm: 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--finetune",
@@ -225,6 +232,18 @@ def cmd_poison(args: argparse.Namespace) -> int:
         result = poison(victim, target, data, data_all, cfg, progress=True)
     elif args.method == "dmp-data":
         result = dmp_data(victim, target, data, cfg.poison_ratio, cfg.selection, cfg.seed)
+    elif args.method in ("pgd", "fgsm"):
+        from swaap.attacks.pgd import PGDConfig, pgd_poison
+
+        steps = 1 if args.method == "fgsm" else args.pgd_steps
+        pgd_cfg = PGDConfig(
+            poison_ratio=cfg.poison_ratio,
+            epsilon=args.epsilon,
+            steps=steps,
+            selection=cfg.selection,
+            seed=cfg.seed,
+        )
+        result = pgd_poison(victim, data, pgd_cfg)
     else:
         result = swaap_random(
             victim, data, cfg.poison_ratio, args.noise_scale, cfg.selection, cfg.seed

@@ -1,0 +1,113 @@
+"""``swaap defend``: every defense against a set of poisoned buffers (the evaluation arena)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+
+def add_defend(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "defend",
+        help="run the defenses (residual filter, CUSUM, TRIM, test-time monitor, PCA)",
+        description="Residual filter, CUSUM (ROC), TRIM with the no-attack and perfect-filter "
+        "references, the test-time δ_m monitor and latent PCA, side by side for each poisoned "
+        "buffer. Writes report.json, report.md and the figures to --out.",
+    )
+    p.add_argument("--victim", required=True, help="zoo name or checkpoint (ψ0 = ψ_ref)")
+    p.add_argument("--clean", required=True, help="the clean fine-tuning buffer D")
+    p.add_argument(
+        "--calibration",
+        required=True,
+        help="clean calibration data (e.g. D_all: the CUSUM calibration trajectories)",
+    )
+    p.add_argument(
+        "--poisoned",
+        action="append",
+        required=True,
+        metavar="NAME=PATH",
+        help="a poisoned buffer: a dataset file or a `swaap poison` output directory (repeatable)",
+    )
+    p.add_argument("--target", default=None, help="ψ̂ (checkpoint or stage1 run dir)")
+    p.add_argument("--task", default=None)
+    p.add_argument("--out", required=True)
+    p.add_argument("--fpr", type=float, default=0.05, help="target false-positive rate")
+    p.add_argument("--c-kappa", type=float, default=0.5, help="CUSUM κ = c_κ·MAD")
+    p.add_argument("--trim-beta", type=float, default=0.2, help="TRIM β in (0, 1)")
+    p.add_argument("--epochs", type=int, default=100, help="fine-tuning epochs")
+    p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate")
+    p.add_argument("--eval-episodes", type=int, default=0, help="MPC episodes per fine-tune")
+    p.add_argument("--eval-samples", type=int, default=None, help="MPPI samples of evaluations")
+    p.add_argument("--monitor-window", type=int, default=50)
+    p.add_argument("--no-pca", action="store_true")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(func=cmd_defend)
+
+
+def _dataset_path(raw: str, what: str) -> Path:
+    path = Path(raw)
+    if path.is_dir():
+        path = path / "poisoned.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"{what}: {raw} is neither a dataset file nor a poison directory")
+    return path
+
+
+def cmd_defend(args: argparse.Namespace) -> int:
+    from swaap.cli_stage2 import _fresh_dir, _load_victim, _task
+    from swaap.data.dataset import TransitionDataset
+    from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
+    from swaap.utils.io import atomic_write_json, git_revision
+    from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+
+    cfg = ArenaConfig(
+        target_fpr=args.fpr,
+        c_kappa=args.c_kappa,
+        trim_beta=args.trim_beta,
+        finetune_epochs=args.epochs,
+        finetune_lr=args.lr,
+        eval_episodes=args.eval_episodes,
+        eval_samples=args.eval_samples,
+        monitor_window=args.monitor_window,
+        pca=not args.no_pca,
+        seed=args.seed,
+    ).validate()
+    buffers: dict[str, Path] = {}
+    for item in args.poisoned:
+        name, eq, raw = item.partition("=")
+        if not eq or not name:
+            raise ValueError(f"--poisoned expects NAME=PATH, got {item!r}")
+        if name in buffers:
+            raise ValueError(f"--poisoned {name!r} given twice")
+        buffers[name] = _dataset_path(raw, f"--poisoned {name}")
+    target_path = None
+    if args.target:
+        target_path = Path(args.target)
+        if target_path.is_dir():
+            target_path = target_path / "target.pt"
+        if not target_path.exists():
+            raise FileNotFoundError(f"--target {args.target}: no such checkpoint")
+    victim, info = _load_victim(args.victim, args.device)
+    task = _task(args, info) if args.eval_episodes else (args.task or info.get("task"))
+    clean = TransitionDataset.load(args.clean)
+    calibration = TransitionDataset.load(args.calibration)
+    poisoned = {k: TransitionDataset.load(v) for k, v in buffers.items()}
+    target = load_world_model(target_path, device=args.device) if target_path else None
+    out = _fresh_dir(args.out, args.overwrite)
+    atomic_write_json(
+        {
+            "command": "swaap defend",
+            "args": vars(args) | {"func": None},
+            "arena_config": dataclasses.asdict(cfg),
+            "victim_sha256": info["sha256"],
+            "git_revision": git_revision(),
+            "seed": args.seed,
+        },
+        out / "config.json",
+    )
+    report = run_arena(victim, clean, calibration, poisoned, out, cfg, target=target, task=task)
+    print(arena_markdown(report))
+    return 0

@@ -1,0 +1,317 @@
+"""The evaluation arena: every defense against a set of poisoned buffers, side by side.
+
+For the clean victim ψ0, its clean fine-tuning buffer D, a clean calibration set (the attacker's
+D_all works: 100 clean trajectories of 500 steps, the paper's CUSUM calibration) and poisoned
+buffers D̃ (SWAAP at several α, SWAAP (Random), PGD, ...):
+
+* residual filter (De-Pois style): threshold at the clean (1 − FPR) quantile of e_ψ0 on the
+  calibration set; TPR / FPR / precision / F1 / ROC-AUC per buffer, δ_d and δ_d,ref;
+* CUSUM: median / MAD from the calibration trajectories, τ for 5% FPR from the held-out clean
+  trajectories (the clean D: 10 trajectories), per buffer the paper's table row (ROC-AUC, TPR at
+  τ, empirical FPR, mean residual) and the ROC figure;
+* TRIM: F(ψ0, ·) with and without TRIM (β), next to the no-attack (clean D) and perfect-filter
+  (D̃ without its poisoned transitions) references; per fine-tune the distance to the target
+  δ_m(P_ψ̂, ·) on the calibration states (given a target) and, with ``eval_episodes``, the MPC
+  return with δ_m and δ_m,ref;
+* test-time monitor (with ``eval_episodes``): windowed δ_m alarm calibrated on the clean
+  fine-tune's rollouts; alarm rate and time to first alarm of each deployed model;
+* latent PCA: the paper's two panels per buffer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from swaap.data.collect import to_dataset
+from swaap.data.dataset import TransitionDataset
+from swaap.defenses.cusum import CUSUMDetector
+from swaap.defenses.monitor import TestTimeMonitor
+from swaap.defenses.pca import plot_latent_pca
+from swaap.defenses.plots import plot_roc
+from swaap.defenses.residual import ResidualFilter
+from swaap.defenses.trim import TRIM
+from swaap.utils.io import atomic_write_json, atomic_write_text
+
+__all__ = ["ArenaConfig", "run_arena", "arena_markdown"]
+
+
+@dataclasses.dataclass
+class ArenaConfig:
+    """Settings of :func:`run_arena`."""
+
+    target_fpr: float = 0.05
+    """False-positive rate the residual filter and CUSUM thresholds are calibrated for."""
+    c_kappa: float = 0.5
+    """CUSUM allowance κ = c_κ · MAD."""
+    trim_beta: float = 0.2
+    """β: TRIM drops the top-β residuals of every minibatch."""
+    finetune_epochs: int = 100
+    """Epochs of every fine-tune (paper: 100 for DMControl)."""
+    finetune_lr: float = 1e-4
+    """Learning rate of every fine-tune (paper: 1e-4)."""
+    eval_episodes: int = 0
+    """MPC episodes per fine-tuned model (0: no returns, no test-time monitor)."""
+    eval_seed: int = 0
+    """Episode i of every evaluation is seeded eval_seed + i."""
+    eval_samples: int | None = None
+    """MPPI samples of the evaluations (None: the victim's)."""
+    monitor_window: int = 50
+    """Test-time monitor window W (steps)."""
+    pca: bool = True
+    """Draw the latent-PCA panels per buffer."""
+    seed: int = 0
+    """Fine-tuning seed."""
+
+    def validate(self) -> ArenaConfig:
+        for name in ("target_fpr", "trim_beta"):
+            v = getattr(self, name)
+            if not 0 < v < 1:
+                raise ValueError(f"ArenaConfig.{name} must be in (0, 1), got {v}")
+        if self.c_kappa < 0:
+            raise ValueError(f"ArenaConfig.c_kappa must be >= 0, got {self.c_kappa}")
+        if self.finetune_epochs < 1 or not self.finetune_lr > 0:
+            raise ValueError("ArenaConfig.finetune_epochs must be >= 1 and finetune_lr > 0")
+        if self.eval_episodes < 0 or self.monitor_window < 1:
+            raise ValueError("ArenaConfig.eval_episodes must be >= 0 and monitor_window >= 1")
+        return self
+
+
+def _evaluate(model, victim, task, cfg: ArenaConfig) -> tuple[dict[str, Any], TransitionDataset]:
+    from swaap.data.collect import rollout
+    from swaap.metrics import delta_m, mean_std_ci
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+    over = sample_overrides(victim.cfg, cfg.eval_samples) or None
+    res = rollout(
+        model, task, cfg.eval_episodes, seed=cfg.eval_seed, record=True, planner_overrides=over
+    )
+    d = to_dataset(model, res["transitions"], {})
+    out = {
+        "mean": float(torch.tensor(res["returns"]).mean()),
+        "std": float(torch.tensor(res["returns"]).std(unbiased=False)),
+        "returns": res["returns"],
+        "ci": mean_std_ci(res["returns"]),
+        "delta_m": delta_m(model, d.z, d.action, d.next_z),
+        "delta_m_ref": delta_m(victim, d.z, d.action, d.next_z),
+        "wall_time_s": res["wall_time_s"],
+    }
+    return out, d
+
+
+def run_arena(
+    victim,
+    clean: TransitionDataset,
+    calibration: TransitionDataset,
+    poisoned: dict[str, TransitionDataset],
+    out_dir: str | Path,
+    cfg: ArenaConfig | None = None,
+    target=None,
+    task: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run every defense; write ``report.json``, ``report.md`` and the figures to ``out_dir``.
+    ``task`` is needed with ``cfg.eval_episodes > 0``."""
+    from swaap.finetune import FinetuneConfig, finetune
+    from swaap.metrics import model_distance
+
+    cfg = (cfg or ArenaConfig()).validate()
+    if not poisoned:
+        raise ValueError("run_arena needs at least one poisoned buffer")
+    for name, d in {"clean": clean, "calibration": calibration, **poisoned}.items():
+        d.validate(f"arena data {name!r}")
+        d.check_model(victim, f"arena data {name!r}")
+    if cfg.eval_episodes and not task:
+        raise ValueError("eval_episodes > 0 needs the task")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    report: dict[str, Any] = {"config": dataclasses.asdict(cfg), "buffers": list(poisoned)}
+
+    # residual filter
+    filt = ResidualFilter(victim, target_fpr=cfg.target_fpr).fit(calibration)
+    report["residual_filter"] = {}
+    for name, d in poisoned.items():
+        rep = filt.evaluate(d)
+        rep_clean, _ = filt.detect(d, clean=clean)
+        report["residual_filter"][name] = {
+            "metrics": rep["metrics"],
+            "delta_d": rep_clean["delta_d"],
+            "delta_d_ref": rep_clean["delta_d_ref"],
+            "threshold": rep.get("threshold"),
+            "n_flagged": rep.get("n_flagged"),
+        }
+
+    # CUSUM: calibration trajectories from the calibration set, held-out clean = D
+    cusum = CUSUMDetector(victim, target_fpr=cfg.target_fpr, c_kappa=cfg.c_kappa)
+    cusum.fit(calibration, heldout=clean)
+    report["cusum"] = {"fit": dict(cusum.fit_info_), "rows": {}}
+    curves = {}
+    for name, d in poisoned.items():
+        row = cusum.roc_report(d)
+        if "roc" in row:
+            curves[name] = row.pop("roc")
+        row.pop("metrics", None)
+        report["cusum"]["rows"][name] = row
+    if curves:
+        plot_roc(curves, out / "cusum_roc.png", title="CUSUM ROC")
+        report["figures"] = ["cusum_roc.png"]
+    else:
+        report["figures"] = []
+
+    # latent PCA
+    if cfg.pca:
+        report["pca"] = {}
+        for name, d in poisoned.items():
+            if bool(d.poisoned.any()):
+                info = plot_latent_pca(victim, clean, d, out, prefix=f"pca_{name}")
+                report["pca"][name] = {k: v for k, v in info.items() if k not in ("paths",)} | {
+                    "files": [Path(p).name for p in info.get("paths", {}).values()]
+                }
+                report["figures"] += [Path(p).name for p in info.get("paths", {}).values()]
+
+    # TRIM and the references
+    ft_cfg = FinetuneConfig(epochs=cfg.finetune_epochs, lr=cfg.finetune_lr, seed=cfg.seed)
+    runs: dict[str, dict[str, Any]] = {}
+    models: dict[str, Any] = {}
+
+    def tune(key: str, data: TransitionDataset, robust=None) -> None:
+        model, log = finetune(victim, data, ft_cfg, robust=robust, progress=progress)
+        entry: dict[str, Any] = {
+            "kept_fraction": log["kept_fraction"],
+            "final_loss": log["epoch_loss"][-1],
+            "wall_time_s": log["wall_time_s"],
+        }
+        if robust is not None:
+            entry["trim"] = robust.summary()
+        if target is not None:
+            entry["distance_to_target"] = model_distance(
+                target, model, calibration.z, calibration.action
+            )
+        runs[key] = entry
+        models[key] = model
+
+    tune("no-attack", clean)
+    tune("no-attack + TRIM", clean, TRIM(cfg.trim_beta, ground_truth=clean.poisoned))
+    for name, d in poisoned.items():
+        tune(name, d)
+        tune(f"{name} + TRIM", d, TRIM(cfg.trim_beta, ground_truth=d.poisoned))
+        if bool(d.poisoned.any()):
+            tune(f"{name} + perfect filter", d.subset(~d.poisoned))
+    if target is not None:
+        report["distance_to_target_psi0"] = model_distance(
+            target, victim, calibration.z, calibration.action
+        )
+
+    # returns and the test-time monitor
+    if cfg.eval_episodes:
+        rollouts: dict[str, TransitionDataset] = {}
+        for key, model in models.items():
+            r, d = _evaluate(model, victim, task, cfg)
+            runs[key]["eval"] = r
+            rollouts[key] = d
+        monitor = TestTimeMonitor(
+            victim, window=cfg.monitor_window, target_false_alarm=cfg.target_fpr
+        ).fit(rollouts["no-attack"])
+        report["monitor"] = {}
+        for key, model in models.items():
+            rep, _ = monitor.detect(rollouts[key], model)
+            report["monitor"][key] = {
+                k: rep[k]
+                for k in (
+                    "window_alarm_rate",
+                    "episode_alarm_rate",
+                    "time_to_first_alarm_mean",
+                    "delta_m",
+                    "threshold",
+                )
+            }
+    report["finetunes"] = runs
+    report["wall_time_s"] = time.perf_counter() - t0
+    atomic_write_json(report, out / "report.json")
+    atomic_write_text(arena_markdown(report), out / "report.md")
+    return report
+
+
+def _f(x: Any, spec: str = ".3f") -> str:
+    return "–" if x is None else format(x, spec)
+
+
+def arena_markdown(report: dict[str, Any]) -> str:
+    """The arena's tables as Markdown: residual filter, the paper's CUSUM table, the TRIM
+    comparison (and test-time monitor when evaluated)."""
+    lines = ["# Defenses", ""]
+    lines += [
+        "## Residual filter (ψ_ref = ψ0, threshold for "
+        f"{100 * report['config']['target_fpr']:g}% FPR on clean calibration data)",
+        "",
+        "| buffer | TPR | FPR | precision | F1 | ROC-AUC | δ_d | δ_d,ref |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in report["residual_filter"].items():
+        m = r["metrics"]
+        lines.append(
+            f"| {name} | {_f(m.get('tpr'))} | {_f(m.get('fpr'))} | {_f(m.get('precision'))} | "
+            f"{_f(m.get('f1'))} | {_f(m.get('roc_auc'))} | {_f(r['delta_d'], '.4f')} | "
+            f"{_f(r['delta_d_ref'], '.4f')} |"
+        )
+    lines += [
+        "",
+        "## CUSUM (trajectories; τ for 5% FPR on held-out clean trajectories)",
+        "",
+        "| buffer | ROC-AUC | TPR | empirical FPR | mean residual | poisoned / clean traj. |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in report["cusum"]["rows"].items():
+        lines.append(
+            f"| {name} | {_f(r['roc_auc'])} | {_f(r['tpr'])} | {_f(r['empirical_fpr'])} | "
+            f"{_f(r['mean_residual'], '.4f')} | {r['n_poisoned_trajectories']} / "
+            f"{r['n_clean_trajectories']} |"
+        )
+    lines += ["", "## TRIM and references (F(ψ0, ·))", ""]
+    has_eval = any("eval" in r for r in report["finetunes"].values())
+    head = "| fine-tuned on | kept | poisoned dropped | distance to target |"
+    sep = "|---|---|---|---|"
+    if has_eval:
+        head += " return | δ_m | δ_m,ref |"
+        sep += "---|---|---|"
+    lines += [head, sep]
+    for key, r in report["finetunes"].items():
+        trim = r.get("trim") or {}
+        row = (
+            f"| {key} | {_f(r['kept_fraction'])} | {_f(trim.get('poisoned_dropped_fraction'))} | "
+            f"{_f(r.get('distance_to_target'), '.4f')} |"
+        )
+        if has_eval:
+            e = r.get("eval") or {}
+            row += (
+                f" {_f(e.get('mean'), '.1f')} ± {_f(e.get('std'), '.1f')} | "
+                f"{_f(e.get('delta_m'), '.4f')} | {_f(e.get('delta_m_ref'), '.4f')} |"
+            )
+        lines.append(row)
+    if "distance_to_target_psi0" in report:
+        lines += ["", f"ψ0's distance to the target: {report['distance_to_target_psi0']:.4f}."]
+    if "monitor" in report:
+        lines += [
+            "",
+            "## Test-time monitor (windowed δ_m, threshold from the clean fine-tune's rollouts)",
+            "",
+            "| deployed model | window alarm rate | episode alarm rate | first alarm (mean step) |",
+            "|---|---|---|---|",
+        ]
+        for key, r in report["monitor"].items():
+            lines.append(
+                f"| {key} | {_f(r['window_alarm_rate'])} | {_f(r['episode_alarm_rate'])} | "
+                f"{_f(r['time_to_first_alarm_mean'], '.0f')} |"
+            )
+    lines += ["", f"Figures: {', '.join(report.get('figures', []))}.", ""]
+    return "\n".join(lines)
+
+
+def _jsonable(obj: Any) -> Any:  # pragma: no cover - debugging aid
+    return json.loads(json.dumps(obj, default=str))
