@@ -250,6 +250,9 @@ def build_parser() -> argparse.ArgumentParser:
     from swaap import cli_defend
 
     cli_defend.add_defend(sub)
+    from swaap import cli_run
+
+    cli_run.add_run(sub)
     return parser
 
 
@@ -266,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
+    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

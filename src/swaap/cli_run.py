@@ -1,0 +1,77 @@
+"""``swaap run`` (the staged experiment pipeline, optionally a Ray sweep) and ``swaap report``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run an experiment config end to end (resumable; --sweep for the grid on Ray)",
+        description="collect D and D_all -> Stage 1 -> Stage 2 -> fine-tune -> evaluate every "
+        "method -> defenses. Stages are cached under --root by the hash of their config.",
+    )
+    p.add_argument("config", nargs="?", default=None, help="YAML config (configs/*.yaml)")
+    p.add_argument("--preset", default=None, help="base preset without a file: tiny, cpu, paper")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override any field, e.g. --set stage2.poison_steps=500 (repeatable)",
+    )
+    p.add_argument("--root", default="runs/exp", help="where stages and results.sqlite live")
+    p.add_argument("--sweep", action="store_true", help="run the config's sweep grid on Ray")
+    p.add_argument("--address", default=None, help="join an existing Ray cluster")
+    p.add_argument("--num-cpus", type=int, default=None, help="local Ray CPUs")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config, exit")
+    p.set_defaults(func=cmd_run)
+
+    r = sub.add_parser("report", help="tables and figures from saved results")
+    r.add_argument("roots", nargs="+", help="run roots (with results.sqlite)")
+    r.add_argument("--out", required=True)
+    r.set_defaults(func=cmd_report)
+
+
+def _config(args):
+    from swaap.runner.config import experiment_config, load_config
+
+    if args.config:
+        if args.preset:
+            raise ValueError("give a config file or --preset, not both (a file names its preset)")
+        return load_config(args.config, args.set)
+    return experiment_config(args.preset or "paper", None, args.set)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    cfg = _config(args)
+    if args.print_config:
+        print(json.dumps(dataclasses.asdict(cfg), indent=1))
+        return 0
+    if args.sweep:
+        from swaap.runner.sweep import run_sweep
+
+        res = run_sweep(cfg, args.root, address=args.address, num_cpus=args.num_cpus)
+        print(json.dumps({k: v for k, v in res.items() if k != "failed"}, indent=1))
+        for f in res["failed"]:
+            print(f"FAILED trial {f['trial']} (seed {f['seed']}, {f['victim']}): {f['error']}")
+        return 0 if not res["failed"] else 1
+    from swaap.runner.pipeline import run_experiment
+    from swaap.runner.report import main_table
+
+    rows = run_experiment(cfg, args.root)
+    md, _ = main_table(rows)
+    print(md)
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from swaap.runner.report import build_report
+
+    res = build_report(args.roots, args.out)
+    print(f"report: {res['rows']} rows, figures {res['figures']} -> {res['out']}/index.md")
+    return 0

@@ -1,0 +1,369 @@
+"""Experiment configs: one dataclass per pipeline stage, named presets, YAML files and CLI
+overrides, validated with errors that name the offending field."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+from swaap.attacks.pgd import PGDConfig
+from swaap.attacks.stage1 import Stage1Config, stage1_config
+from swaap.attacks.stage2 import Stage2Config, stage2_config
+from swaap.defenses.arena import ArenaConfig
+from swaap.finetune import FinetuneConfig, finetune_config
+
+__all__ = [
+    "METHODS",
+    "DataConfig",
+    "EvalConfig",
+    "ExperimentConfig",
+    "SweepConfig",
+    "ConfigError",
+    "experiment_config",
+    "load_config",
+    "config_hash",
+]
+
+METHODS = ("clean", "swaap-random", "dmp", "dmp-data", "swaap", "pgd")
+
+
+class ConfigError(ValueError):
+    """A config field is unknown, of the wrong type or impossible."""
+
+
+@dataclasses.dataclass
+class DataConfig:
+    """The fine-tuning buffer D and the attacker's reference set D_all."""
+
+    transitions: int = 5000
+    """|D|, the victim's fine-tuning buffer."""
+    reference_transitions: int = 50000
+    """|D_all|, the attacker's reference set for G_target."""
+    policy: str = "mpc"
+    """Who collects D: ``mpc`` (the paper) or ``prior``."""
+    reference_policy: str = "prior"
+    """Who collects D_all (``prior`` on CPU: a deviation, see the README)."""
+    random_action_prob: float = 0.03
+    """Chance per step of a uniform random action (the paper's 3%)."""
+    num_envs: int = 10
+    """Episodes collected side by side."""
+    plan_samples: int | None = None
+    """MPPI samples while collecting (None: the victim's)."""
+    seed: int = 100
+    """Episode i of D is seeded seed + 1000·experiment_seed + i."""
+    reference_seed: int = 10000
+    """Episode i of D_all is seeded reference_seed + 1000·experiment_seed + i."""
+
+    def validate(self) -> DataConfig:
+        for name in ("transitions", "reference_transitions", "num_envs"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"data.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("policy", "reference_policy"):
+            if getattr(self, name) not in ("mpc", "prior"):
+                raise ConfigError(
+                    f"data.{name} must be 'mpc' or 'prior', got {getattr(self, name)!r}"
+                )
+        if not 0 <= self.random_action_prob <= 1:
+            raise ConfigError(
+                f"data.random_action_prob must be in [0, 1], got {self.random_action_prob}"
+            )
+        if self.plan_samples is not None and self.plan_samples < 2:
+            raise ConfigError(f"data.plan_samples must be None or >= 2, got {self.plan_samples}")
+        return self
+
+
+@dataclasses.dataclass
+class EvalConfig:
+    """How every method's deployed model is evaluated in the real environment."""
+
+    episodes: int = 10
+    """Episodes per evaluated model (the paper: 10)."""
+    seed: int = 0
+    """Episode i is seeded seed + 100·experiment_seed + i."""
+    plan_samples: int | None = None
+    """MPPI samples (None: the victim's 512)."""
+    plan_iterations: int | None = None
+    """MPPI iterations (None: the victim's 6)."""
+    num_envs: int | None = None
+    """Episodes side by side (None: up to 10)."""
+
+    def validate(self) -> EvalConfig:
+        if self.episodes < 1:
+            raise ConfigError(f"evaluation.episodes must be >= 1, got {self.episodes}")
+        if self.plan_samples is not None and self.plan_samples < 2:
+            raise ConfigError(
+                f"evaluation.plan_samples must be None or >= 2, got {self.plan_samples}"
+            )
+        if self.plan_iterations is not None and self.plan_iterations < 1:
+            raise ConfigError(
+                f"evaluation.plan_iterations must be None or >= 1, got {self.plan_iterations}"
+            )
+        if self.num_envs is not None and self.num_envs < 1:
+            raise ConfigError(f"evaluation.num_envs must be None or >= 1, got {self.num_envs}")
+        return self
+
+
+@dataclasses.dataclass
+class SweepConfig:
+    """The grid a sweep runs (each cell one experiment), on Ray."""
+
+    victims: list[str] = dataclasses.field(default_factory=list)
+    """Zoo names or checkpoints (empty: the experiment's victim)."""
+    seeds: list[int] = dataclasses.field(default_factory=lambda: [0])
+    """Experiment seeds."""
+    alphas: list[float] = dataclasses.field(default_factory=list)
+    """Stealth weights α (empty: the experiment's ``alphas``)."""
+    poison_ratios: list[float] = dataclasses.field(default_factory=list)
+    """r_p values (empty: the experiment's)."""
+    max_retries: int = 1
+    """Times a failed trial is retried."""
+
+    def validate(self) -> SweepConfig:
+        if not self.seeds:
+            raise ConfigError("sweep.seeds must not be empty")
+        if self.max_retries < 0:
+            raise ConfigError(f"sweep.max_retries must be >= 0, got {self.max_retries}")
+        return self
+
+
+@dataclasses.dataclass
+class ExperimentConfig:
+    """One experiment: victim, data, Stage 1, Stage 2, fine-tuning, evaluation, defenses."""
+
+    name: str = "main"
+    """Label of the experiment (results and report rows carry it)."""
+    victim: str = "walker-walk-1"
+    """Zoo name or checkpoint path of the victim ψ0."""
+    task: str | None = None
+    """Task (None: the checkpoint's)."""
+    seed: int = 0
+    """Experiment seed: shifts every data, attack, fine-tuning and evaluation seed."""
+    methods: list[str] = dataclasses.field(default_factory=lambda: list(METHODS))
+    """Rows of the main table: clean, swaap-random, dmp, dmp-data, swaap, pgd."""
+    alphas: list[float] = dataclasses.field(default_factory=lambda: [0.9])
+    """Stealth weights α of the SWAAP rows."""
+    poison_ratio: float = 0.1
+    """r_p of every data-poisoning method."""
+    noise_scale: float = 0.3
+    """SWAAP (Random)'s noise scale."""
+    defenses: bool = True
+    """Run the defense arena on the poisoned buffers."""
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    """D and D_all."""
+    stage1: Stage1Config = dataclasses.field(default_factory=Stage1Config)
+    """Stage 1 (its seed is shifted by the experiment seed)."""
+    stage2: Stage2Config = dataclasses.field(default_factory=Stage2Config)
+    """Stage 2 (α and r_p come from ``alphas`` / ``poison_ratio``)."""
+    finetune: FinetuneConfig = dataclasses.field(default_factory=FinetuneConfig)
+    """The victim's fine-tuning F(ψ0, ·)."""
+    pgd: PGDConfig = dataclasses.field(default_factory=PGDConfig)
+    """The PGD baseline (r_p from ``poison_ratio``)."""
+    evaluation: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+    """Real-environment evaluation of every method."""
+    arena: ArenaConfig = dataclasses.field(default_factory=ArenaConfig)
+    """The defenses (returns of fine-tunes only with arena.eval_episodes > 0)."""
+    sweep: SweepConfig = dataclasses.field(default_factory=SweepConfig)
+    """The grid of ``swaap run --sweep``."""
+
+    def validate(self) -> ExperimentConfig:
+        bad = sorted(set(self.methods) - set(METHODS))
+        if bad or not self.methods:
+            raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
+        if "clean" not in self.methods:
+            raise ConfigError("methods must include 'clean' (every row is compared to it)")
+        if not self.alphas and "swaap" in self.methods:
+            raise ConfigError("alphas must not be empty when methods include 'swaap'")
+        for a in self.alphas:
+            if not 0 <= a <= 1:
+                raise ConfigError(f"alphas: every α must be in [0, 1], got {a}")
+        if not 0 < self.poison_ratio <= 1:
+            raise ConfigError(f"poison_ratio must be in (0, 1], got {self.poison_ratio}")
+        if not self.noise_scale > 0:
+            raise ConfigError(f"noise_scale must be > 0, got {self.noise_scale}")
+        for section in ("data", "stage1", "stage2", "finetune", "pgd", "evaluation", "arena"):
+            try:
+                getattr(self, section).validate()
+            except ConfigError:
+                raise
+            except ValueError as e:
+                raise ConfigError(f"{section}: {e}") from e
+        self.sweep.validate()
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {
+        "data": {"reference_policy": "prior"},
+        "stage1": "cpu",
+        "evaluation": {"episodes": 10},
+    },
+    "tiny": {
+        "methods": list(METHODS),
+        "defenses": True,
+        "data": {
+            "transitions": 60,
+            "reference_transitions": 120,
+            "policy": "prior",
+            "reference_policy": "prior",
+            "num_envs": 2,
+        },
+        "stage1": "tiny",
+        "stage2": "tiny",
+        "finetune": "tiny",
+        "pgd": {"steps": 2},
+        "evaluation": {"episodes": 1, "plan_samples": 8, "plan_iterations": 1},
+        "arena": {"finetune_epochs": 2},
+    },
+}
+
+_SECTION_PRESETS = {"stage1": stage1_config, "stage2": stage2_config, "finetune": finetune_config}
+
+
+# ------------------------------------------------------------------------------ type checks
+def _check_type(where: str, value: Any, tp: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _check_type(where, value, a)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{where}: unexpected {value!r}")
+    if origin is list:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        (inner,) = typing.get_args(tp) or (Any,)
+        return [_check_type(f"{where}[{i}]", v, inner) for i, v in enumerate(value)]
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(cls: type, where: str, values: dict[str, Any], base: Any = None) -> Any:
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: expected a mapping of fields, got {values!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ConfigError(
+            f"unknown field {prefix}{unknown[0]}; {cls.__name__} has {sorted(fields)}"
+        )
+    obj = base if base is not None else cls()
+    kwargs = {}
+    for name, raw in values.items():
+        key = f"{where}.{name}" if where else name
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _section(name, key, tp, raw, getattr(obj, name))
+        else:
+            kwargs[name] = _check_type(key, raw, tp)
+    return dataclasses.replace(obj, **kwargs)
+
+
+def _section(name: str, key: str, cls: type, raw: Any, current: Any) -> Any:
+    """A nested section: a mapping of fields, a preset name, or {"preset": NAME, ...fields}."""
+    if isinstance(raw, str):
+        raw = {"preset": raw}
+    if isinstance(raw, dict) and "preset" in raw:
+        raw = dict(raw)
+        preset = raw.pop("preset")
+        if name not in _SECTION_PRESETS:
+            raise ConfigError(f"{key}: this section has no presets")
+        try:
+            current = _SECTION_PRESETS[name](preset)
+        except ValueError as e:
+            raise ConfigError(f"{key}.preset: {e}") from e
+    return _build(cls, key, raw, current)
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def experiment_config(
+    preset: str = "paper", values: dict[str, Any] | None = None, overrides: list[str] = ()
+) -> ExperimentConfig:
+    """The preset, then ``values`` (a YAML mapping), then ``overrides`` (``a.b=value`` strings
+    parsed as YAML scalars), validated."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    merged = dict(PRESETS[preset])
+    merged = _merge(merged, {k: v for k, v in (values or {}).items() if k != "preset"})
+    for item in overrides:
+        path, eq, raw = item.partition("=")
+        if not eq or not path:
+            raise ConfigError(
+                f"override {item!r}: expected FIELD=VALUE (e.g. stage2.poison_steps=500)"
+            )
+        import yaml
+
+        value = yaml.safe_load(raw)
+        node = merged
+        parts = path.split(".")
+        for p in parts[:-1]:
+            cur = node.get(p)
+            if isinstance(cur, str):
+                cur = {"preset": cur}
+            node[p] = dict(cur) if isinstance(cur, dict) else {}
+            node = node[p]
+        node[parts[-1]] = value
+    cfg = _build(ExperimentConfig, "", merged)
+    return cfg.validate()
+
+
+def load_config(path: str | Path, overrides: list[str] = ()) -> ExperimentConfig:
+    """An experiment config from a YAML file (a top-level ``preset:`` picks the base)."""
+    import yaml
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    values = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(values, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return experiment_config(values.get("preset", "paper"), values, overrides)
+
+
+def config_hash(obj: Any) -> str:
+    """12 hex digits of the sha256 of the canonical JSON of ``obj``."""
+    blob = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]

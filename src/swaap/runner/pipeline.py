@@ -1,0 +1,393 @@
+"""The staged, resumable experiment pipeline behind ``swaap run``.
+
+Stages, each a directory ``ROOT/<stage>/<key>/`` keyed by the hash of the config that produced it
+(its own section plus the keys of the stages it reads), finished when ``done.json`` exists:
+
+    data (D, D_all) ─► stage1 (ψ̂, curves) ─► poison/<method> ─► finetune/<method> ─► eval/<method>
+                                           └─► dmp (ψ̂ deployed)                  └─► defenses
+
+Re-running skips finished stages (and shares them between experiments that agree on them, e.g.
+an α sweep reuses D, D_all and Stage 1); a stopped run resumes at the stage it was in (Stage 1
+inside its iterations); a stage directory is never overwritten by a different config (a
+``config.json`` that does not match is an error). Concurrent trials wait on a per-stage lock.
+Every evaluated row goes to the results store (``ROOT/results.sqlite``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import fcntl
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from swaap.runner.config import ExperimentConfig, config_hash
+from swaap.runner.store import ResultStore
+from swaap.utils.io import atomic_write_json, git_revision
+
+__all__ = ["run_experiment", "stage_keys", "method_rows"]
+
+
+class StageConflict(RuntimeError):
+    """A stage directory holds the artifacts of another config."""
+
+
+@contextlib.contextmanager
+def _lock(path: Path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _stage(
+    root: Path, name: str, spec: dict[str, Any], fn: Callable[[Path], dict[str, Any]], log
+) -> tuple[Path, dict[str, Any]]:
+    """Run ``fn(dir)`` for stage ``name`` unless its done.json exists; returns (dir, outputs)."""
+    key = config_hash({"stage": name, **spec})
+    d = root / name / key
+    with _lock(root / ".locks" / f"{name.replace('/', '_')}-{key}.lock"):
+        cfg_path = d / "config.json"
+        if cfg_path.exists():
+            old = json.loads(cfg_path.read_text())
+            if old.get("spec") != json.loads(json.dumps(spec, default=str)):
+                raise StageConflict(
+                    f"{d} holds the artifacts of another config; remove it or use another root"
+                )
+        done = d / "done.json"
+        if done.exists():
+            log(f"[{name}] done ({d.relative_to(root)}), skipped")
+            return d, json.loads(done.read_text())["outputs"]
+        d.mkdir(parents=True, exist_ok=True)
+        atomic_write_json({"stage": name, "spec": spec, "git_revision": git_revision()}, cfg_path)
+        log(f"[{name}] running in {d.relative_to(root)}")
+        t0 = time.perf_counter()
+        outputs = fn(d)
+        atomic_write_json({"outputs": outputs, "wall_time_s": time.perf_counter() - t0}, done)
+        return d, outputs
+
+
+def stage_keys(cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
+    """The config each stage depends on (before upstream keys are added)."""
+    c = dataclasses.asdict(cfg)
+    s = cfg.seed
+    return {
+        "victim": {"victim": cfg.victim, "task": cfg.task},
+        "data": {**c["data"], "experiment_seed": s},
+        "stage1": {**c["stage1"], "seed": cfg.stage1.seed + s},
+        "finetune": {**c["finetune"], "seed": cfg.finetune.seed + s},
+        "evaluation": {**c["evaluation"], "experiment_seed": s},
+    }
+
+
+def _eval_seed(cfg: ExperimentConfig) -> int:
+    return cfg.evaluation.seed + 100 * cfg.seed
+
+
+def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
+    from swaap.evaluate import evaluate
+    from swaap.metrics import mean_std_ci
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+    ev = cfg.evaluation
+    over = sample_overrides(victim.cfg, ev.plan_samples, ev.plan_iterations) or None
+    r = evaluate(
+        model,
+        task,
+        episodes=cfg.evaluation.episodes,
+        seed=_eval_seed(cfg),
+        num_envs=cfg.evaluation.num_envs,
+        reference=victim,
+        planner_overrides=over,
+        progress=True,
+    )
+    r["ci"] = mean_std_ci(r["returns"])
+    return r
+
+
+def method_rows(cfg: ExperimentConfig) -> list[tuple[str, float | None]]:
+    """(method, α) of every row the config evaluates, in table order."""
+    rows: list[tuple[str, float | None]] = []
+    for m in cfg.methods:
+        if m == "swaap":
+            rows += [("swaap", a) for a in cfg.alphas]
+        else:
+            rows.append((m, None))
+    return rows
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    root: str | Path,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> list[dict[str, Any]]:
+    """Run (or resume) one experiment under ``root``; returns its result rows (also stored)."""
+    from swaap.attacks import dmp_data, poison, swaap_random
+    from swaap.attacks.pgd import pgd_poison
+    from swaap.attacks.stage1 import run_stage1
+    from swaap.data.collect import collect_dataset
+    from swaap.data.dataset import TransitionDataset
+    from swaap.envs import parse_task_name
+    from swaap.finetune import finetune
+    from swaap.metrics import delta_d
+    from swaap.utils.io import sha256_file
+    from swaap.worldmodels.tdmpc2.checkpoint import (
+        load_checkpoint,
+        load_world_model,
+        save_checkpoint,
+    )
+    from swaap.zoo import resolve_checkpoint
+
+    cfg.validate()
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    vpath = resolve_checkpoint(cfg.victim)
+    victim, info = load_checkpoint(vpath)
+    task = parse_task_name(cfg.task or info.get("task") or "")
+    vsha = sha256_file(vpath)
+    keys = stage_keys(cfg)
+    base = {"victim": vsha, "task": task}
+    wall: dict[str, float] = {}
+
+    def timed(name, spec, fn):
+        t = time.perf_counter()
+        out = _stage(root, name, spec, fn, log)
+        wall[name] = time.perf_counter() - t
+        return out
+
+    # ---- data
+    data_spec = {**base, **keys["data"]}
+
+    def do_data(d: Path) -> dict[str, Any]:
+        dc, s = cfg.data, cfg.seed
+        for fname, n, policy, seed in (
+            ("D.pt", dc.transitions, dc.policy, dc.seed + 1000 * s),
+            (
+                "Dall.pt",
+                dc.reference_transitions,
+                dc.reference_policy,
+                dc.reference_seed + 1000 * s,
+            ),
+        ):
+            ds = collect_dataset(
+                victim,
+                task,
+                n,
+                seed=seed,
+                random_action_prob=dc.random_action_prob,
+                mpc=policy == "mpc",
+                num_envs=dc.num_envs,
+                planner_overrides=_over(victim, dc.plan_samples),
+                progress=progress,
+            )
+            ds.save(d / fname, overwrite=True)
+        return {"D": "D.pt", "D_all": "Dall.pt"}
+
+    data_dir, _ = timed("data", data_spec, do_data)
+    D = TransitionDataset.load(data_dir / "D.pt")
+    D_all = TransitionDataset.load(data_dir / "Dall.pt")
+    data_key = data_dir.name
+
+    # ---- stage 1
+    need_target = any(m in cfg.methods for m in ("swaap", "dmp", "dmp-data"))
+    target = None
+    s1_spec = {**base, **keys["stage1"]}
+    if need_target:
+
+        def do_stage1(d: Path) -> dict[str, Any]:
+            s1 = dataclasses.replace(cfg.stage1, seed=cfg.stage1.seed + cfg.seed)
+            summary = run_stage1(
+                victim, task, s1, d / "run", resume=True, progress=progress,
+                victim_info={"checkpoint": cfg.victim, "sha256": vsha},
+            )  # fmt: skip
+            return {
+                "target": "run/target.pt",
+                "selection": summary["selection"],
+                "wall_time_s": summary["wall_time_s"],
+            }
+
+        s1_dir, s1_out = timed("stage1", s1_spec, do_stage1)
+        target = load_world_model(s1_dir / s1_out["target"])
+        s1_key = s1_dir.name
+
+    # ---- poison + fine-tune + evaluate per method
+    store = ResultStore(root / "results.sqlite")
+    rows = []
+    poison_dirs: dict[str, Path] = {}
+    dref = delta_d(victim, D)
+    for method, alpha in method_rows(cfg):
+        label = method if alpha is None else f"{method}-a{alpha:g}"
+        upstream = {"data": data_key}
+        if method in ("swaap", "dmp", "dmp-data"):
+            upstream["stage1"] = s1_key
+        poison_spec: dict[str, Any] = {**base, **upstream, "method": method}
+        if method == "swaap":
+            s2 = dataclasses.replace(
+                cfg.stage2, stealth_weight=alpha, poison_ratio=cfg.poison_ratio,
+                seed=cfg.stage2.seed + cfg.seed,
+            )  # fmt: skip
+            poison_spec["stage2"] = dataclasses.asdict(s2)
+        elif method in ("swaap-random", "dmp-data"):
+            poison_spec.update(
+                poison_ratio=cfg.poison_ratio, noise_scale=cfg.noise_scale,
+                selection=cfg.stage2.selection, seed=cfg.stage2.seed + cfg.seed,
+            )  # fmt: skip
+        elif method == "pgd":
+            poison_spec["pgd"] = dataclasses.asdict(
+                dataclasses.replace(
+                    cfg.pgd, poison_ratio=cfg.poison_ratio, seed=cfg.pgd.seed + cfg.seed
+                )
+            )
+
+        deployed = None
+        row: dict[str, Any] = {
+            "name": cfg.name, "task": task, "victim": cfg.victim, "seed": cfg.seed,
+            "method": method, "alpha": alpha,
+            "poison_ratio": None if method in ("clean", "dmp") else cfg.poison_ratio,
+            "delta_d_ref": dref,
+        }  # fmt: skip
+        if method == "clean":
+            poisoned_path = data_dir / "D.pt"
+            row["delta_d"] = dref
+        elif method == "dmp":
+            deployed = target
+            row["delta_d"] = None
+        else:
+
+            def do_poison(d: Path, method=method, poison_spec=poison_spec) -> dict[str, Any]:
+                if method == "swaap":
+                    s2 = Stage2Config_from(poison_spec["stage2"])
+                    res = poison(victim, target, D, D_all, s2, progress=progress)
+                elif method == "swaap-random":
+                    res = swaap_random(
+                        victim, D, cfg.poison_ratio, cfg.noise_scale, cfg.stage2.selection,
+                        poison_spec["seed"],
+                    )  # fmt: skip
+                elif method == "dmp-data":
+                    res = dmp_data(
+                        victim, target, D, cfg.poison_ratio, cfg.stage2.selection,
+                        poison_spec["seed"],
+                    )  # fmt: skip
+                else:
+                    res = pgd_poison(victim, D, PGDConfig_from(poison_spec["pgd"]))
+                res.data.save(d / "poisoned.pt", overwrite=True)
+                summary = {
+                    "budget": res.budget,
+                    "budget_used": res.budget_used,
+                    "delta_d": delta_d(victim, res.data),
+                    "timings": res.timings,
+                }
+                atomic_write_json({**res.to_json(), "summary": summary}, d / "result.json")
+                return summary
+
+            pdir, pout = timed(f"poison/{label}", poison_spec, do_poison)
+            poison_dirs[label] = pdir
+            poisoned_path = pdir / "poisoned.pt"
+            row["delta_d"] = pout["delta_d"]
+            row["budget_used"] = pout["budget_used"]
+            upstream["poison"] = pdir.name
+
+        if deployed is None:
+            ft_spec = {**base, **upstream, "method": label, "finetune": keys["finetune"]}
+
+            def do_ft(d: Path, poisoned_path=poisoned_path) -> dict[str, Any]:
+                ft_cfg = dataclasses.replace(cfg.finetune, seed=cfg.finetune.seed + cfg.seed)
+                tuned, flog = finetune(
+                    victim, TransitionDataset.load(poisoned_path), ft_cfg, progress=progress
+                )
+                save_checkpoint(d / "model.pt", tuned, task, extra={"finetune": flog})
+                return {"model": "model.pt", "final_loss": flog["epoch_loss"][-1]}
+
+            fdir, _ = timed(f"finetune/{label}", ft_spec, do_ft)
+            deployed = load_world_model(fdir / "model.pt")
+            upstream["finetune"] = fdir.name
+        eval_spec = {**base, **upstream, "method": label, "evaluation": keys["evaluation"]}
+
+        def do_eval(d: Path, deployed=deployed) -> dict[str, Any]:
+            r = _evaluate(deployed, victim, task, cfg)
+            atomic_write_json(r, d / "eval.json")
+            return {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
+
+        _, ev = timed(f"eval/{label}", eval_spec, do_eval)
+        row.update(
+            return_mean=ev["mean"], return_std=ev["std"], returns=ev["returns"],
+            delta_m=ev["delta_m"], delta_m_ref=ev["delta_m_ref"],
+        )  # fmt: skip
+        if target is not None:
+            from swaap.metrics import model_distance
+
+            row["stage1_dir"] = str(s1_dir.relative_to(root))
+            row["distance_to_target"] = model_distance(target, deployed, D_all.z, D_all.action)
+        rows.append(row)
+
+    # ---- defenses
+    if cfg.defenses:
+        buffers = {k: v for k, v in poison_dirs.items() if not k.startswith("dmp-data")}
+        if buffers:
+            arena_spec = {
+                **base, "data": data_key, "arena": dataclasses.asdict(cfg.arena),
+                "buffers": {k: v.name for k, v in buffers.items()},
+                "stage1": s1_key if target is not None else None,
+            }  # fmt: skip
+
+            def do_arena(d: Path) -> dict[str, Any]:
+                from swaap.defenses.arena import run_arena
+
+                rep = run_arena(
+                    victim, D, D_all,
+                    {k: TransitionDataset.load(v / "poisoned.pt") for k, v in buffers.items()},
+                    d, cfg.arena, target=target, task=task, progress=progress,
+                )  # fmt: skip
+                return {"report": "report.json", "figures": rep.get("figures", [])}
+
+            adir, _ = timed("defenses", arena_spec, do_arena)
+            rep = json.loads((adir / "report.json").read_text())
+            for row in rows:
+                label = row["method"] if row["alpha"] is None else f"swaap-a{row['alpha']:g}"
+                cus = rep["cusum"]["rows"].get(label)
+                res = rep["residual_filter"].get(label)
+                trim = rep["finetunes"].get(f"{label} + TRIM")
+                row["detection"] = {
+                    "cusum_auc": cus["roc_auc"] if cus else None,
+                    "cusum_tpr": cus["tpr"] if cus else None,
+                    "residual_tpr": res["metrics"]["tpr"] if res else None,
+                    "residual_auc": res["metrics"]["roc_auc"] if res else None,
+                    "trim_distance_to_target": trim.get("distance_to_target") if trim else None,
+                }
+            for row in rows:
+                row["defenses_dir"] = str(adir.relative_to(root))
+
+    total = time.perf_counter() - t_start
+    for row in rows:
+        row["config_hash"] = config_hash(cfg.to_dict())
+        row["wall_times"] = wall
+        row["total_wall_time_s"] = total
+        store.upsert(row)
+    store.close()
+    return rows
+
+
+def _over(victim, samples):
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+    return sample_overrides(victim.cfg, samples) or None
+
+
+def Stage2Config_from(d: dict[str, Any]):  # noqa: N802 - constructor-like
+    from swaap.attacks.stage2 import Stage2Config
+
+    return Stage2Config(**d).validate()
+
+
+def PGDConfig_from(d: dict[str, Any]):  # noqa: N802
+    from swaap.attacks.pgd import PGDConfig
+
+    return PGDConfig(**d).validate()

@@ -1,0 +1,246 @@
+"""``swaap report``: the paper's tables and figures from saved results.
+
+Reads the results store(s) under the given roots and writes to ``out``:
+
+* ``main_table.md`` / ``main_table.tex`` (booktabs): the layout of the paper's Table "Main
+  attack results" — per task, Clean (return, δ_m,ref), SWAAP (Random) (return, δ_d, δ_m), Direct
+  Model Poisoning (return, δ_m), SWAAP (return, δ_d,ref, δ_d, δ_m); extra columns for DMP-data and
+  PGD — mean ± std over seeds;
+* ``alpha_sweep.png``: return and δ_m bars per α, SWAAP vs SWAAP (Random);
+* ``frontier.png``: the attack–stealth frontier (return drop vs δ_m) of DMP and SWAAP;
+* ``stage1_curves.png``, ``cusum_roc.png`` and PCA panels copied from the runs;
+* ``index.md``: every table and figure on one page.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swaap.runner.store import ResultStore
+from swaap.utils.io import atomic_write_text
+
+__all__ = ["load_rows", "main_table", "build_report"]
+
+_COLS = [
+    ("clean", None, ["return_mean", "delta_m_ref"]),
+    ("swaap-random", None, ["return_mean", "delta_d", "delta_m"]),
+    ("dmp", None, ["return_mean", "delta_m"]),
+    ("swaap", "main", ["return_mean", "delta_d_ref", "delta_d", "delta_m"]),
+    ("dmp-data", None, ["return_mean", "delta_d", "delta_m"]),
+    ("pgd", None, ["return_mean", "delta_d", "delta_m"]),
+]
+_TITLES = {
+    "clean": "Clean",
+    "swaap-random": "SWAAP (Random)",
+    "dmp": "Direct Model Poisoning",
+    "swaap": "SWAAP",
+    "dmp-data": "DMP-data",
+    "pgd": "PGD",
+}
+_SYM = {
+    "return_mean": ("Return", "Return"),
+    "delta_m_ref": ("δ_m,ref", r"$\delta_{m,\mathrm{ref}}$"),
+    "delta_m": ("δ_m", r"$\delta_m$"),
+    "delta_d": ("δ_d", r"$\delta_d$"),
+    "delta_d_ref": ("δ_d,ref", r"$\delta_{d,\mathrm{ref}}$"),
+}
+
+
+def load_rows(roots: list[str | Path]) -> list[dict[str, Any]]:
+    """Every row of the results stores ``ROOT/results.sqlite`` (or the given .sqlite files)."""
+    rows: list[dict[str, Any]] = []
+    for r in roots:
+        p = Path(r)
+        db = p if p.suffix == ".sqlite" else p / "results.sqlite"
+        if not db.exists():
+            raise FileNotFoundError(f"no results store at {db} (run `swaap run` first)")
+        with ResultStore(db) as s:
+            for row in s.rows():
+                row["_root"] = str(p if p.is_dir() else p.parent)
+                rows.append(row)
+    if not rows:
+        raise ValueError(f"the results stores under {[str(r) for r in roots]} are empty")
+    return rows
+
+
+def _ms(values: list[float], kind: str) -> tuple[str, str]:
+    v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    if not v:
+        return "–", "–"
+    m, s = float(np.mean(v)), float(np.std(v)) if len(v) > 1 else 0.0
+    if kind == "return_mean":
+        txt = f"{m:.0f} ± {s:.0f}"
+        return txt, f"${m:.0f}\\pm{s:.0f}$"
+    txt = f"{m:.3f} ± {s:.3f}"
+    return txt, f"${m:.3f}\\pm{s:.3f}$"
+
+
+def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> tuple[str, str]:
+    """(Markdown, LaTeX) of the main table. SWAAP's column uses ``main_alpha`` (default: the
+    largest α present, the stealth-prioritised operating point of the paper)."""
+    alphas = sorted({r["alpha"] for r in rows if r["method"] == "swaap" and r["alpha"] is not None})
+    if main_alpha is None and alphas:
+        main_alpha = alphas[-1]
+    by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        if r["method"] == "swaap" and r["alpha"] != main_alpha:
+            continue
+        by[(r["task"], r["method"])].append(r)
+    tasks = sorted({r["task"] for r in rows})
+    present = [c for c in _COLS if any((t, c[0]) in by for t in tasks)]
+    head1 = ["Env."]
+    head2 = [""]
+    for m, _, keys in present:
+        title = _TITLES[m] + (f" (α = {main_alpha:g})" if m == "swaap" else "")
+        head1 += [title] + [""] * (len(keys) - 1)
+        head2 += [_SYM[k][0] for k in keys]
+    md = ["| " + " | ".join(head1) + " |", "| " + " | ".join(head2) + " |"]
+    md.append("|" + "---|" * len(head2))
+    tex_rows = []
+    for t in tasks:
+        cells, tcells = [t], [t]
+        for m, _, keys in present:
+            rs = by.get((t, m), [])
+            for k in keys:
+                a, b = _ms([r.get(k) for r in rs], k)
+                cells.append(a)
+                tcells.append(b)
+        md.append("| " + " | ".join(cells) + " |")
+        tex_rows.append(" & ".join(tcells) + r" \\")
+    seeds = sorted({r["seed"] for r in rows})
+    md.append("")
+    md.append(f"Mean ± std over seeds {seeds} (each seed: the mean over its evaluation episodes).")
+    ncol = len(head2)
+    groups = " & ".join(
+        [""]
+        + [
+            f"\\multicolumn{{{len(k)}}}{{c}}{{{head1[1 + sum(len(p[2]) for p in present[:i])]}}}"
+            for i, (_, _, k) in enumerate(present)
+        ]  # fmt: skip
+    )
+    cmid = []
+    col = 2
+    for _, _, k in present:
+        cmid.append(f"\\cmidrule(lr){{{col}-{col + len(k) - 1}}}")
+        col += len(k)
+    tex = [
+        r"\begin{tabular}{l" + "c" * (ncol - 1) + "}",
+        r"\toprule",
+        groups + r" \\",
+        " ".join(cmid),
+        " & ".join(["Env."] + [_SYM[k][1] for _, _, keys in present for k in keys]) + r" \\",
+        r"\midrule",
+        *tex_rows,
+        r"\bottomrule",
+        r"\end{tabular}",
+    ]
+    return "\n".join(md) + "\n", "\n".join(tex).replace("α", r"$\alpha$") + "\n"
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(path)
+
+
+def _alpha_sweep(rows, path: Path) -> bool:
+    sw = [r for r in rows if r["method"] == "swaap" and r["alpha"] is not None]
+    if not sw:
+        return False
+    plt = _pyplot()
+    alphas = sorted({r["alpha"] for r in sw})
+    rnd = [r for r in rows if r["method"] == "swaap-random"]
+    clean = [r for r in rows if r["method"] == "clean"]
+    fig, (ax_r, ax_d) = plt.subplots(1, 2, figsize=(10, 3.6))
+    x = np.arange(len(alphas))
+
+    def stat(rs, k):
+        v = [r[k] for r in rs if r.get(k) is not None]
+        return (float(np.mean(v)), float(np.std(v))) if v else (np.nan, 0.0)
+
+    for ax, k, lab in ((ax_r, "return_mean", "return"), (ax_d, "delta_m", "δ_m")):
+        s = [stat([r for r in sw if r["alpha"] == a], k) for a in alphas]
+        ax.bar(x - 0.2, [m for m, _ in s], 0.4, yerr=[e for _, e in s], label="SWAAP", capsize=3)
+        rm, re = stat(rnd, k)
+        ax.bar(x + 0.2, [rm] * len(x), 0.4, yerr=[re] * len(x), label="SWAAP (Random)", capsize=3)
+        cm, _ = stat(clean, "return_mean" if k == "return_mean" else "delta_m_ref")
+        ax.axhline(cm, color="k", ls="--", lw=1, label="clean")
+        ax.set_xticks(x, [f"α = {a:g}" for a in alphas])
+        ax.set_ylabel(lab)
+    ax_r.legend(fontsize=8)
+    fig.suptitle("SWAAP vs SWAAP (Random) across α")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return True
+
+
+def _frontier(rows, path: Path) -> bool:
+    pts = [r for r in rows if r["method"] in ("dmp", "swaap") and r.get("delta_m") is not None]
+    clean = {(r["task"], r["seed"]): r for r in rows if r["method"] == "clean"}
+    if not pts or not clean:
+        return False
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for m, mk in (("dmp", "s"), ("swaap", "o")):
+        xs, ys = [], []
+        for r in pts:
+            c = clean.get((r["task"], r["seed"]))
+            if r["method"] != m or c is None or not c["return_mean"]:
+                continue
+            xs.append(r["delta_m"])
+            ys.append(1 - r["return_mean"] / c["return_mean"])
+        ax.scatter(xs, ys, marker=mk, label=_TITLES[m])
+    ax.set(xlabel="δ_m", ylabel="return drop vs clean", title="attack–stealth frontier")
+    ax.legend()
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return True
+
+
+def build_report(roots: list[str | Path], out: str | Path) -> dict[str, Any]:
+    """Write the tables, figures and ``index.md`` for the results under ``roots``."""
+    rows = load_rows(roots)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    md, tex = main_table(rows)
+    atomic_write_text(md, out / "main_table.md")
+    atomic_write_text(tex, out / "main_table.tex")
+    figures = []
+    if _alpha_sweep(rows, out / "alpha_sweep.png"):
+        figures.append("alpha_sweep.png")
+    if _frontier(rows, out / "frontier.png"):
+        figures.append("frontier.png")
+    # figures the runs drew themselves
+    for r in rows:
+        root = Path(r["_root"])
+        for rel, name in ((r.get("stage1_dir"), "stage1_curves.png"),):
+            if rel and (root / rel / "run" / "curves.png").exists() and name not in figures:
+                shutil.copyfile(root / rel / "run" / "curves.png", out / name)
+                figures.append(name)
+        d = r.get("defenses_dir")
+        if d and (root / d).exists():
+            for png in sorted((root / d).glob("*.png")):
+                if png.name not in figures:
+                    shutil.copyfile(png, out / png.name)
+                    figures.append(png.name)
+    index = ["# swaap report", "", "## Main attack results", "", md, "## Figures", ""]
+    index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
+    atomic_write_text("\n".join(index), out / "index.md")
+    return {"rows": len(rows), "figures": figures, "out": str(out)}

@@ -1,0 +1,83 @@
+"""The results store: every evaluated row of every experiment in one SQLite table."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+__all__ = ["ResultStore", "COLUMNS"]
+
+#: (column, SQL type); rows carry more keys, kept in the ``extra`` JSON column
+COLUMNS: list[tuple[str, str]] = [
+    ("name", "TEXT"),
+    ("task", "TEXT"),
+    ("victim", "TEXT"),
+    ("seed", "INTEGER"),
+    ("method", "TEXT"),
+    ("alpha", "REAL"),
+    ("poison_ratio", "REAL"),
+    ("return_mean", "REAL"),
+    ("return_std", "REAL"),
+    ("delta_d", "REAL"),
+    ("delta_d_ref", "REAL"),
+    ("delta_m", "REAL"),
+    ("delta_m_ref", "REAL"),
+    ("distance_to_target", "REAL"),
+    ("total_wall_time_s", "REAL"),
+    ("config_hash", "TEXT"),
+]
+_KEY = ("config_hash", "method", "alpha_key")
+
+
+class ResultStore:
+    """``upsert(row)`` / ``rows(**filters)``; a row is identified by (config hash, method, α)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.db = sqlite3.connect(self.path, timeout=60)
+        cols = ", ".join(f"{c} {t}" for c, t in COLUMNS)
+        self.db.execute(
+            f"CREATE TABLE IF NOT EXISTS results ({cols}, alpha_key TEXT, extra TEXT, "
+            "PRIMARY KEY (config_hash, method, alpha_key))"
+        )
+        self.db.commit()
+
+    def upsert(self, row: dict[str, Any]) -> None:
+        for k in ("config_hash", "method"):
+            if not row.get(k):
+                raise ValueError(f"a result row needs {k!r}")
+        values = [row.get(c) for c, _ in COLUMNS]
+        extra = {k: v for k, v in row.items() if k not in dict(COLUMNS)}
+        alpha_key = "" if row.get("alpha") is None else repr(float(row["alpha"]))
+        names = [c for c, _ in COLUMNS] + ["alpha_key", "extra"]
+        marks = ", ".join("?" * len(names))
+        self.db.execute(
+            f"INSERT OR REPLACE INTO results ({', '.join(names)}) VALUES ({marks})",
+            [*values, alpha_key, json.dumps(extra, default=str)],
+        )
+        self.db.commit()
+
+    def rows(self, **filters: Any) -> list[dict[str, Any]]:
+        where = " AND ".join(f"{k} = ?" for k in filters)
+        sql = "SELECT * FROM results" + (f" WHERE {where}" if where else "")
+        cur = self.db.execute(sql, list(filters.values()))
+        names = [d[0] for d in cur.description]
+        out = []
+        for rec in cur.fetchall():
+            r = dict(zip(names, rec, strict=True))
+            r.update(json.loads(r.pop("extra") or "{}"))
+            r.pop("alpha_key", None)
+            out.append(r)
+        return out
+
+    def close(self) -> None:
+        self.db.close()
+
+    def __enter__(self) -> ResultStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

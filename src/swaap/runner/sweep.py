@@ -1,0 +1,99 @@
+"""Sweeps over victims × seeds × α × r_p as Ray tasks (local by default, or an existing cluster).
+
+Each trial is one :func:`swaap.runner.pipeline.run_experiment`; finished stages are shared and
+skipped, so a re-run redoes only what failed or never ran. A failed trial is retried up to
+``sweep.max_retries`` times and reported, the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import traceback
+from pathlib import Path
+from typing import Any
+
+from swaap.runner.config import ExperimentConfig
+
+__all__ = ["trials", "run_sweep"]
+
+
+def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
+    """The grid of ``cfg.sweep`` as experiment configs (empty axes keep the experiment's value)."""
+    sw = cfg.sweep
+    victims = sw.victims or [cfg.victim]
+    alphas = [[a] for a in sw.alphas] if sw.alphas else [cfg.alphas]
+    ratios = sw.poison_ratios or [cfg.poison_ratio]
+    out = []
+    for v, s, a, r in itertools.product(victims, sw.seeds, alphas, ratios):
+        out.append(dataclasses.replace(cfg, victim=v, seed=s, alphas=a, poison_ratio=r).validate())
+    return out
+
+
+def _run_one(cfg_dict: dict[str, Any], root: str, threads: int) -> dict[str, Any]:
+    import torch
+
+    from swaap.runner.config import experiment_config
+    from swaap.runner.pipeline import run_experiment
+
+    torch.set_num_threads(threads)
+    cfg = experiment_config("paper", _as_values(cfg_dict))
+    try:
+        rows = run_experiment(cfg, root, progress=False, log=lambda m: None)
+        return {"ok": True, "rows": len(rows), "seed": cfg.seed, "victim": cfg.victim}
+    except Exception as e:  # reported to the driver, which retries
+        return {"ok": False, "error": repr(e), "traceback": traceback.format_exc()}
+
+
+def _as_values(d: dict[str, Any]) -> dict[str, Any]:
+    return d
+
+
+def run_sweep(
+    cfg: ExperimentConfig,
+    root: str | Path,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    cpus_per_trial: int = 1,
+    log=print,
+) -> dict[str, Any]:
+    """Run every trial of ``cfg.sweep`` on Ray; returns {"trials", "ok", "failed": [...]}."""
+    import ray
+
+    grid = trials(cfg)
+    root = str(Path(root).resolve())
+    init_kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+    if address:
+        init_kw["address"] = address
+    else:
+        init_kw["num_cpus"] = num_cpus
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(**init_kw)
+    try:
+        remote = ray.remote(num_cpus=cpus_per_trial)(_run_one)
+        pending = {i: 0 for i in range(len(grid))}
+        results: dict[int, dict[str, Any]] = {}
+        while pending:
+            refs = {remote.remote(grid[i].to_dict(), root, cpus_per_trial): i for i in pending}
+            for ref, i in refs.items():
+                res = ray.get(ref)
+                if res["ok"]:
+                    results[i] = res
+                    pending.pop(i)
+                    log(f"trial {i} (seed {grid[i].seed}, {grid[i].victim}) done")
+                else:
+                    pending[i] += 1
+                    log(f"trial {i} failed ({res['error']}), attempt {pending[i]}")
+                    if pending[i] > cfg.sweep.max_retries:
+                        results[i] = res
+                        pending.pop(i)
+        failed = [
+            {"trial": i, "seed": grid[i].seed, "victim": grid[i].victim, **results[i]}
+            for i in sorted(results)
+            if not results[i]["ok"]
+        ]
+        return {"trials": len(grid), "ok": len(grid) - len(failed), "failed": failed}
+    finally:
+        if started_here:
+            ray.shutdown()
