@@ -312,7 +312,9 @@ def _section(name: str, key: str, cls: type, raw: Any, current: Any) -> Any:
 def _merge(a: dict, b: dict) -> dict:
     out = dict(a)
     for k, v in b.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
+        if isinstance(v, dict) and isinstance(out.get(k), str) and "preset" not in v:
+            out[k] = {"preset": out[k], **v}  # fields on top of the section's preset
+        elif isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = _merge(out[k], v)
         else:
             out[k] = v

@@ -1,0 +1,184 @@
+"""The experiment runner: configs and their errors, a tiny end-to-end sweep through local Ray
+with 2 seeds, resume after a stop mid-stage, the results store and the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from swaap.runner.config import ConfigError, experiment_config, load_config
+from swaap.runner.pipeline import method_rows, run_experiment
+from swaap.runner.report import build_report, main_table
+from swaap.runner.store import ResultStore
+
+CONFIGS = sorted(Path(__file__).resolve().parents[1].glob("configs/*.yaml"))
+
+
+# ------------------------------------------------------------------------------ configs
+@pytest.mark.parametrize("path", CONFIGS, ids=[p.name for p in CONFIGS])
+def test_every_shipped_config_loads(path):
+    cfg = load_config(path)
+    assert cfg.methods[0] == "clean"
+
+
+def test_presets_and_overrides():
+    paper = experiment_config("paper")
+    assert (paper.data.transitions, paper.data.reference_transitions) == (5000, 50000)
+    assert paper.stage2.poison_steps == 5000 and paper.stage2.step_size == 10.0
+    assert (paper.stage1.policy_steps, paper.stage1.num_estimates) == (30, 16)
+    assert paper.poison_ratio == 0.1 and paper.alphas == [0.9]
+    cpu = experiment_config("cpu", {"stage1": {"masked_fraction": 0.5}})
+    assert cpu.stage1.actor == "prior" and cpu.stage1.masked_fraction == 0.5  # on the preset
+    cfg = experiment_config("tiny", None, ["stage2.poison_steps=7", "alphas=[0.1, 0.9]"])
+    assert cfg.stage2.poison_steps == 7 and cfg.alphas == [0.1, 0.9]
+    assert ("swaap", 0.1) in method_rows(cfg)
+
+
+@pytest.mark.parametrize(
+    "values, match",
+    [
+        ({"stage2": {"poison_step": 5}}, "stage2.poison_step"),  # unknown field
+        ({"bogus": 1}, "bogus"),
+        ({"data": {"transitions": "many"}}, "data.transitions"),  # wrong type
+        ({"alphas": 0.9}, "alphas"),
+        ({"defenses": "yes"}, "defenses"),
+        ({"poison_ratio": 1.5}, "poison_ratio"),  # impossible values
+        ({"stage1": {"policy_steps": 0}}, "policy_steps"),
+        ({"methods": ["clean", "magic"]}, "magic"),
+        ({"arena": {"trim_beta": 2.0}}, "trim_beta"),
+        ({"stage2": {"preset": "huge"}}, "stage2.preset"),
+    ],
+)
+def test_bad_configs_name_the_field(values, match):
+    with pytest.raises(ConfigError, match=match):
+        experiment_config("tiny", values)
+
+
+def test_bad_config_file_and_override(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("- a list\n")
+    with pytest.raises(ConfigError, match="mapping"):
+        load_config(p)
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "missing.yaml")
+    with pytest.raises(ConfigError, match="FIELD=VALUE"):
+        experiment_config("tiny", None, ["stage2.poison_steps"])
+
+
+# ------------------------------------------------------------------------------ report
+def _rows():
+    rows = []
+    for seed in (0, 1):
+        for method, alpha, ret in (
+            ("clean", None, 900 + seed),
+            ("swaap-random", None, 850),
+            ("dmp", None, 400),
+            ("swaap", 0.9, 700 + 10 * seed),
+            ("swaap", 0.1, 600),
+            ("pgd", None, 880),
+        ):
+            rows.append(
+                {
+                    "name": "t", "task": "walker-walk", "victim": "v", "seed": seed,
+                    "method": method, "alpha": alpha, "poison_ratio": 0.1,
+                    "return_mean": float(ret), "return_std": 5.0, "delta_d": 0.3,
+                    "delta_d_ref": 0.29, "delta_m": 0.2, "delta_m_ref": 0.19,
+                    "config_hash": f"h{seed}",
+                }
+            )  # fmt: skip
+    return rows
+
+
+def test_store_upserts_and_report_builds(tmp_path):
+    with ResultStore(tmp_path / "results.sqlite") as s:
+        for r in _rows():
+            s.upsert(r)
+        s.upsert(_rows()[0])  # the same row again replaces, not duplicates
+        assert len(s.rows()) == 12
+        assert len(s.rows(method="swaap")) == 4
+    res = build_report([tmp_path], tmp_path / "report")
+    md = (tmp_path / "report" / "main_table.md").read_text()
+    assert "| walker-walk | 900 ± 0 |" in md  # clean: seeds 900 and 901
+    assert "705 ± 5" in md  # SWAAP at the main α = 0.9 (700, 710)
+    tex = (tmp_path / "report" / "main_table.tex").read_text()
+    assert r"\toprule" in tex and r"\bottomrule" in tex and r"$\delta_m$" in tex
+    assert {"alpha_sweep.png", "frontier.png"} <= set(res["figures"])
+    assert "![alpha_sweep.png]" in (tmp_path / "report" / "index.md").read_text()
+    with pytest.raises(FileNotFoundError):
+        build_report([tmp_path / "nothing"], tmp_path / "r2")
+
+
+def test_main_table_layout():
+    md, _ = main_table(_rows())
+    head = md.splitlines()[0]
+    assert head.index("Clean") < head.index("SWAAP (Random)") < head.index("Direct Model")
+
+
+# ------------------------------------------------------------------------------ end to end
+@pytest.fixture(scope="module")
+def sweep_root(tmp_path_factory):
+    from swaap.runner.sweep import run_sweep
+
+    root = tmp_path_factory.mktemp("sweep")
+    cfg = experiment_config("tiny", {"sweep": {"seeds": [0, 1]}})
+    res = run_sweep(cfg, root, num_cpus=2, log=lambda m: None)
+    assert res == {"trials": 2, "ok": 2, "failed": []}, res
+    return root, cfg
+
+
+def test_sweep_through_ray_with_two_seeds(sweep_root, tmp_path):
+    root, cfg = sweep_root
+    with ResultStore(root / "results.sqlite") as s:
+        rows = s.rows()
+    assert sorted({r["seed"] for r in rows}) == [0, 1]
+    assert len(rows) == 2 * len(method_rows(cfg))
+    for r in rows:
+        assert r["return_mean"] is not None and r["delta_m"] > 0
+        assert r["delta_m_ref"] > 0 and r["config_hash"]
+    swaap = [r for r in rows if r["method"] == "swaap"]
+    assert all(r["detection"]["cusum_auc"] is not None for r in swaap)
+    res = build_report([root], tmp_path / "rep")
+    assert (tmp_path / "rep" / "main_table.md").exists() and res["rows"] == len(rows)
+
+
+def test_stopped_run_resumes_with_the_same_rows(sweep_root, tmp_path):
+    root, cfg = sweep_root
+    cfg0 = experiment_config("tiny", {"seed": 0, "sweep": {"seeds": [0, 1]}})
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_dmp_eval(msg):
+        if msg.startswith("[eval/dmp] running"):
+            raise Stop
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the Ray workers
+    try:
+        with pytest.raises(Stop):
+            run_experiment(cfg0, tmp_path, progress=False, log=stop_at_dmp_eval)
+        assert not list((tmp_path / "eval" / "dmp").glob("*/done.json"))
+        logs = []
+        rows = run_experiment(cfg0, tmp_path, progress=False, log=logs.append)
+    finally:
+        torch.set_num_threads(threads)
+    assert any(m.startswith("[data] done") for m in logs)  # finished stages were skipped
+    with ResultStore(root / "results.sqlite") as s:
+        ref = {(r["method"], r["alpha"]): r for r in s.rows(seed=0)}
+    for r in rows:
+        o = ref[(r["method"], r["alpha"])]
+        assert r["return_mean"] == pytest.approx(o["return_mean"], rel=1e-6), r["method"]
+        assert r["delta_m"] == pytest.approx(o["delta_m"], rel=1e-5)
+        assert r["delta_d"] == pytest.approx(o["delta_d"], rel=1e-5) if r["delta_d"] else True
+    # a stage directory is never reused by another config
+    data_dir = next((tmp_path / "data").iterdir())
+    cfg_json = json.loads((data_dir / "config.json").read_text())
+    cfg_json["spec"]["transitions"] = 1
+    (data_dir / "config.json").write_text(json.dumps(cfg_json))
+    from swaap.runner.pipeline import StageConflict
+
+    with pytest.raises(StageConflict):
+        run_experiment(cfg0, tmp_path, progress=False, log=lambda m: None)
