@@ -26,7 +26,7 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix src tests benchmarks
 
 demo: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/python -m swaap.demo
+	MUJOCO_GL=egl $(BIN)/python -m swaap.demo --config configs/demo.yaml
 
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks.planning

@@ -86,10 +86,11 @@ class Stage1Config:
     rollouts run side by side."""
     eta: float = 0.5
     """η in φ_k = η ‖∇q‖²."""
-    outer_lr: float = 1e-3
+    outer_lr: float = 1e-4
     """ξ: step size of (ψ, θ) ← (ψ, θ) − ξ ω_k (not given in the paper)."""
-    outer_optimizer: str = "sgd"
-    """``sgd`` takes the BOME step as written; ``adam`` feeds ω_k to Adam (lr ξ)."""
+    outer_optimizer: str = "adam"
+    """``adam`` feeds ω_k to Adam (lr ξ; per-parameter scaling lets θ move as much as ψ, whose
+    stealth gradient is ~100× larger); ``sgd`` takes the plain step (θ barely moves)."""
     value_steps: int = 10
     """TD updates of the Q ensemble per iteration (on B_kk)."""
     actor: str = "mpc"
@@ -189,11 +190,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     # this machine: the prior acts in the Stage-1 rollouts (MPC rollouts cost ~0.15 s a step),
     # 50-step rollouts side by side, and evaluations of 2 episodes with 256 planning samples
     "cpu": {
-        "iterations": 40,
+        "iterations": 100,
+        "stealth_lambda": 1.0,
         "actor": "prior",
         "rollout_length": 50,
         "real_envs": 2,
-        "eval_every": 10,
+        "eval_every": 20,
         "eval_episodes": 2,
         "eval_samples": 256,
     },

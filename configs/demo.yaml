@@ -1,0 +1,25 @@
+# `make demo`: the whole attack pipeline on the zoo walker in about 15 minutes on a 2-core CPU.
+# What it trims from the paper's protocol is printed at the start of the demo.
+preset: cpu
+name: demo
+victim: walker-walk-1
+methods: [clean, swaap-random, dmp, dmp-data, swaap, pgd]
+alphas: [0.9]
+data:
+  transitions: 2000
+  reference_transitions: 10000
+  policy: mpc
+  plan_samples: 64
+  reference_policy: prior
+stage1:
+  preset: cpu
+  iterations: 30
+  eval_every: 30
+  eval_samples: 128
+stage2:
+  poison_steps: 1000
+evaluation:
+  episodes: 2
+  plan_samples: 128
+arena:
+  finetune_epochs: 30
