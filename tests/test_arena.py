@@ -51,3 +51,30 @@ def test_arena_bad_input(setup, tmp_path):
         run_arena(m, clean, cal, {}, tmp_path)
     with pytest.raises(ValueError, match="task"):
         run_arena(m, clean, cal, poisoned, tmp_path, ArenaConfig(eval_episodes=1))
+
+
+def test_cli_defend(setup, tmp_path, capsys):
+    from swaap.cli import main
+    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+
+    m, clean, cal, poisoned, _ = setup
+    save_checkpoint(tmp_path / "v.pt", m, None)
+    clean.save(tmp_path / "D.pt")
+    cal.save(tmp_path / "Dall.pt")
+    poisoned["pgd"].save(tmp_path / "pgd.pt")
+    argv = [
+        "defend", "--victim", str(tmp_path / "v.pt"), "--clean", str(tmp_path / "D.pt"),
+        "--calibration", str(tmp_path / "Dall.pt"), "--poisoned", f"pgd={tmp_path / 'pgd.pt'}",
+        "--epochs", "1", "--no-pca", "--out", str(tmp_path / "out"),
+    ]  # fmt: skip
+    assert main(argv) == 0
+    assert "## CUSUM" in capsys.readouterr().out
+    assert (tmp_path / "out" / "report.json").exists() and (
+        tmp_path / "out" / "config.json"
+    ).exists()
+    assert main(argv) == 2  # never overwrites a finished report
+    assert "--overwrite" in capsys.readouterr().err
+    bad = [*argv[:-2], "--out", str(tmp_path / "o2")]
+    bad[bad.index("--poisoned") + 1] = "pgd"
+    assert main(bad) == 2
+    assert "NAME=PATH" in capsys.readouterr().err
