@@ -779,7 +779,7 @@ def plot_stage1_curves(run_dirs: list[str | Path], out: str | Path) -> Path:
         sel = json.loads((d / "selection.json").read_text())
         ev = sel["evaluations"]
         it = [e["iteration"] for e in ev]
-        label = f"λ = {cfg['stealth_lambda']:g}"
+        label = f"λ = {cfg['stealth_lambda']:g} ({cfg['outer_optimizer']}, ξ = {cfg['outer_lr']:g})"
         ax_r.errorbar(
             it, [e["return_mean"] for e in ev], yerr=[e["return_std"] for e in ev],
             marker="o", capsize=2, label=label,
