@@ -69,8 +69,39 @@ def _stage(
         log(f"[{name}] running in {d.relative_to(root)}")
         t0 = time.perf_counter()
         outputs = fn(d)
-        atomic_write_json({"outputs": outputs, "wall_time_s": time.perf_counter() - t0}, done)
+        wall = time.perf_counter() - t0
+        _log_stage(d, name, outputs, wall)
+        atomic_write_json({"outputs": outputs, "wall_time_s": wall}, done)
         return d, outputs
+
+
+_NAMESPACE = {
+    "data": "data",
+    "stage1": "attack",
+    "poison": "attack",
+    "finetune": "train",
+    "eval": "eval",
+    "defenses": "defense",
+}
+
+
+def _log_stage(d: Path, name: str, outputs: dict[str, Any], wall: float) -> None:
+    """The stage's scalar outputs (and per-epoch curves) as CSV + TensorBoard in its directory."""
+    from swaap.utils.logging import RunLogger
+
+    ns = _NAMESPACE.get(name.split("/")[0], "stage")
+    logger = RunLogger(d)
+    try:
+        scalars = {
+            f"{ns}/{k}": float(v)
+            for k, v in outputs.items()
+            if isinstance(v, int | float) and not isinstance(v, bool)
+        }
+        logger.log({**scalars, f"{ns}/wall_time_s": wall}, 0)
+        for i, loss in enumerate(outputs.get("epoch_loss", [])):
+            logger.log({f"{ns}/epoch_loss": float(loss)}, i + 1)
+    finally:
+        logger.close()
 
 
 def stage_keys(cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
@@ -304,7 +335,11 @@ def run_experiment(
                     victim, TransitionDataset.load(poisoned_path), ft_cfg, progress=progress
                 )
                 save_checkpoint(d / "model.pt", tuned, task, extra={"finetune": flog})
-                return {"model": "model.pt", "final_loss": flog["epoch_loss"][-1]}
+                return {
+                    "model": "model.pt",
+                    "final_loss": flog["epoch_loss"][-1],
+                    "epoch_loss": flog["epoch_loss"],
+                }
 
             fdir, _ = timed(f"finetune/{label}", ft_spec, do_ft)
             deployed = load_world_model(fdir / "model.pt")
