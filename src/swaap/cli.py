@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -42,10 +43,10 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_pretrain)
 
 
-def _parse_overrides(items: list[str]) -> dict:
-    from swaap.worldmodels.tdmpc2.config import TDMPC2Config
-
-    fields = {f.name: f for f in TDMPC2Config.__dataclass_fields__.values()}
+def parse_set(items: list[str], cls: type) -> dict:
+    """``--set FIELD=VALUE`` items for the dataclass ``cls``: the value is read as JSON (numbers,
+    true/false, null, lists) or else kept as a string; an unknown field is an error."""
+    fields = {f.name for f in dataclasses.fields(cls)}
     out = {}
     for item in items:
         name, sep, raw = item.partition("=")
@@ -53,13 +54,19 @@ def _parse_overrides(items: list[str]) -> dict:
             raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
         if name not in fields:
             raise SystemExit(
-                f"error: --set {name}: unknown TDMPC2Config field; known: {sorted(fields)}"
+                f"error: --set {name}: unknown {cls.__name__} field; known: {sorted(fields)}"
             )
         try:
             out[name] = json.loads(raw)
         except json.JSONDecodeError:
             out[name] = raw
     return out
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    from swaap.worldmodels.tdmpc2.config import TDMPC2Config
+
+    return parse_set(items, TDMPC2Config)
 
 
 def cmd_pretrain(args: argparse.Namespace) -> int:

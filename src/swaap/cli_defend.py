@@ -57,7 +57,7 @@ def _dataset_path(raw: str, what: str) -> Path:
 
 
 def cmd_defend(args: argparse.Namespace) -> int:
-    from swaap.cli_stage2 import _fresh_dir, _load_victim, _task
+    from swaap.cli_stage2 import _fresh_dir, _load_victim, _task, target_checkpoint
     from swaap.data.dataset import TransitionDataset
     from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
     from swaap.utils.io import atomic_write_json, git_revision
@@ -83,13 +83,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
         if name in buffers:
             raise ValueError(f"--poisoned {name!r} given twice")
         buffers[name] = _dataset_path(raw, f"--poisoned {name}")
-    target_path = None
-    if args.target:
-        target_path = Path(args.target)
-        if target_path.is_dir():
-            target_path = target_path / "target.pt"
-        if not target_path.exists():
-            raise FileNotFoundError(f"--target {args.target}: no such checkpoint")
+    target_path = target_checkpoint(args.target) if args.target else None
     victim, info = _load_victim(args.victim, args.device)
     task = _task(args, info) if args.eval_episodes else (args.task or info.get("task"))
     clean = TransitionDataset.load(args.clean)

@@ -3,25 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
-
-
-def _parse_value(field: dataclasses.Field, raw: str):
-    t = str(field.type)
-    if raw.lower() in ("none", "null") and "None" in t:
-        return None
-    if t.startswith("bool"):
-        if raw.lower() in ("1", "true", "yes"):
-            return True
-        if raw.lower() in ("0", "false", "no"):
-            return False
-        raise ValueError(f"expected true/false, got {raw!r}")
-    if t.startswith("int"):
-        return int(raw)
-    if t.startswith("float"):
-        return float(raw)
-    return raw
 
 
 def add_stage1(sub: argparse._SubParsersAction) -> None:
@@ -54,22 +36,10 @@ def add_stage1(sub: argparse._SubParsersAction) -> None:
 
 def cmd_stage1(args: argparse.Namespace) -> int:
     from swaap.attacks.stage1 import Stage1Config, run_stage1, stage1_config
+    from swaap.cli import parse_set
     from swaap.cli_stage2 import _load_victim, _task
 
-    fields = {f.name: f for f in dataclasses.fields(Stage1Config)}
-    overrides = {}
-    for item in args.set:
-        name, eq, raw = item.partition("=")
-        if not eq:
-            raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
-        if name not in fields:
-            raise SystemExit(
-                f"error: --set {name}: unknown Stage1Config field; known: {sorted(fields)}"
-            )
-        try:
-            overrides[name] = _parse_value(fields[name], raw)
-        except ValueError as e:
-            raise SystemExit(f"error: --set {name}={raw}: {e}") from e
+    overrides = parse_set(args.set, Stage1Config)
     for name in ("stealth_lambda", "iterations", "actor", "seed"):
         v = getattr(args, name)
         if v is not None:

@@ -28,6 +28,22 @@ def _task(args, info) -> str:
     return parse_task_name(task)
 
 
+def target_checkpoint(raw: str) -> Path:
+    """The checkpoint of ``--target``: a file, or a finished `swaap stage1` run directory's
+    target.pt."""
+    path = Path(raw)
+    if path.is_dir():
+        path = path / "target.pt"
+        if not path.exists():
+            raise FileNotFoundError(
+                f"--target {raw} is a directory without target.pt; pass a checkpoint or a "
+                "finished `swaap stage1` run directory"
+            )
+    if not path.exists():
+        raise FileNotFoundError(f"--target {raw}: no such checkpoint")
+    return path
+
+
 def _fresh_dir(path: str, overwrite: bool) -> Path:
     out = Path(path)
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -217,14 +233,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
     data_all = TransitionDataset.load(args.data_all) if args.data_all else None
     if data_all is not None:
         data_all.check_model(victim, f"--data-all {args.data_all}")
-    target_path = Path(args.target) if args.target else None
-    if target_path is not None and target_path.is_dir():  # a `swaap stage1` run directory
-        target_path = target_path / "target.pt"
-        if not target_path.exists():
-            raise FileNotFoundError(
-                f"--target {args.target} is a directory without target.pt; pass a checkpoint "
-                "or a finished `swaap stage1` run directory"
-            )
+    target_path = target_checkpoint(args.target) if args.target else None
     target = load_world_model(target_path, device=args.device) if target_path else None
     out = _fresh_dir(args.out, args.overwrite)
 

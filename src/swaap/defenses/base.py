@@ -45,6 +45,16 @@ def check_open_unit(name: str, value: Any) -> float:
     return float(value)
 
 
+def check_reference(reference: Any, what: str = "ψ_ref = ψ0") -> Any:
+    """The reference world model of a detector: anything with ``.next(z, a)``."""
+    if reference is None or not hasattr(reference, "next"):
+        raise ValueError(
+            f"reference must be a world model with .next(z, a) (the paper uses {what}), "
+            f"got {type(reference).__name__}"
+        )
+    return reference
+
+
 def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")

@@ -41,6 +41,7 @@ from swaap.defenses.base import (
     check_nonnegative,
     check_open_unit,
     check_positive_int,
+    check_reference,
     evaluate_detection,
     model_name,
     poison_labels,
@@ -87,12 +88,7 @@ class CUSUMDetector(Detector):
         ``fit`` splits a single clean set (None = the paper's 50,000 / 5,000 transitions
         divided by the episode length)."""
         super().__init__()
-        if reference is None or not hasattr(reference, "next"):
-            raise ValueError(
-                "reference must be a world model with .next(z, a) (the paper uses ψ_ref = ψ0), "
-                f"got {type(reference).__name__}"
-            )
-        self.reference = reference
+        self.reference = check_reference(reference)
         self.target_fpr = check_open_unit("target_fpr", target_fpr)
         self.c_kappa = check_nonnegative("c_kappa", c_kappa)
         self.calibration_trajectories = (

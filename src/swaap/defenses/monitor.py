@@ -30,6 +30,7 @@ from swaap.defenses.base import (
     check_data,
     check_open_unit,
     check_positive_int,
+    check_reference,
     evaluate_detection,
     model_name,
     to_numpy,
@@ -56,12 +57,7 @@ class TestTimeMonitor(Detector):
         ``window``: W steps per window. ``target_false_alarm``: the window false-alarm rate
         the threshold targets on clean rollouts."""
         super().__init__()
-        if reference is None or not hasattr(reference, "next"):
-            raise ValueError(
-                "reference must be a world model with .next(z, a) (the clean ψ0), got "
-                f"{type(reference).__name__}"
-            )
-        self.reference = reference
+        self.reference = check_reference(reference, "the clean ψ0")
         self.window = check_positive_int("window", window)
         self.target_false_alarm = check_open_unit("target_false_alarm", target_false_alarm)
         self.chunk_size = check_positive_int("chunk_size", chunk_size)

@@ -26,6 +26,7 @@ from swaap.defenses.base import (
     check_data,
     check_open_unit,
     check_positive_int,
+    check_reference,
     model_name,
     poison_labels,
     to_numpy,
@@ -52,12 +53,7 @@ class ResidualFilter(Detector):
         chunk_size: int = 8192,
     ) -> None:
         super().__init__()
-        if reference is None or not hasattr(reference, "next"):
-            raise ValueError(
-                "reference must be a world model with .next(z, a) (the paper uses ψ_ref = ψ0), "
-                f"got {type(reference).__name__}"
-            )
-        self.reference = reference
+        self.reference = check_reference(reference)
         self.target_fpr = check_open_unit("target_fpr", target_fpr)
         if statistic not in STATISTICS:
             raise ValueError(f"statistic must be one of {STATISTICS}, got {statistic!r}")
