@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import os
 import traceback
 from pathlib import Path
 from typing import Any
@@ -69,6 +70,8 @@ def run_sweep(
         init_kw["num_cpus"] = num_cpus
     started_here = not ray.is_initialized()
     if started_here:
+        if not address:  # Ray nices its workers by default (15): trials are the main job here
+            os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(**init_kw)
     try:
         remote = ray.remote(num_cpus=cpus_per_trial)(_run_one)
