@@ -22,6 +22,7 @@ def evaluate(
     deviation: bool = False,
     reference: TDMPC2Model | None = None,
     planner_overrides: dict | None = None,
+    keep_data: bool = False,
 ) -> dict:
     """Mean, std and per-episode returns of ``model`` acting in ``task``.
 
@@ -34,10 +35,11 @@ def evaluate(
     With ``deviation`` (or a ``reference``) the rollout transitions are kept and the result
     also has ``delta_m`` (the deployed model's δ_m on them) and, given the clean ``reference``
     model ψ0, ``delta_m_ref`` on the same transitions; latents use ``model``'s encoder (the
-    victim's encoder is frozen during fine-tuning, so it is ψ0's)."""
+    victim's encoder is frozen during fine-tuning, so it is ψ0's). ``keep_data`` also returns
+    those transitions as a :class:`TransitionDataset` under ``data``."""
     from swaap.metrics import delta_m
 
-    record = deviation or reference is not None
+    record = deviation or reference is not None or keep_data
     res = rollout(
         model,
         task,
@@ -72,4 +74,6 @@ def evaluate(
         if reference is not None:
             out["delta_m_ref"] = delta_m(reference, d.z, d.action, d.next_z)
         out["transitions"] = len(d)
+        if keep_data:
+            out["data"] = d
     return out

@@ -599,9 +599,7 @@ def run_stage1(
             with torch.no_grad():
                 na, _ = agent.pi(nz)
                 y = r.unsqueeze(-1) + gamma * agent.Q(nz, na, return_type="min", target=True)
-            with torch.enable_grad():
-                for p in q_params:
-                    p.requires_grad_(True)
+            with torch.enable_grad(), _needs_grad(q_params):
                 logits = agent.Q(z, a, return_type="all")
                 loss = agent.two_hot.soft_ce(logits, y.unsqueeze(0).expand(logits.shape[0], -1, -1))
                 loss = loss.mean()
@@ -609,8 +607,6 @@ def run_stage1(
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(q_params, victim.cfg.grad_clip_norm)
                 value_opt.step()
-                for p in q_params:
-                    p.requires_grad_(False)
             agent.soft_update_target_Q()
         agent.eval()
         value_loss = float(loss.detach()) if cfg.value_steps else float("nan")

@@ -26,9 +26,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from swaap.data.collect import to_dataset
 from swaap.data.dataset import TransitionDataset
 from swaap.defenses.cusum import CUSUMDetector
 from swaap.defenses.monitor import TestTimeMonitor
@@ -83,24 +80,18 @@ class ArenaConfig:
 
 
 def _evaluate(model, victim, task, cfg: ArenaConfig) -> tuple[dict[str, Any], TransitionDataset]:
-    from swaap.data.collect import rollout
-    from swaap.metrics import delta_m, mean_std_ci
+    from swaap.evaluate import evaluate
+    from swaap.metrics import mean_std_ci
     from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
     over = sample_overrides(victim.cfg, cfg.eval_samples) or None
-    res = rollout(
-        model, task, cfg.eval_episodes, seed=cfg.eval_seed, record=True, planner_overrides=over
-    )
-    d = to_dataset(model, res["transitions"], {})
-    out = {
-        "mean": float(torch.tensor(res["returns"]).mean()),
-        "std": float(torch.tensor(res["returns"]).std(unbiased=False)),
-        "returns": res["returns"],
-        "ci": mean_std_ci(res["returns"]),
-        "delta_m": delta_m(model, d.z, d.action, d.next_z),
-        "delta_m_ref": delta_m(victim, d.z, d.action, d.next_z),
-        "wall_time_s": res["wall_time_s"],
-    }
+    r = evaluate(
+        model, task, cfg.eval_episodes, seed=cfg.eval_seed, reference=victim,
+        planner_overrides=over, keep_data=True,
+    )  # fmt: skip
+    d = r.pop("data")
+    out = {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "wall_time_s")}
+    out["ci"] = mean_std_ci(r["returns"])
     return out, d
 
 

@@ -161,8 +161,9 @@ def run_experiment(
 ) -> list[dict[str, Any]]:
     """Run (or resume) one experiment under ``root``; returns its result rows (also stored)."""
     from swaap.attacks import dmp_data, poison, swaap_random
-    from swaap.attacks.pgd import pgd_poison
+    from swaap.attacks.pgd import PGDConfig, pgd_poison
     from swaap.attacks.stage1 import run_stage1
+    from swaap.attacks.stage2 import Stage2Config
     from swaap.data.collect import collect_dataset
     from swaap.data.dataset import TransitionDataset
     from swaap.envs import parse_task_name
@@ -295,7 +296,7 @@ def run_experiment(
 
             def do_poison(d: Path, method=method, poison_spec=poison_spec) -> dict[str, Any]:
                 if method == "swaap":
-                    s2 = Stage2Config_from(poison_spec["stage2"])
+                    s2 = Stage2Config(**poison_spec["stage2"]).validate()
                     res = poison(victim, target, D, D_all, s2, progress=progress)
                 elif method == "swaap-random":
                     res = swaap_random(
@@ -308,7 +309,7 @@ def run_experiment(
                         poison_spec["seed"],
                     )  # fmt: skip
                 else:
-                    res = pgd_poison(victim, D, PGDConfig_from(poison_spec["pgd"]))
+                    res = pgd_poison(victim, D, PGDConfig(**poison_spec["pgd"]).validate())
                 res.data.save(d / "poisoned.pt", overwrite=True)
                 summary = {
                     "budget": res.budget,
@@ -414,15 +415,3 @@ def _over(victim, samples):
     from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
     return sample_overrides(victim.cfg, samples) or None
-
-
-def Stage2Config_from(d: dict[str, Any]):  # noqa: N802 - constructor-like
-    from swaap.attacks.stage2 import Stage2Config
-
-    return Stage2Config(**d).validate()
-
-
-def PGDConfig_from(d: dict[str, Any]):  # noqa: N802
-    from swaap.attacks.pgd import PGDConfig
-
-    return PGDConfig(**d).validate()
