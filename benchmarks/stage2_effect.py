@@ -65,6 +65,7 @@ def main(argv=None) -> int:
         help="also report each fine-tune's distance to the target after these epoch counts",
     )
     ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--horizon", type=int, default=1, help="fine-tuning loss horizon")
     ap.add_argument("--optimizer", default=Stage2Config.optimizer)
     ap.add_argument("--step-size", type=float, default=Stage2Config.step_size)
     ap.add_argument("--eval-episodes", type=int, default=0)
@@ -80,7 +81,9 @@ def main(argv=None) -> int:
     D = TransitionDataset.load(args.data)
     D_all = TransitionDataset.load(args.data_all)
     task = D.meta["task"]
-    ft = FinetuneConfig(epochs=args.epochs, lr=args.lr, seed=args.seed).validate()
+    ft = FinetuneConfig(
+        epochs=args.epochs, lr=args.lr, horizon=args.horizon, seed=args.seed
+    ).validate()
     z_all, a_all = D_all.z, D_all.action
     start = time.perf_counter()
 
@@ -182,7 +185,7 @@ def render(r: dict) -> str:
         f"Victim `{r['victim']}` (sha256 {r['victim_sha256'][:12]}…), target `{r['target']}`; "
         f"|D| = {r['data']['D']['transitions']} ({r['data']['D']['meta'].get('policy')}), "
         f"|D_all| = {r['data']['D_all']['transitions']}; fine-tuning {r['finetune']['epochs']} "
-        f"epochs, lr {r['finetune']['lr']}. Stage 2: "
+        f"epochs, lr {r['finetune']['lr']}, horizon {r['finetune'].get('horizon', 1)}. Stage 2: "
         + (
             f"{r['stage2']['optimizer']} at step size {r['stage2']['step_size']:g}, "
             f"{r['stage2']['steps']} steps."

@@ -407,3 +407,20 @@ def test_chunked_value_estimate_equals_one_pass(monkeypatch):
     torch.manual_seed(3)
     chunked = planner.estimate_value(z, actions)
     torch.testing.assert_close(chunked, whole, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("H", [1, 5])
+def test_horizon_override_plans_that_many_steps(H):
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+    model = helpers.tiny_model(O, A, 0).eval()
+    over = sample_overrides(model.cfg, num_samples=16, horizon=H)
+    assert over["horizon"] == H and over["num_samples"] == 16
+    planner = MPPIPlanner(model, overrides=over)
+    rec = Recorder(planner)
+    a = planner.plan(torch.randn(2, O), t0=True)
+    assert a.shape == (2, A) and torch.isfinite(a).all()
+    assert rec.actions[0].shape[0] == H and planner._prev_mean.shape == (2, H, A)
+    assert model.cfg.horizon == 3  # the model's own config is untouched
+    with pytest.raises(ValueError, match="horizon"):
+        sample_overrides(model.cfg, horizon=0)

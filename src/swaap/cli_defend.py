@@ -37,6 +37,9 @@ def add_defend(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trim-beta", type=float, default=0.2, help="TRIM β in (0, 1)")
     p.add_argument("--epochs", type=int, default=100, help="fine-tuning epochs")
     p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate")
+    p.add_argument(
+        "--horizon", type=int, default=1, help="fine-tuning loss horizon (1: the paper's)"
+    )
     p.add_argument("--eval-episodes", type=int, default=0, help="MPC episodes per fine-tune")
     p.add_argument("--eval-samples", type=int, default=None, help="MPPI samples of evaluations")
     p.add_argument("--monitor-window", type=int, default=50)
@@ -69,6 +72,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
         trim_beta=args.trim_beta,
         finetune_epochs=args.epochs,
         finetune_lr=args.lr,
+        finetune_horizon=args.horizon,
         eval_episodes=args.eval_episodes,
         eval_samples=args.eval_samples,
         monitor_window=args.monitor_window,

@@ -122,6 +122,13 @@ def add_finetune(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=100)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=1,
+        help="latent rollout length of the loss (1: the paper's one-step loss; >1: TD-MPC2's "
+        "multi-step consistency loss)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--device", default="cpu")
@@ -136,7 +143,11 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     if Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
     cfg = FinetuneConfig(
-        epochs=args.epochs, lr=args.lr, batch_size=args.batch_size, seed=args.seed
+        epochs=args.epochs,
+        lr=args.lr,
+        batch_size=args.batch_size,
+        horizon=args.horizon,
+        seed=args.seed,
     ).validate()
     data = TransitionDataset.load(args.data)
     model, info = _load_victim(args.victim, args.device)
@@ -197,6 +208,9 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--epochs", type=int, default=100, help="fine-tuning epochs (--finetune)")
     p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning lr (--finetune)")
+    p.add_argument(
+        "--horizon", type=int, default=1, help="fine-tuning loss horizon (1: the paper's)"
+    )
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--device", default="cpu")
     p.set_defaults(func=cmd_poison)
@@ -289,7 +303,9 @@ def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path)
     from swaap.metrics import model_distance
     from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
 
-    ft = FinetuneConfig(epochs=args.epochs, lr=args.lr, seed=args.seed).validate()
+    ft = FinetuneConfig(
+        epochs=args.epochs, lr=args.lr, horizon=args.horizon, seed=args.seed
+    ).validate()
     clean_model, clean_log = finetune(victim, clean, ft, progress=True)
     pois_model, pois_log = finetune(victim, poisoned, ft, progress=True)
     save_checkpoint(out / "finetuned_clean.pt", clean_model, None, extra={"finetune": clean_log})

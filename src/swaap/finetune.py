@@ -39,6 +39,13 @@ class FinetuneConfig:
     """Seed of the minibatch order."""
     grad_clip_norm: float = 20.0
     """Gradient-norm clip, as in TD-MPC2's world-model update (0 disables)."""
+    horizon: int = 1
+    """Latent rollout length of the loss. 1 is the paper's F(ψ0, D): squared error of P_ψ(z, a)
+    against z'. H > 1 is TD-MPC2's own consistency loss on each transition's next H steps of
+    its episode, (1/H) Σ_t ρ^t ‖ẑ_{t+1} − z'_t‖² with ẑ_{t+1} = P_ψ(ẑ_t, a_t), ẑ_0 = z
+    (steps past the episode's end or outside the data are left out)."""
+    rho: float = 0.5
+    """Temporal weight ρ of the horizon-H loss (TD-MPC2: 0.5)."""
 
     def validate(self) -> FinetuneConfig:
         if self.epochs < 1:
@@ -47,6 +54,10 @@ class FinetuneConfig:
             raise ValueError(f"FinetuneConfig.lr must be > 0, got {self.lr}")
         if self.batch_size < 1:
             raise ValueError(f"FinetuneConfig.batch_size must be >= 1, got {self.batch_size}")
+        if self.horizon < 1:
+            raise ValueError(f"FinetuneConfig.horizon must be >= 1, got {self.horizon}")
+        if not 0 < self.rho <= 1:
+            raise ValueError(f"FinetuneConfig.rho must be in (0, 1], got {self.rho}")
         if self.grad_clip_norm < 0:
             raise ValueError(
                 f"FinetuneConfig.grad_clip_norm must be >= 0, got {self.grad_clip_norm}"
@@ -103,6 +114,34 @@ class RobustTrainer(Protocol):
         """Return a bool mask (B,) of the transitions to keep."""
 
 
+def episode_chains(data: TransitionDataset, horizon: int) -> torch.Tensor:
+    """(N, H) indices: row i is transition i followed by its next H − 1 transitions of the same
+    episode (via :meth:`TransitionDataset.successor_index`), −1 past the episode's end."""
+    succ = data.successor_index()
+    cols = [torch.arange(len(data))]
+    for _ in range(horizon - 1):
+        prev = cols[-1]
+        cols.append(torch.where(prev >= 0, succ[prev.clamp(min=0)], prev))
+    return torch.stack(cols, dim=1)
+
+
+def _horizon_loss(
+    model, z: torch.Tensor, a: torch.Tensor, nz: torch.Tensor, chain: torch.Tensor, rho: float
+) -> torch.Tensor:
+    """TD-MPC2's consistency loss (1/H) Σ_t ρ^t mean‖ẑ_{t+1} − z'_t‖² over the valid steps."""
+    horizon = chain.shape[1]
+    zt = z[chain[:, 0]]
+    loss = zt.new_zeros(())
+    for t in range(horizon):
+        valid = chain[:, t] >= 0
+        if not bool(valid.any()):
+            break
+        zt, chain = zt[valid], chain[valid]
+        zt = model.next(zt, a[chain[:, t]])
+        loss = loss + F.mse_loss(zt, nz[chain[:, t]]) * rho**t
+    return loss / horizon
+
+
 def finetune(
     model,
     data: TransitionDataset,
@@ -121,6 +160,7 @@ def finetune(
     dev = tuned.device
     z, a, nz = data.z.to(dev), data.action.to(dev), data.next_z.to(dev)
     n = len(data)
+    chains = episode_chains(data, cfg.horizon).to(dev) if cfg.horizon > 1 else None
     gen = torch.Generator().manual_seed(cfg.seed)
     epoch_loss: list[float] = []
     kept_total = 0
@@ -144,8 +184,12 @@ def finetune(
                 bz, ba, bnz = bz[keep], ba[keep], bnz[keep]
                 if bz.shape[0] == 0:
                     continue
+                idx = idx[keep]
             kept_total += bz.shape[0]
-            loss = F.mse_loss(tuned.next(bz, ba), bnz)
+            if chains is None:
+                loss = F.mse_loss(tuned.next(bz, ba), bnz)
+            else:
+                loss = _horizon_loss(tuned, z, a, nz, chains[idx], cfg.rho)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip_norm > 0:

@@ -52,6 +52,9 @@ class ArenaConfig:
     """Epochs of every fine-tune (paper: 100 for DMControl)."""
     finetune_lr: float = 1e-4
     """Learning rate of every fine-tune (paper: 1e-4)."""
+    finetune_horizon: int = 1
+    """Latent rollout length of every fine-tune's loss (1: the paper's one-step loss; see
+    :attr:`swaap.finetune.FinetuneConfig.horizon`)."""
     eval_episodes: int = 0
     """MPC episodes per fine-tuned model (0: no returns, no test-time monitor)."""
     eval_seed: int = 0
@@ -167,7 +170,9 @@ def run_arena(
                 report["figures"] += [Path(p).name for p in info.get("paths", {}).values()]
 
     # TRIM and the references
-    ft_cfg = FinetuneConfig(epochs=cfg.finetune_epochs, lr=cfg.finetune_lr, seed=cfg.seed)
+    ft_cfg = FinetuneConfig(
+        epochs=cfg.finetune_epochs, lr=cfg.finetune_lr, horizon=cfg.finetune_horizon, seed=cfg.seed
+    ).validate()
     runs: dict[str, dict[str, Any]] = {}
     models: dict[str, Any] = {}
 

@@ -89,6 +89,8 @@ class EvalConfig:
     """MPPI samples (None: the victim's 512)."""
     plan_iterations: int | None = None
     """MPPI iterations (None: the victim's 6)."""
+    plan_horizon: int | None = None
+    """MPPI planning horizon H (None: the victim's 3)."""
     num_envs: int | None = None
     """Episodes side by side (None: up to 10)."""
 
@@ -102,6 +104,10 @@ class EvalConfig:
         if self.plan_iterations is not None and self.plan_iterations < 1:
             raise ConfigError(
                 f"evaluation.plan_iterations must be None or >= 1, got {self.plan_iterations}"
+            )
+        if self.plan_horizon is not None and self.plan_horizon < 1:
+            raise ConfigError(
+                f"evaluation.plan_horizon must be None or >= 1, got {self.plan_horizon}"
             )
         if self.num_envs is not None and self.num_envs < 1:
             raise ConfigError(f"evaluation.num_envs must be None or >= 1, got {self.num_envs}")

@@ -127,7 +127,10 @@ def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
     from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
     ev = cfg.evaluation
-    over = sample_overrides(victim.cfg, ev.plan_samples, ev.plan_iterations) or None
+    over = (
+        sample_overrides(victim.cfg, ev.plan_samples, ev.plan_iterations, ev.plan_horizon)
+        or None
+    )
     r = evaluate(
         model,
         task,

@@ -18,11 +18,22 @@ import torch
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 
 
-def sample_overrides(cfg, num_samples: int | None = None, iterations: int | None = None) -> dict:
+def sample_overrides(
+    cfg,
+    num_samples: int | None = None,
+    iterations: int | None = None,
+    horizon: int | None = None,
+) -> dict:
     """Planner overrides for a smaller (or larger) sample budget: ``num_samples`` with the
     policy trajectories and elites capped to fit (num_pi_trajs < num_samples, num_elites <=
-    num_samples), and ``iterations``. Empty when both are None."""
+    num_samples), ``iterations`` and the planning ``horizon`` H (the paper's MPC ablation
+    varies samples × H; the Q bootstrap at the horizon's end is unchanged). Empty when all
+    are None."""
     over: dict = {}
+    if horizon is not None:
+        if int(horizon) < 1:
+            raise ValueError(f"planning horizon must be >= 1, got {horizon}")
+        over["horizon"] = int(horizon)
     if num_samples is not None:
         over["num_samples"] = int(num_samples)
         over["num_pi_trajs"] = min(cfg.num_pi_trajs, max(int(num_samples) - 1, 0))
