@@ -128,8 +128,7 @@ def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
 
     ev = cfg.evaluation
     over = (
-        sample_overrides(victim.cfg, ev.plan_samples, ev.plan_iterations, ev.plan_horizon)
-        or None
+        sample_overrides(victim.cfg, ev.plan_samples, ev.plan_iterations, ev.plan_horizon) or None
     )
     r = evaluate(
         model,
