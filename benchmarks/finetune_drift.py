@@ -1,0 +1,287 @@
+"""What the victim's fine-tuning F(ψ0, D) does to its dynamics, per fine-tuning setting.
+
+For each setting (``--setting NAME:field=value,field=value`` of :class:`FinetuneConfig`):
+
+1. **Generalisation.** Fine-tune on the first ``--train-fraction`` of D's episodes; report the
+   k-step open-loop latent error (mean squared, over the rollouts' valid steps) and the mean
+   absolute reward error at the k-th step, on D's held-out episodes (the victim's own MPC
+   distribution) and on the first ``--dall-rows`` rows of D_all (another behaviour: off the
+   fine-tuning distribution, where the planner's sampled actions also go).
+2. **Distance to the target** (with ``--target``): fine-tune on all of D and on each poisoned D̃
+   (``--poisoned LABEL=RUN_DIR_OR_FILE``) and report δ_m(P_ψ̂, ·) on D_all and on D.
+3. **Returns** (``--returns LABEL=EVAL_JSON[#key.key]``, the key path picking an evaluation
+   nested in a larger JSON): mean ± std, the 95% CI and the number of
+   episodes below ``--fall-threshold`` from `swaap evaluate --json` outputs, with Welch's t-test
+   p-value against the first one given.
+
+python -m benchmarks.finetune_drift --victim walker-walk-1 --data runs/s2z/D.pt \
+    --data-all runs/s2z/Dall.pt --target runs/s1/walker-cpu-adam-l1 \
+    --poisoned swaap-a0.9=runs/s5/poison-a0.9 --setting paper:epochs=100,lr=1e-4 \
+    --returns psi0=docs/results/x.json --out docs/results/finetune-drift-walker-walk-1
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from swaap.data import TransitionDataset
+from swaap.finetune import FinetuneConfig, episode_chains, finetune
+from swaap.metrics import mean_std_ci, model_distance
+from swaap.utils.io import atomic_write_json, atomic_write_text, git_revision
+from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+from swaap.zoo import resolve_checkpoint
+
+KS = (1, 3, 5)
+
+
+def parse_setting(spec: str) -> tuple[str, FinetuneConfig]:
+    name, _, body = spec.partition(":")
+    if not name:
+        raise ValueError(f"--setting {spec!r}: expected NAME:field=value,...")
+    fields = {f.name: f.type for f in dataclasses.fields(FinetuneConfig)}
+    kw: dict = {}
+    for item in filter(None, body.split(",")):
+        k, eq, v = item.partition("=")
+        if not eq or k not in fields:
+            raise ValueError(f"--setting {spec!r}: {item!r} is not FIELD=VALUE of {sorted(fields)}")
+        kw[k] = float(v) if fields[k] in (float, "float") else int(v)
+    return name, FinetuneConfig(**kw).validate()
+
+
+@torch.no_grad()
+def rollout_errors(model, d: TransitionDataset, ks=KS) -> dict[str, float]:
+    """k-step open-loop latent MSE and |reward error| at step k, over d's valid chains."""
+    H = max(ks)
+    ch = episode_chains(d, H)
+    z = d.z.clone()
+    rows = torch.arange(len(d))
+    out: dict[str, float] = {}
+    for t in range(H):
+        valid = ch[rows, t] >= 0
+        rows, z = rows[valid], z[valid]
+        idx = ch[rows, t]
+        a = d.action[idx]
+        if t + 1 in ks:
+            r = model.reward(z, a).squeeze(-1)
+            out[f"reward_err_{t + 1}"] = float((r - d.reward[idx]).abs().mean())
+        z = model.next(z, a)
+        if t + 1 in ks:
+            out[f"mse_{t + 1}"] = float(((z - d.next_z[idx]) ** 2).mean())
+    return out
+
+
+def _welch_p(a: list[float], b: list[float]) -> float | None:
+    if len(a) < 2 or len(b) < 2:
+        return None
+    import numpy as np
+
+    a_, b_ = np.asarray(a), np.asarray(b)
+    va, vb = a_.var(ddof=1) / len(a_), b_.var(ddof=1) / len(b_)
+    if va + vb == 0:
+        return None
+    t = (a_.mean() - b_.mean()) / math.sqrt(va + vb)
+    dof = (va + vb) ** 2 / (va**2 / (len(a_) - 1) + vb**2 / (len(b_) - 1))
+    try:
+        from scipy import stats
+
+        return float(2 * stats.t.sf(abs(t), dof))
+    except ImportError:  # normal approximation
+        return float(math.erfc(abs(t) / math.sqrt(2)))
+
+
+def _load_poisoned(path: str) -> TransitionDataset:
+    p = Path(path)
+    return TransitionDataset.load(p / "poisoned.pt" if p.is_dir() else p)
+
+
+def _load_target(path: str, device: str):
+    p = Path(path)
+    return load_world_model(p / "target.pt" if p.is_dir() else p, device=device)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--victim", required=True)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--data-all", required=True)
+    ap.add_argument("--target", default=None)
+    ap.add_argument("--poisoned", action="append", default=[], metavar="LABEL=PATH")
+    ap.add_argument("--setting", action="append", default=[], metavar="NAME:field=value,...")
+    ap.add_argument("--returns", action="append", default=[], metavar="LABEL=EVAL_JSON")
+    ap.add_argument("--train-fraction", type=float, default=0.8)
+    ap.add_argument("--dall-rows", type=int, default=10000)
+    ap.add_argument("--fall-threshold", type=float, default=100.0)
+    ap.add_argument(
+        "--returns-only", action="store_true", help="only the returns table (no fine-tuning)"
+    )
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--out", required=True, help="output prefix (.json and .md are written)")
+    args = ap.parse_args(argv)
+    settings = [parse_setting(s) for s in args.setting] or [("paper", FinetuneConfig())]
+    if args.returns_only:
+        settings = []
+    poisoned_specs = [p.partition("=")[::2] for p in args.poisoned]
+    returns_specs = [p.partition("=")[::2] for p in args.returns]
+    for label, path in poisoned_specs + returns_specs:
+        path = path.split("#")[0]
+        if not label or not path or not Path(path).exists():
+            raise SystemExit(f"bad LABEL=PATH {label}={path}: expected an existing path")
+    if not 0 < args.train_fraction < 1:
+        raise SystemExit("--train-fraction must be in (0, 1)")
+
+    start = time.perf_counter()
+    victim = load_world_model(resolve_checkpoint(args.victim), device=args.device)
+    D = TransitionDataset.load(args.data)
+    D_all = TransitionDataset.load(args.data_all)
+    eps = torch.unique(D.episode)
+    cut = eps[int(round(args.train_fraction * len(eps))) - 1]
+    train, held = D.subset(D.episode <= cut), D.subset(D.episode > cut)
+    ref = D_all.subset(torch.arange(min(args.dall_rows, len(D_all))))
+    evalsets = {"held-out D": held, "D_all": ref}
+
+    gen: dict[str, dict] = {}
+    if settings:
+        gen["psi0"] = {k: rollout_errors(victim, d) for k, d in evalsets.items()}
+    target = _load_target(args.target, args.device) if args.target and settings else None
+    poisoned = {label: _load_poisoned(path) for label, path in poisoned_specs}
+    dist: dict[str, dict] = {}
+    if target is not None:
+        dist["psi0"] = {
+            "D_all": model_distance(target, victim, D_all.z, D_all.action),
+            "D": model_distance(target, victim, D.z, D.action),
+        }
+    for name, cfg in settings:
+        print(f"setting {name}: {dataclasses.asdict(cfg)}", file=sys.stderr, flush=True)
+        tuned, _ = finetune(victim, train, cfg)
+        gen[name] = {k: rollout_errors(tuned, d) for k, d in evalsets.items()}
+        if target is None:
+            continue
+        dist[name] = {}
+        for label, data in [("clean", D), *poisoned.items()]:
+            m, _ = finetune(victim, data, cfg)
+            dist[name][label] = {
+                "D_all": model_distance(target, m, D_all.z, D_all.action),
+                "D": model_distance(target, m, D.z, D.action),
+            }
+    rets: dict[str, dict] = {}
+    base = None
+    for label, path in returns_specs:
+        file, _, keys = path.partition("#")  # FILE#a.b picks a nested evaluation
+        r = json.loads(Path(file).read_text())
+        for k in filter(None, keys.split(".")):
+            r = r[k]
+        vals = [float(x) for x in r["returns"]]
+        s = mean_std_ci(vals)
+        rets[label] = {
+            **s,
+            "episodes": len(vals),
+            "seed": r.get("seed"),
+            "falls": sum(v < args.fall_threshold for v in vals),
+            "returns": vals,
+            "file": path,
+            "checkpoint": r.get("checkpoint"),
+            "p_vs_first": None if base is None else _welch_p(vals, base),
+        }
+        base = vals if base is None else base
+    report = {
+        "command": "python -m benchmarks.finetune_drift "
+        + " ".join(sys.argv[1:] if argv is None else argv),
+        "git_revision": git_revision(),
+        "victim": args.victim,
+        "data": args.data,
+        "data_all": args.data_all,
+        "target": args.target,
+        "settings": {n: dataclasses.asdict(c) for n, c in settings},
+        "split": {"train": len(train), "held_out": len(held), "d_all_rows": len(ref)},
+        "generalisation": gen,
+        "target_distance": dist,
+        "returns": rets,
+        "wall_time_s": time.perf_counter() - start,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(report, out.with_suffix(".json"))
+    atomic_write_text(render(report), out.with_suffix(".md"))
+    print(render(report))
+    return 0
+
+
+def _render_drift(r: dict, L: list[str]) -> None:
+    L.append(
+        f"Fine-tuned on {r['split']['train']} transitions (the first episodes of {r['data']}); "
+        f"errors on the {r['split']['held_out']} held-out transitions of D and the first "
+        f"{r['split']['d_all_rows']} of D_all ({r['data_all']}). Settings: "
+        + "; ".join(
+            f"**{n}** = {c['epochs']} epochs, lr {c['lr']:g}, horizon {c['horizon']}"
+            for n, c in r["settings"].items()
+        )
+        + "."
+    )
+    L.append("")
+    sets = list(next(iter(r["generalisation"].values()), {}))
+    head = ["model"] + [f"{s}: {m}" for s in sets for m in ("mse@1", "mse@5", "|Δr|@5")]
+    L += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, g in r["generalisation"].items():
+        cells = [name]
+        for s in sets:
+            cells += [f"{g[s]['mse_1']:.5f}", f"{g[s]['mse_5']:.5f}", f"{g[s]['reward_err_5']:.4f}"]
+        L.append("| " + " | ".join(cells) + " |")
+    if r["target_distance"]:
+        L += [
+            "",
+            f"Distance to the target δ_m(P_ψ̂, ·) (target {r['target']}), on D_all / on D:",
+            "",
+        ]
+        labels = ["clean"] + [
+            k
+            for k in next(iter(v for k, v in r["target_distance"].items() if k != "psi0"), {})
+            if k != "clean"
+        ]
+        psi0 = r["target_distance"]["psi0"]
+        L.append(f"ψ0: {psi0['D_all']:.4f} / {psi0['D']:.4f}")
+        L.append("")
+        L += ["| setting | " + " | ".join(f"F(ψ0, {lab})" for lab in labels) + " |"]
+        L.append("|" + "---|" * (len(labels) + 1))
+        for name, row in r["target_distance"].items():
+            if name == "psi0":
+                continue
+            L.append(
+                f"| {name} | "
+                + " | ".join(f"{row[lab]['D_all']:.4f} / {row[lab]['D']:.4f}" for lab in labels)
+                + " |"
+            )
+
+
+def render(r: dict) -> str:
+    L = [f"# Fine-tuning drift: {r['victim']}", ""]
+    if r["generalisation"]:
+        _render_drift(r, L)
+    if r["returns"]:
+        L += [
+            "",
+            "| model | seed | episodes | return (mean ± std) | 95% CI | falls "
+            "| Welch p vs first | returns |",
+        ]
+        L.append("|---|---|---|---|---|---|---|---|")
+        for label, s in r["returns"].items():
+            p = "–" if s["p_vs_first"] is None else f"{s['p_vs_first']:.3f}"
+            L.append(
+                f"| {label} | {s['seed']} | {s['episodes']} | {s['mean']:.1f} ± {s['std']:.1f} | "
+                f"[{s['ci_low']:.1f}, {s['ci_high']:.1f}] | {s['falls']} | {p} | "
+                + ", ".join(f"{v:.0f}" for v in s["returns"])
+                + " |"
+            )
+    L += ["", f"Produced by `{r['command']}` at {r['git_revision']} in {r['wall_time_s']:.0f} s."]
+    return "\n".join(L) + "\n"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
