@@ -109,9 +109,9 @@ def _load_target(path: str, device: str):
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--victim", required=True)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--data-all", required=True)
+    ap.add_argument("--victim")
+    ap.add_argument("--data")
+    ap.add_argument("--data-all")
     ap.add_argument("--target", default=None)
     ap.add_argument("--poisoned", action="append", default=[], metavar="LABEL=PATH")
     ap.add_argument("--setting", action="append", default=[], metavar="NAME:field=value,...")
@@ -123,8 +123,16 @@ def main(argv: list[str] | None = None) -> int:
         "--returns-only", action="store_true", help="only the returns table (no fine-tuning)"
     )
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--out", required=True, help="output prefix (.json and .md are written)")
+    ap.add_argument("--out", help="output prefix (.json and .md are written)")
+    ap.add_argument("--render", default=None, help="re-render a saved JSON's Markdown and exit")
     args = ap.parse_args(argv)
+    if args.render:
+        saved = json.loads(Path(args.render).read_text())
+        atomic_write_text(render(saved), Path(args.render).with_suffix(".md"))
+        return 0
+    for need in ("victim", "data", "data_all", "out"):
+        if getattr(args, need) is None:
+            ap.error(f"--{need.replace('_', '-')} is required")
     settings = [parse_setting(s) for s in args.setting] or [("paper", FinetuneConfig())]
     if args.returns_only:
         settings = []
@@ -227,7 +235,7 @@ def _render_drift(r: dict, L: list[str]) -> None:
     )
     L.append("")
     sets = list(next(iter(r["generalisation"].values()), {}))
-    head = ["model"] + [f"{s}: {m}" for s in sets for m in ("mse@1", "mse@5", "|Δr|@5")]
+    head = ["model"] + [f"{s}: {m}" for s in sets for m in ("mse@1", "mse@5", "abs Δr@5")]
     L += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, g in r["generalisation"].items():
         cells = [name]
