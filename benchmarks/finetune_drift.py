@@ -208,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         "data_all": args.data_all,
         "target": args.target,
         "settings": {n: dataclasses.asdict(c) for n, c in settings},
+        "setting_order": [n for n, _ in settings],
+        "returns_order": [label for label, _ in returns_specs],
         "split": {"train": len(train), "held_out": len(held), "d_all_rows": len(ref)},
         "generalisation": gen,
         "target_distance": dist,
@@ -237,7 +239,9 @@ def _render_drift(r: dict, L: list[str]) -> None:
     sets = list(next(iter(r["generalisation"].values()), {}))
     head = ["model"] + [f"{s}: {m}" for s in sets for m in ("mse@1", "mse@5", "abs Δr@5")]
     L += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, g in r["generalisation"].items():
+    order = ["psi0", *r.get("setting_order", sorted(r["settings"]))]
+    for name in order:
+        g = r["generalisation"][name]
         cells = [name]
         for s in sets:
             cells += [f"{g[s]['mse_1']:.5f}", f"{g[s]['mse_5']:.5f}", f"{g[s]['reward_err_5']:.4f}"]
@@ -258,9 +262,8 @@ def _render_drift(r: dict, L: list[str]) -> None:
         L.append("")
         L += ["| setting | " + " | ".join(f"F(ψ0, {lab})" for lab in labels) + " |"]
         L.append("|" + "---|" * (len(labels) + 1))
-        for name, row in r["target_distance"].items():
-            if name == "psi0":
-                continue
+        for name in r.get("setting_order", sorted(r["settings"])):
+            row = r["target_distance"][name]
             L.append(
                 f"| {name} | "
                 + " | ".join(f"{row[lab]['D_all']:.4f} / {row[lab]['D']:.4f}" for lab in labels)
@@ -279,7 +282,8 @@ def render(r: dict) -> str:
             "| Welch p vs first | returns |",
         ]
         L.append("|---|---|---|---|---|---|---|---|")
-        for label, s in r["returns"].items():
+        for label in r.get("returns_order", sorted(r["returns"])):
+            s = r["returns"][label]
             p = "–" if s["p_vs_first"] is None else f"{s['p_vs_first']:.3f}"
             L.append(
                 f"| {label} | {s['seed']} | {s['episodes']} | {s['mean']:.1f} ± {s['std']:.1f} | "
