@@ -21,5 +21,4 @@ stage2:
 evaluation:
   episodes: 2
   plan_samples: 128
-arena:
-  finetune_epochs: 30
+# fine-tuning (victim and defenses): the cpu preset's one epoch (see swaap.finetune)

@@ -210,7 +210,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "data": {"reference_policy": "prior"},
         "stage1": "cpu",
+        "finetune": "cpu",
         "evaluation": {"episodes": 10},
+        "arena": {"finetune_epochs": 1},
     },
     "tiny": {
         "methods": list(METHODS),
