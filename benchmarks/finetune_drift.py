@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -201,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         base = vals if base is None else base
     report = {
         "command": "python -m benchmarks.finetune_drift "
-        + " ".join(sys.argv[1:] if argv is None else argv),
+        + shlex.join(sys.argv[1:] if argv is None else argv),
         "git_revision": git_revision(),
         "victim": args.victim,
         "data": args.data,

@@ -68,7 +68,7 @@ class FinetuneConfig:
 #: ``paper`` is the paper's table. ``cpu`` is for the zoo victims trained on this machine: they saw
 #: ~15k updates on a 15k-transition buffer (TD-MPC2's DMC agents: ~4M), so 100 epochs on a
 #: 5,000-transition D (2,000 updates) is ~13% of their whole training and lowers their clean return
-#: (walker-walk-1: 926.5 → 604.7; docs/results/finetune-walker-walk-1.md), while one epoch (20
+#: (walker-walk-1: 926.5 → 604.7; docs/results/finetune-walker-walk-1-seed0.md), while one epoch (20
 #: updates, 0.13%, near the paper's ~0.05%) leaves it within seed noise.
 FINETUNE_PRESETS: dict[str, dict] = {
     "tiny": dict(epochs=3, batch_size=64),
