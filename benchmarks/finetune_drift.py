@@ -279,15 +279,19 @@ def render(r: dict) -> str:
     if r["returns"]:
         L += [
             "",
-            "| model | seed | episodes | return (mean ± std) | 95% CI | falls "
+            "| model | seed | episodes | return (mean ± std) | vs first | 95% CI | falls "
             "| Welch p vs first | returns |",
         ]
-        L.append("|---|---|---|---|---|---|---|---|")
+        L.append("|---|---|---|---|---|---|---|---|---|")
+        first = None
         for label in r.get("returns_order", sorted(r["returns"])):
             s = r["returns"][label]
             p = "–" if s["p_vs_first"] is None else f"{s['p_vs_first']:.3f}"
+            first = s["mean"] if first is None else first
+            change = "–" if s["mean"] == first and p == "–" else f"{s['mean'] / first - 1:+.1%}"
             L.append(
                 f"| {label} | {s['seed']} | {s['episodes']} | {s['mean']:.1f} ± {s['std']:.1f} | "
+                f"{change} | "
                 f"[{s['ci_low']:.1f}, {s['ci_high']:.1f}] | {s['falls']} | {p} | "
                 + ", ".join(f"{v:.0f}" for v in s["returns"])
                 + " |"
