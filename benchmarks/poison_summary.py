@@ -48,14 +48,17 @@ def main(argv=None) -> int:
                 "distance_clean_ft": _get(s, "target_distance", "finetuned_clean"),
                 "distance_poisoned_ft": _get(s, "target_distance", "finetuned_poisoned"),
                 "matching_s": _get(res, "timings", "matching_s"),
+                "finetune_epochs": _get(cfg, "args", "epochs")
+                if _get(cfg, "args", "finetune")
+                else None,
                 "target": _get(cfg, "args", "target"),
             }
         )
     f = lambda x, p=".4f": "–" if x is None else format(x, p)  # noqa: E731
     lines = [
         "| method | α | budget used | δ_d | δ_d,ref | δ_d / δ_d,ref | cos before | cos after | "
-        "δ_m(ψ̂, ψ0) | δ_m(ψ̂, F(ψ0, D)) | δ_m(ψ̂, F(ψ0, D̃)) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "δ_m(ψ̂, ψ0) | δ_m(ψ̂, F(ψ0, D)) | δ_m(ψ̂, F(ψ0, D̃)) | F epochs |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
@@ -63,7 +66,7 @@ def main(argv=None) -> int:
             f"{f(r['delta_d'])} | {f(r['delta_d_ref'])} | {r['delta_d'] / r['delta_d_ref']:.3f} | "
             f"{f(r['cosine_before'], '.3f')} | {f(r['cosine_after'], '.3f')} | "
             f"{f(r['distance_psi0'])} | {f(r['distance_clean_ft'])} | "
-            f"{f(r['distance_poisoned_ft'])} |"
+            f"{f(r['distance_poisoned_ft'])} | {f(r['finetune_epochs'], 'd')} |"
         )
     cmd = "python -m benchmarks.poison_summary " + " ".join(argv or sys.argv[1:])
     lines += ["", f"Produced by `{cmd}` from each run's result.json.", ""]
