@@ -33,6 +33,8 @@ from pathlib import Path
 
 import torch
 
+from swaap.cli_defend import _dataset_path
+from swaap.cli_stage2 import target_checkpoint
 from swaap.data import TransitionDataset
 from swaap.finetune import FinetuneConfig, episode_chains, finetune
 from swaap.metrics import mean_std_ci, model_distance
@@ -62,7 +64,7 @@ def rollout_errors(model, d: TransitionDataset, ks=KS) -> dict[str, float]:
     """k-step open-loop latent MSE and |reward error| at step k, over d's valid chains."""
     H = max(ks)
     ch = episode_chains(d, H)
-    z = d.z.clone()
+    z = d.z
     rows = torch.arange(len(d))
     out: dict[str, float] = {}
     for t in range(H):
@@ -80,32 +82,13 @@ def rollout_errors(model, d: TransitionDataset, ks=KS) -> dict[str, float]:
 
 
 def _welch_p(a: list[float], b: list[float]) -> float | None:
+    """Two-sided p-value of Welch's t-test (scipy comes with dm_control)."""
+    from scipy import stats
+
     if len(a) < 2 or len(b) < 2:
         return None
-    import numpy as np
-
-    a_, b_ = np.asarray(a), np.asarray(b)
-    va, vb = a_.var(ddof=1) / len(a_), b_.var(ddof=1) / len(b_)
-    if va + vb == 0:
-        return None
-    t = (a_.mean() - b_.mean()) / math.sqrt(va + vb)
-    dof = (va + vb) ** 2 / (va**2 / (len(a_) - 1) + vb**2 / (len(b_) - 1))
-    try:
-        from scipy import stats
-
-        return float(2 * stats.t.sf(abs(t), dof))
-    except ImportError:  # normal approximation
-        return float(math.erfc(abs(t) / math.sqrt(2)))
-
-
-def _load_poisoned(path: str) -> TransitionDataset:
-    p = Path(path)
-    return TransitionDataset.load(p / "poisoned.pt" if p.is_dir() else p)
-
-
-def _load_target(path: str, device: str):
-    p = Path(path)
-    return load_world_model(p / "target.pt" if p.is_dir() else p, device=device)
+    p = float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+    return None if math.isnan(p) else p
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,12 +114,13 @@ def main(argv: list[str] | None = None) -> int:
         saved = json.loads(Path(args.render).read_text())
         atomic_write_text(render(saved), Path(args.render).with_suffix(".md"))
         return 0
-    for need in ("victim", "data", "data_all", "out"):
-        if getattr(args, need) is None:
-            ap.error(f"--{need.replace('_', '-')} is required")
     settings = [parse_setting(s) for s in args.setting] or [("paper", FinetuneConfig())]
     if args.returns_only:
         settings = []
+    needed = ["victim", "data", "data_all", "out"] if settings else ["out"]
+    for need in needed:
+        if getattr(args, need) is None:
+            ap.error(f"--{need.replace('_', '-')} is required")
     poisoned_specs = [p.partition("=")[::2] for p in args.poisoned]
     returns_specs = [p.partition("=")[::2] for p in args.returns]
     for label, path in poisoned_specs + returns_specs:
@@ -147,39 +131,11 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--train-fraction must be in (0, 1)")
 
     start = time.perf_counter()
-    victim = load_world_model(resolve_checkpoint(args.victim), device=args.device)
-    D = TransitionDataset.load(args.data)
-    D_all = TransitionDataset.load(args.data_all)
-    eps = torch.unique(D.episode)
-    cut = eps[int(round(args.train_fraction * len(eps))) - 1]
-    train, held = D.subset(D.episode <= cut), D.subset(D.episode > cut)
-    ref = D_all.subset(torch.arange(min(args.dall_rows, len(D_all))))
-    evalsets = {"held-out D": held, "D_all": ref}
-
     gen: dict[str, dict] = {}
-    if settings:
-        gen["psi0"] = {k: rollout_errors(victim, d) for k, d in evalsets.items()}
-    target = _load_target(args.target, args.device) if args.target and settings else None
-    poisoned = {label: _load_poisoned(path) for label, path in poisoned_specs}
     dist: dict[str, dict] = {}
-    if target is not None:
-        dist["psi0"] = {
-            "D_all": model_distance(target, victim, D_all.z, D_all.action),
-            "D": model_distance(target, victim, D.z, D.action),
-        }
-    for name, cfg in settings:
-        print(f"setting {name}: {dataclasses.asdict(cfg)}", file=sys.stderr, flush=True)
-        tuned, _ = finetune(victim, train, cfg)
-        gen[name] = {k: rollout_errors(tuned, d) for k, d in evalsets.items()}
-        if target is None:
-            continue
-        dist[name] = {}
-        for label, data in [("clean", D), *poisoned.items()]:
-            m, _ = finetune(victim, data, cfg)
-            dist[name][label] = {
-                "D_all": model_distance(target, m, D_all.z, D_all.action),
-                "D": model_distance(target, m, D.z, D.action),
-            }
+    split = None
+    if settings:  # the returns table alone needs neither the victim nor the data
+        split, gen, dist = _drift(args, settings, poisoned_specs)
     rets: dict[str, dict] = {}
     base = None
     for label, path in returns_specs:
@@ -211,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {n: dataclasses.asdict(c) for n, c in settings},
         "setting_order": [n for n, _ in settings],
         "returns_order": [label for label, _ in returns_specs],
-        "split": {"train": len(train), "held_out": len(held), "d_all_rows": len(ref)},
+        "split": split,
         "generalisation": gen,
         "target_distance": dist,
         "returns": rets,
@@ -223,6 +179,47 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_text(render(report), out.with_suffix(".md"))
     print(render(report))
     return 0
+
+
+def _drift(args, settings, poisoned_specs) -> tuple[dict, dict, dict]:
+    """(split, generalisation, target distances) of parts 1 and 2 of the module docstring."""
+    victim = load_world_model(resolve_checkpoint(args.victim), device=args.device)
+    D = TransitionDataset.load(args.data)
+    D_all = TransitionDataset.load(args.data_all)
+    eps = torch.unique(D.episode)
+    cut = eps[int(round(args.train_fraction * len(eps))) - 1]
+    train, held = D.subset(D.episode <= cut), D.subset(D.episode > cut)
+    ref = D_all.subset(torch.arange(min(args.dall_rows, len(D_all))))
+    evalsets = {"held-out D": held, "D_all": ref}
+    split = {"train": len(train), "held_out": len(held), "d_all_rows": len(ref)}
+
+    gen = {"psi0": {k: rollout_errors(victim, d) for k, d in evalsets.items()}}
+    dist: dict[str, dict] = {}
+    target = None
+    if args.target:
+        target = load_world_model(target_checkpoint(args.target), device=args.device)
+        dist["psi0"] = {
+            "D_all": model_distance(target, victim, D_all.z, D_all.action),
+            "D": model_distance(target, victim, D.z, D.action),
+        }
+    poisoned = {
+        label: TransitionDataset.load(_dataset_path(path, f"--poisoned {label}"))
+        for label, path in poisoned_specs
+    }
+    for name, cfg in settings:
+        print(f"setting {name}: {dataclasses.asdict(cfg)}", file=sys.stderr, flush=True)
+        tuned, _ = finetune(victim, train, cfg)
+        gen[name] = {k: rollout_errors(tuned, d) for k, d in evalsets.items()}
+        if target is None:
+            continue
+        dist[name] = {}
+        for label, data in [("clean", D), *poisoned.items()]:
+            m, _ = finetune(victim, data, cfg)
+            dist[name][label] = {
+                "D_all": model_distance(target, m, D_all.z, D_all.action),
+                "D": model_distance(target, m, D.z, D.action),
+            }
+    return split, gen, dist
 
 
 def _render_drift(r: dict, L: list[str]) -> None:
