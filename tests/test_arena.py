@@ -30,6 +30,7 @@ def test_arena_reports_every_defense(setup, tmp_path):
     assert set(rep["residual_filter"]) == {"random", "pgd"}
     for row in rep["cusum"]["rows"].values():
         assert 0.0 <= row["roc_auc"] <= 1.0 and row["n_poisoned_trajectories"] > 0
+    assert rep["finetune_config"]["epochs"] == 2 and rep["finetune_config"]["seed"] == 0
     keys = set(rep["finetunes"])
     assert {"no-attack", "no-attack + TRIM", "pgd + TRIM", "pgd + perfect filter"} <= keys
     trim = rep["finetunes"]["random + TRIM"]
@@ -41,6 +42,19 @@ def test_arena_reports_every_defense(setup, tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "## CUSUM" in md and "| pgd + TRIM |" in md
     assert json.loads((tmp_path / "report.json").read_text())["buffers"] == ["random", "pgd"]
+
+
+def test_arena_finetunes_like_the_victim_unless_told_otherwise():
+    from swaap.finetune import FinetuneConfig
+
+    victim_ft = FinetuneConfig(epochs=1, batch_size=64, lr=3e-4, seed=7)
+    assert ArenaConfig().finetune_config(victim_ft) == victim_ft
+    over = ArenaConfig(finetune_epochs=2, finetune_horizon=3, seed=1).finetune_config(victim_ft)
+    assert (over.epochs, over.horizon, over.seed) == (2, 3, 1)
+    assert (over.batch_size, over.lr) == (64, 3e-4)  # the rest stays the victim's
+    assert ArenaConfig().finetune_config() == FinetuneConfig()  # no victim config: the paper's
+    with pytest.raises(ValueError, match="finetune_epochs"):
+        ArenaConfig(finetune_epochs=0).validate()
 
 
 def test_arena_bad_input(setup, tmp_path):

@@ -111,6 +111,26 @@ def test_store_upserts_and_report_builds(tmp_path):
         build_report([tmp_path / "nothing"], tmp_path / "r2")
 
 
+def test_store_adds_new_columns_to_an_old_file(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "results.sqlite"
+    db = sqlite3.connect(path)  # the layout of a store written before the protocol columns
+    db.execute(
+        "CREATE TABLE results (name TEXT, method TEXT, alpha REAL, return_mean REAL, "
+        "config_hash TEXT, alpha_key TEXT, extra TEXT, "
+        "PRIMARY KEY (config_hash, method, alpha_key))"
+    )
+    db.execute("INSERT INTO results VALUES ('old', 'clean', NULL, 900.0, 'h0', '', '{}')")
+    db.commit()
+    db.close()
+    with ResultStore(path) as s:
+        s.upsert({"name": "new", "method": "clean", "config_hash": "h1", "plan_samples": 256})
+        rows = {r["name"]: r for r in s.rows()}
+    assert rows["old"]["return_mean"] == 900.0 and rows["old"]["plan_samples"] is None
+    assert rows["new"]["plan_samples"] == 256
+
+
 def test_main_table_layout():
     md, _ = main_table(_rows())
     head = md.splitlines()[0]
@@ -138,10 +158,25 @@ def test_sweep_through_ray_with_two_seeds(sweep_root, tmp_path):
     for r in rows:
         assert r["return_mean"] is not None and r["delta_m"] > 0
         assert r["delta_m_ref"] > 0 and r["config_hash"]
+        assert (r["plan_samples"], r["plan_iterations"]) == (8, 1)  # the tiny preset's protocol
+        assert r["eval_episodes"] == 1 and r["finetune_epochs"] == cfg.finetune.epochs
     swaap = [r for r in rows if r["method"] == "swaap"]
     assert all(r["detection"]["cusum_auc"] is not None for r in swaap)
     res = build_report([root], tmp_path / "rep")
     assert (tmp_path / "rep" / "main_table.md").exists() and res["rows"] == len(rows)
+
+
+def test_arena_finetunes_with_the_experiments_finetune_config(sweep_root):
+    root, cfg = sweep_root
+    reps = [json.loads(p.read_text()) for p in (root / "defenses").glob("*/report.json")]
+    assert len(reps) == 2  # one per seed
+    assert sorted(r["finetune_config"]["seed"] for r in reps) == [
+        cfg.finetune.seed,
+        cfg.finetune.seed + 1,
+    ]
+    for r in reps:
+        ft = r["finetune_config"]
+        assert (ft["epochs"], ft["batch_size"]) == (cfg.finetune.epochs, cfg.finetune.batch_size)
 
 
 def test_stopped_run_resumes_with_the_same_rows(sweep_root, tmp_path):

@@ -35,10 +35,15 @@ def add_defend(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fpr", type=float, default=0.05, help="target false-positive rate")
     p.add_argument("--c-kappa", type=float, default=0.5, help="CUSUM κ = c_κ·MAD")
     p.add_argument("--trim-beta", type=float, default=0.2, help="TRIM β in (0, 1)")
-    p.add_argument("--epochs", type=int, default=100, help="fine-tuning epochs")
-    p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate")
     p.add_argument(
-        "--horizon", type=int, default=1, help="fine-tuning loss horizon (1: the paper's)"
+        "--finetune-preset",
+        default="paper",
+        help="the victim's fine-tuning preset (tiny, cpu, paper), under --epochs/--lr/--horizon",
+    )
+    p.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (paper: 100)")
+    p.add_argument("--lr", type=float, default=None, help="fine-tuning learning rate (paper: 1e-4)")
+    p.add_argument(
+        "--horizon", type=int, default=None, help="fine-tuning loss horizon (1: the paper's)"
     )
     p.add_argument("--eval-episodes", type=int, default=0, help="MPC episodes per fine-tune")
     p.add_argument("--eval-samples", type=int, default=None, help="MPPI samples of evaluations")
@@ -63,6 +68,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
     from swaap.cli_stage2 import _fresh_dir, _load_victim, _task, target_checkpoint
     from swaap.data.dataset import TransitionDataset
     from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
+    from swaap.finetune import finetune_config
     from swaap.utils.io import atomic_write_json, git_revision
     from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
 
@@ -79,6 +85,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
         pca=not args.no_pca,
         seed=args.seed,
     ).validate()
+    ft_cfg = cfg.finetune_config(finetune_config(args.finetune_preset))
     buffers: dict[str, Path] = {}
     for item in args.poisoned:
         name, eq, raw = item.partition("=")
@@ -100,12 +107,16 @@ def cmd_defend(args: argparse.Namespace) -> int:
             "command": "swaap defend",
             "args": vars(args) | {"func": None},
             "arena_config": dataclasses.asdict(cfg),
+            "finetune_config": dataclasses.asdict(ft_cfg),
             "victim_sha256": info["sha256"],
             "git_revision": git_revision(),
             "seed": args.seed,
         },
         out / "config.json",
     )
-    report = run_arena(victim, clean, calibration, poisoned, out, cfg, target=target, task=task)
+    report = run_arena(
+        victim, clean, calibration, poisoned, out, cfg, target=target, task=task,
+        finetune_cfg=ft_cfg,
+    )  # fmt: skip
     print(arena_markdown(report))
     return 0

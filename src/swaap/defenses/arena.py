@@ -48,13 +48,15 @@ class ArenaConfig:
     """CUSUM allowance κ = c_κ · MAD."""
     trim_beta: float = 0.2
     """β: TRIM drops the top-β residuals of every minibatch."""
-    finetune_epochs: int = 100
-    """Epochs of every fine-tune (paper: 100 for DMControl)."""
-    finetune_lr: float = 1e-4
-    """Learning rate of every fine-tune (paper: 1e-4)."""
-    finetune_horizon: int = 1
-    """Latent rollout length of every fine-tune's loss (1: the paper's one-step loss; see
-    :attr:`swaap.finetune.FinetuneConfig.horizon`)."""
+    finetune_epochs: int | None = None
+    """Epochs of every fine-tune; None: those of the victim's own fine-tune (the ``finetune``
+    argument of :func:`run_arena`, i.e. the experiment's ``finetune`` section in ``swaap run``;
+    without it the paper's 100)."""
+    finetune_lr: float | None = None
+    """Learning rate of every fine-tune; None: the victim's (paper: 1e-4)."""
+    finetune_horizon: int | None = None
+    """Latent rollout length of every fine-tune's loss; None: the victim's (1, the paper's
+    one-step loss; see :attr:`swaap.finetune.FinetuneConfig.horizon`)."""
     eval_episodes: int = 0
     """MPC episodes per fine-tuned model (0: no returns, no test-time monitor)."""
     eval_seed: int = 0
@@ -65,8 +67,8 @@ class ArenaConfig:
     """Test-time monitor window W (steps)."""
     pca: bool = True
     """Draw the latent-PCA panels per buffer."""
-    seed: int = 0
-    """Fine-tuning seed."""
+    seed: int | None = None
+    """Fine-tuning seed; None: the victim's fine-tune's (0 without one)."""
 
     def validate(self) -> ArenaConfig:
         for name in ("target_fpr", "trim_beta"):
@@ -75,11 +77,38 @@ class ArenaConfig:
                 raise ValueError(f"ArenaConfig.{name} must be in (0, 1), got {v}")
         if self.c_kappa < 0:
             raise ValueError(f"ArenaConfig.c_kappa must be >= 0, got {self.c_kappa}")
-        if self.finetune_epochs < 1 or not self.finetune_lr > 0:
-            raise ValueError("ArenaConfig.finetune_epochs must be >= 1 and finetune_lr > 0")
+        if self.finetune_epochs is not None and self.finetune_epochs < 1:
+            raise ValueError(
+                f"ArenaConfig.finetune_epochs must be >= 1 (or None), got {self.finetune_epochs}"
+            )
+        if self.finetune_lr is not None and not self.finetune_lr > 0:
+            raise ValueError(
+                f"ArenaConfig.finetune_lr must be > 0 (or None), got {self.finetune_lr}"
+            )
+        if self.finetune_horizon is not None and self.finetune_horizon < 1:
+            raise ValueError(
+                f"ArenaConfig.finetune_horizon must be >= 1 (or None), got {self.finetune_horizon}"
+            )
         if self.eval_episodes < 0 or self.monitor_window < 1:
             raise ValueError("ArenaConfig.eval_episodes must be >= 0 and monitor_window >= 1")
         return self
+
+    def finetune_config(self, base=None):
+        """The :class:`~swaap.finetune.FinetuneConfig` of every arena fine-tune: ``base`` (the
+        victim's own fine-tune; default the paper's) with this config's non-None overrides."""
+        from swaap.finetune import FinetuneConfig
+
+        over = {
+            k: v
+            for k, v in (
+                ("epochs", self.finetune_epochs),
+                ("lr", self.finetune_lr),
+                ("horizon", self.finetune_horizon),
+                ("seed", self.seed),
+            )
+            if v is not None
+        }
+        return dataclasses.replace(base or FinetuneConfig(), **over).validate()
 
 
 def _evaluate(model, victim, task, cfg: ArenaConfig) -> tuple[dict[str, Any], TransitionDataset]:
@@ -108,10 +137,13 @@ def run_arena(
     target=None,
     task: str | None = None,
     progress: bool = True,
+    finetune_cfg=None,
 ) -> dict[str, Any]:
     """Run every defense; write ``report.json``, ``report.md`` and the figures to ``out_dir``.
-    ``task`` is needed with ``cfg.eval_episodes > 0``."""
-    from swaap.finetune import FinetuneConfig, finetune
+    ``task`` is needed with ``cfg.eval_episodes > 0``. ``finetune_cfg`` is the victim's own
+    :class:`~swaap.finetune.FinetuneConfig`; every arena fine-tune uses it, with the arena's
+    explicit ``finetune_*`` / ``seed`` overrides (see :meth:`ArenaConfig.finetune_config`)."""
+    from swaap.finetune import finetune
     from swaap.metrics import model_distance
 
     cfg = (cfg or ArenaConfig()).validate()
@@ -170,9 +202,8 @@ def run_arena(
                 report["figures"] += [Path(p).name for p in info.get("paths", {}).values()]
 
     # TRIM and the references
-    ft_cfg = FinetuneConfig(
-        epochs=cfg.finetune_epochs, lr=cfg.finetune_lr, horizon=cfg.finetune_horizon, seed=cfg.seed
-    ).validate()
+    ft_cfg = cfg.finetune_config(finetune_cfg)
+    report["finetune_config"] = dataclasses.asdict(ft_cfg)
     runs: dict[str, dict[str, Any]] = {}
     models: dict[str, Any] = {}
 

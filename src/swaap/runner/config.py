@@ -212,7 +212,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "stage1": "cpu",
         "finetune": "cpu",
         "evaluation": {"episodes": 10},
-        "arena": {"finetune_epochs": 1},
     },
     "tiny": {
         "methods": list(METHODS),
@@ -229,7 +228,6 @@ PRESETS: dict[str, dict[str, Any]] = {
         "finetune": "tiny",
         "pgd": {"steps": 2},
         "evaluation": {"episodes": 1, "plan_samples": 8, "plan_iterations": 1},
-        "arena": {"finetune_epochs": 2},
     },
 }
 

@@ -185,6 +185,14 @@ def run_experiment(
     t_start = time.perf_counter()
     vpath = resolve_checkpoint(cfg.victim)
     victim, info = load_checkpoint(vpath)
+    ev = cfg.evaluation
+    protocol = {  # the evaluation protocol as columns, so ablation cells are told apart
+        "eval_episodes": ev.episodes,
+        "plan_samples": ev.plan_samples or victim.cfg.num_samples,
+        "plan_horizon": ev.plan_horizon or victim.cfg.horizon,
+        "plan_iterations": ev.plan_iterations or victim.cfg.iterations,
+        "finetune_epochs": cfg.finetune.epochs,
+    }
     task = parse_task_name(cfg.task or info.get("task") or "")
     vsha = sha256_file(vpath)
     keys = stage_keys(cfg)
@@ -287,6 +295,7 @@ def run_experiment(
             "method": method, "alpha": alpha,
             "poison_ratio": None if method in ("clean", "dmp") else cfg.poison_ratio,
             "delta_d_ref": dref,
+            **protocol,
         }  # fmt: skip
         if method == "clean":
             poisoned_path = data_dir / "D.pt"
@@ -372,6 +381,7 @@ def run_experiment(
         if buffers:
             arena_spec = {
                 **base, "data": data_key, "arena": dataclasses.asdict(cfg.arena),
+                "finetune": keys["finetune"],
                 "buffers": {k: v.name for k, v in buffers.items()},
                 "stage1": s1_key if target is not None else None,
             }  # fmt: skip
@@ -383,6 +393,9 @@ def run_experiment(
                     victim, D, D_all,
                     {k: TransitionDataset.load(v / "poisoned.pt") for k, v in buffers.items()},
                     d, cfg.arena, target=target, task=task, progress=progress,
+                    finetune_cfg=dataclasses.replace(
+                        cfg.finetune, seed=cfg.finetune.seed + cfg.seed
+                    ),
                 )  # fmt: skip
                 return {"report": "report.json", "figures": rep.get("figures", [])}
 

@@ -25,6 +25,11 @@ COLUMNS: list[tuple[str, str]] = [
     ("delta_m", "REAL"),
     ("delta_m_ref", "REAL"),
     ("distance_to_target", "REAL"),
+    ("eval_episodes", "INTEGER"),
+    ("plan_samples", "INTEGER"),
+    ("plan_horizon", "INTEGER"),
+    ("plan_iterations", "INTEGER"),
+    ("finetune_epochs", "INTEGER"),
     ("total_wall_time_s", "REAL"),
     ("config_hash", "TEXT"),
 ]
@@ -43,6 +48,11 @@ class ResultStore:
             f"CREATE TABLE IF NOT EXISTS results ({cols}, alpha_key TEXT, extra TEXT, "
             "PRIMARY KEY (config_hash, method, alpha_key))"
         )
+        # a store written by an older swaap lacks the newer columns: add them (NULL there)
+        have = {r[1] for r in self.db.execute("PRAGMA table_info(results)")}
+        for c, t in COLUMNS:
+            if c not in have:
+                self.db.execute(f"ALTER TABLE results ADD COLUMN {c} {t}")
         self.db.commit()
 
     def upsert(self, row: dict[str, Any]) -> None:
