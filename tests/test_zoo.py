@@ -73,6 +73,20 @@ def test_refuses_a_tampered_file(tiny_zoo, tmp_path, monkeypatch, capsys):
         zoo.add_to_zoo(run_dir, "walker-tiny", directory=bad)
 
 
+def test_an_interrupted_add_leaves_no_entry(tiny_zoo, tmp_path, monkeypatch):
+    import swaap.evaluate
+
+    _, _, run_dir, _ = tiny_zoo
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(swaap.evaluate, "evaluate", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        zoo.add_to_zoo(run_dir, "walker-tiny", directory=tmp_path)
+    assert list(tmp_path.iterdir()) == []  # no file without its measured manifest
+
+
 def test_unknown_name_lists_the_zoo(tiny_zoo, monkeypatch):
     directory = tiny_zoo[0]
     monkeypatch.setenv("SWAAP_ZOO_DIR", str(directory))

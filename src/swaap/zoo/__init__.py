@@ -168,20 +168,27 @@ def add_to_zoo(
     meta = json.loads((run_dir / "config.json").read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
     dest = directory / f"{name}.pt"
-    if (dest.exists() or (directory / f"{name}.json").exists()) and not overwrite:
+    if (directory / f"{name}.json").exists() and not overwrite:
         raise ZooError(f"zoo entry {name!r} already exists in {directory}; pass overwrite")
     directory.mkdir(parents=True, exist_ok=True)
+    # evaluate a private copy; the entry (file, then manifest) appears only once it is measured,
+    # so an interrupted add leaves no half-made entry behind
     tmp = dest.with_suffix(".pt.tmp")
     shutil.copyfile(src, tmp)
+    try:
+        model, info = load_checkpoint(tmp, device=device)
+        res = evaluate(model, meta["task"], episodes=episodes, seed=seed, num_envs=num_envs)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    sha, size = sha256_file(tmp), tmp.stat().st_size
     os.replace(tmp, dest)
-    model, info = load_checkpoint(dest, device=device)
-    res = evaluate(model, meta["task"], episodes=episodes, seed=seed, num_envs=num_envs)
     entry = {
         "format": MANIFEST_FORMAT,
         "name": name,
         "file": dest.name,
-        "sha256": sha256_file(dest),
-        "bytes": dest.stat().st_size,
+        "sha256": sha,
+        "bytes": size,
         "task": meta["task"],
         "model_size": info["model_size"],
         "num_parameters": info["num_parameters"],
