@@ -50,6 +50,11 @@ def test_cli_accepts_zoo_names(tiny_zoo, monkeypatch, capsys):
     assert json.loads(capsys.readouterr().out)[0]["name"] == "walker-tiny"
     assert main(["zoo", "path", "walker-tiny"]) == 0
     assert capsys.readouterr().out.strip() == str(directory / "walker-tiny.pt")
+    assert main(["zoo", "--markdown"]) == 0
+    row = capsys.readouterr().out.splitlines()[2]
+    ev = entry["evaluation"]
+    assert row.startswith("| walker-tiny | walker-walk | tiny | 1,000 |")
+    assert f"{ev['mean']:.1f} ± {ev['std']:.1f} (n=4) | 900 |" in row
     argv = ["evaluate", "walker-tiny", "--episodes", "2", "--num-envs", "2", "--json"]
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out)

@@ -178,6 +178,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def _add_zoo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("zoo", help="the shipped victim checkpoints: list, path, add")
     p.add_argument("--json", action="store_true", help="list as JSON")
+    p.add_argument("--markdown", action="store_true", help="list as a Markdown table")
     zsub = p.add_subparsers(dest="zoo_verb", metavar="ACTION")
     pp = zsub.add_parser("path", help="print the (sha256-verified) file of a zoo model")
     pp.add_argument("name")
@@ -214,6 +215,9 @@ def cmd_zoo(args: argparse.Namespace) -> int:
     entries = zoo.list_zoo()
     if args.json:
         print(json.dumps(entries, indent=2))
+        return 0
+    if args.markdown:
+        print(zoo.markdown_table(entries))
         return 0
     if not entries:
         print(f"the zoo is empty ({zoo.zoo_dir()})")

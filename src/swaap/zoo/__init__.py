@@ -144,6 +144,36 @@ def export_curves(run_dir: Path, name: str, out_dir: Path) -> tuple[Path, Path]:
     return csv_path, png_path
 
 
+#: return each zoo task should reach (mean over 10 MPC episodes in eval mode): what TD-MPC2's
+#: published DMControl curves reach within ~100k steps (the zoo issue's targets)
+TARGET_RETURNS: dict[str, float] = {
+    "walker-walk": 900.0,
+    "cheetah-run": 500.0,
+    "reacher-easy": 900.0,
+    "cartpole-swingup": 800.0,
+    "finger-spin": 900.0,
+}
+
+
+def markdown_table(entries: list[dict[str, Any]]) -> str:
+    """The zoo as a Markdown table (one row per manifest), next to each task's target return."""
+    lines = [
+        "| name | task | size | env steps | train wall time (h) | return (MPC, eval mode) "
+        "| target | eval seed | sha256 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m in entries:
+        ev = m["evaluation"]
+        target = TARGET_RETURNS.get(m["task"])
+        lines.append(
+            f"| {m['name']} | {m['task']} | {m['model_size']} | {m['env_steps']:,} "
+            f"| {m['train_wall_time_s'] / 3600:.1f} | {ev['mean']:.1f} ± {ev['std']:.1f} "
+            f"(n={len(ev['returns'])}) | {'–' if target is None else f'{target:.0f}'} "
+            f"| {ev['seed']} | `{m['sha256'][:12]}` |"
+        )
+    return "\n".join(lines)
+
+
 def add_to_zoo(
     run_dir: str | os.PathLike,
     name: str,
