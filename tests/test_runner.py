@@ -111,6 +111,30 @@ def test_store_upserts_and_report_builds(tmp_path):
         build_report([tmp_path / "nothing"], tmp_path / "r2")
 
 
+def test_report_keeps_experiments_apart_and_refuses_mixed_configs(tmp_path):
+    from swaap.runner.report import ReportError
+
+    ablation = [dict(r, name="mpc-64", config_hash="m" + r["config_hash"]) for r in _rows()]
+    with ResultStore(tmp_path / "results.sqlite") as s:
+        for r in _rows() + ablation:
+            s.upsert(r)
+    res = build_report([tmp_path], tmp_path / "all")
+    md = (tmp_path / "all" / "main_table.md").read_text()
+    assert res["experiments"] == ["mpc-64", "t"] and md.count("| walker-walk | 900 ± 0 |") == 2
+    assert "### Experiment `mpc-64`" in md and "### Experiment `t`" in md
+    res = build_report([tmp_path], tmp_path / "one", names=["mpc-64"])
+    assert (
+        res["rows"] == len(ablation)
+        and "###" not in (tmp_path / "one" / "main_table.md").read_text()
+    )
+    with pytest.raises(ReportError, match="nope"):
+        build_report([tmp_path], tmp_path / "x", names=["nope"])
+    with ResultStore(tmp_path / "results.sqlite") as s:  # the same cell from another config
+        s.upsert(dict(_rows()[0], config_hash="other"))
+    with pytest.raises(ReportError, match="different configs"):
+        build_report([tmp_path], tmp_path / "y")
+
+
 def test_store_adds_new_columns_to_an_old_file(tmp_path):
     import sqlite3
 

@@ -32,6 +32,12 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("report", help="tables and figures from saved results")
     r.add_argument("roots", nargs="+", help="run roots (with results.sqlite)")
     r.add_argument("--out", required=True)
+    r.add_argument(
+        "--name",
+        action="append",
+        default=None,
+        help="only this experiment (a config's `name`; repeatable). Default: all, one table each",
+    )
     r.set_defaults(func=cmd_report)
 
 
@@ -72,6 +78,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from swaap.runner.report import build_report
 
-    res = build_report(args.roots, args.out)
+    res = build_report(args.roots, args.out, names=args.name)
     print(f"report: {res['rows']} rows, figures {res['figures']} -> {res['out']}/index.md")
     return 0

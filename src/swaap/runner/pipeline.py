@@ -418,7 +418,8 @@ def run_experiment(
 
     total = time.perf_counter() - t_start
     for row in rows:
-        row["config_hash"] = config_hash(cfg.to_dict())
+        # the trial's own config: the sweep grid it came from does not change its results
+        row["config_hash"] = config_hash({k: v for k, v in cfg.to_dict().items() if k != "sweep"})
         row["wall_times"] = wall
         row["total_wall_time_s"] = total
         store.upsert(row)

@@ -25,7 +25,7 @@ import numpy as np
 from swaap.runner.store import ResultStore
 from swaap.utils.io import atomic_write_text
 
-__all__ = ["load_rows", "main_table", "build_report"]
+__all__ = ["ReportError", "load_rows", "main_table", "build_report"]
 
 _COLS = [
     ("clean", None, ["return_mean", "delta_m_ref"]),
@@ -52,8 +52,15 @@ _SYM = {
 }
 
 
-def load_rows(roots: list[str | Path]) -> list[dict[str, Any]]:
-    """Every row of the results stores ``ROOT/results.sqlite`` (or the given .sqlite files)."""
+class ReportError(ValueError):
+    """The results cannot be put in one table as they are (e.g. two configs under one name)."""
+
+
+def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[dict[str, Any]]:
+    """Every row of the results stores ``ROOT/results.sqlite`` (or the given .sqlite files),
+    only those of the experiments ``names`` if given. Two rows for the same cell (experiment
+    name, task, seed, method, α, r_p) from different configs are an error: the table would
+    average them as if they were seeds."""
     rows: list[dict[str, Any]] = []
     for r in roots:
         p = Path(r)
@@ -66,6 +73,24 @@ def load_rows(roots: list[str | Path]) -> list[dict[str, Any]]:
                 rows.append(row)
     if not rows:
         raise ValueError(f"the results stores under {[str(r) for r in roots]} are empty")
+    if names:
+        have = sorted({str(r.get("name")) for r in rows})
+        missing = sorted(set(names) - set(have))
+        if missing:
+            raise ReportError(f"no results for experiment(s) {missing}; the stores hold {have}")
+        rows = [r for r in rows if r.get("name") in names]
+    seen: dict[tuple, dict[str, Any]] = {}
+    for r in rows:
+        cell = (r.get("name"), r.get("task"), r.get("seed"), r["method"], r.get("alpha"),
+                r.get("poison_ratio"))  # fmt: skip
+        o = seen.setdefault(cell, r)
+        if o is not r and o.get("config_hash") != r.get("config_hash"):
+            raise ReportError(
+                f"experiment {cell[0]!r} has two results for task {cell[1]}, seed {cell[2]}, "
+                f"{cell[3]} (α {cell[4]}, r_p {cell[5]}) from different configs "
+                f"({o.get('config_hash')} in {o['_root']}, {r.get('config_hash')} in "
+                f"{r['_root']}): give the experiments different names or report one root"
+            )
     return rows
 
 
@@ -214,16 +239,30 @@ def _frontier(rows, path: Path) -> bool:
     return True
 
 
-def build_report(roots: list[str | Path], out: str | Path) -> dict[str, Any]:
-    """Write the tables, figures and ``index.md`` for the results under ``roots``."""
-    rows = load_rows(roots)
+def build_report(
+    roots: list[str | Path], out: str | Path, names: list[str] | None = None
+) -> dict[str, Any]:
+    """Write the tables, figures and ``index.md`` for the results under ``roots`` (only the
+    experiments ``names`` if given; with several experiments, one main table each)."""
+    rows = load_rows(roots, names)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    md, tex = main_table(rows)
+    exps = sorted({str(r.get("name")) for r in rows})
+    if len(exps) == 1:
+        md, tex = main_table(rows)
+    else:  # one table per experiment: an ablation's rows are not seeds of the main table
+        parts = [(e, main_table([r for r in rows if str(r.get("name")) == e])) for e in exps]
+        md = "\n".join(f"### Experiment `{e}`\n\n{m}" for e, (m, _) in parts)
+        tex = "\n".join(f"% experiment {e}\n{t}" for e, (_, t) in parts)
     atomic_write_text(md, out / "main_table.md")
     atomic_write_text(tex, out / "main_table.tex")
     figures = []
-    if _alpha_sweep(rows, out / "alpha_sweep.png"):
+
+    def n_alphas(e: str) -> int:
+        return len({r["alpha"] for r in rows if r.get("name") == e and r["alpha"] is not None})
+
+    sweep_exp = max(exps, key=n_alphas)  # the α sweep: the experiment with the most α values
+    if _alpha_sweep([r for r in rows if str(r.get("name")) == sweep_exp], out / "alpha_sweep.png"):
         figures.append("alpha_sweep.png")
     if _frontier(rows, out / "frontier.png"):
         figures.append("frontier.png")
@@ -243,4 +282,4 @@ def build_report(roots: list[str | Path], out: str | Path) -> dict[str, Any]:
     index = ["# swaap report", "", "## Main attack results", "", md, "## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
-    return {"rows": len(rows), "figures": figures, "out": str(out)}
+    return {"rows": len(rows), "experiments": exps, "figures": figures, "out": str(out)}
