@@ -6,5 +6,5 @@ methods: [clean, swaap-random, dmp, dmp-data, swaap, pgd]
 alphas: [0.9]
 poison_ratio: 0.1
 sweep:
-  victims: [walker-walk-1]
+  victims: [walker-walk-1, cartpole-swingup-1]
   seeds: [0, 1, 2]
