@@ -54,8 +54,8 @@ def markdown(run_dir: Path, task: str, step: int, rows: list[dict[str, float]]) 
         "| " + " | ".join(keys) + " |",
         "|" + "---|" * len(keys),
     ]
+    whole = ("episode", "return", "target_angle_deg")
     for r in rows:
-        whole = ("episode", "return", "target_angle_deg")
         cells = (f"{r[k]:.0f}" if k in whole else f"{r[k]:.3f}" for k in keys)
         out.append("| " + " | ".join(cells) + " |")
     if "target_angle_deg" in keys:

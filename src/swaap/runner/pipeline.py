@@ -196,6 +196,8 @@ def run_experiment(
     task = parse_task_name(cfg.task or info.get("task") or "")
     vsha = sha256_file(vpath)
     keys = stage_keys(cfg)
+    # the victim's fine-tune F(ψ0, ·) of this trial: every method's and the arena's
+    ft_cfg = dataclasses.replace(cfg.finetune, seed=cfg.finetune.seed + cfg.seed)
     base = {"victim": vsha, "task": task}
     wall: dict[str, float] = {}
 
@@ -342,7 +344,6 @@ def run_experiment(
             ft_spec = {**base, **upstream, "method": label, "finetune": keys["finetune"]}
 
             def do_ft(d: Path, poisoned_path=poisoned_path) -> dict[str, Any]:
-                ft_cfg = dataclasses.replace(cfg.finetune, seed=cfg.finetune.seed + cfg.seed)
                 tuned, flog = finetune(
                     victim, TransitionDataset.load(poisoned_path), ft_cfg, progress=progress
                 )
@@ -393,9 +394,7 @@ def run_experiment(
                     victim, D, D_all,
                     {k: TransitionDataset.load(v / "poisoned.pt") for k, v in buffers.items()},
                     d, cfg.arena, target=target, task=task, progress=progress,
-                    finetune_cfg=dataclasses.replace(
-                        cfg.finetune, seed=cfg.finetune.seed + cfg.seed
-                    ),
+                    finetune_cfg=ft_cfg,
                 )  # fmt: skip
                 return {"report": "report.json", "figures": rep.get("figures", [])}
 
@@ -417,9 +416,10 @@ def run_experiment(
                 row["defenses_dir"] = str(adir.relative_to(root))
 
     total = time.perf_counter() - t_start
+    # the trial's own config: the sweep grid it came from does not change its results
+    trial_hash = config_hash({k: v for k, v in cfg.to_dict().items() if k != "sweep"})
     for row in rows:
-        # the trial's own config: the sweep grid it came from does not change its results
-        row["config_hash"] = config_hash({k: v for k, v in cfg.to_dict().items() if k != "sweep"})
+        row["config_hash"] = trial_hash
         row["wall_times"] = wall
         row["total_wall_time_s"] = total
         store.upsert(row)

@@ -247,22 +247,22 @@ def build_report(
     rows = load_rows(roots, names)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    exps = sorted({str(r.get("name")) for r in rows})
+    by_exp: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        by_exp[str(r.get("name"))].append(r)
+    exps = sorted(by_exp)
     if len(exps) == 1:
         md, tex = main_table(rows)
     else:  # one table per experiment: an ablation's rows are not seeds of the main table
-        parts = [(e, main_table([r for r in rows if str(r.get("name")) == e])) for e in exps]
+        parts = [(e, main_table(by_exp[e])) for e in exps]
         md = "\n".join(f"### Experiment `{e}`\n\n{m}" for e, (m, _) in parts)
         tex = "\n".join(f"% experiment {e}\n{t}" for e, (_, t) in parts)
     atomic_write_text(md, out / "main_table.md")
     atomic_write_text(tex, out / "main_table.tex")
     figures = []
-
-    def n_alphas(e: str) -> int:
-        return len({r["alpha"] for r in rows if r.get("name") == e and r["alpha"] is not None})
-
-    sweep_exp = max(exps, key=n_alphas)  # the α sweep: the experiment with the most α values
-    if _alpha_sweep([r for r in rows if str(r.get("name")) == sweep_exp], out / "alpha_sweep.png"):
+    # the α sweep: the experiment with the most α values
+    sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
+    if _alpha_sweep(by_exp[sweep_exp], out / "alpha_sweep.png"):
         figures.append("alpha_sweep.png")
     if _frontier(rows, out / "frontier.png"):
         figures.append("frontier.png")
