@@ -45,3 +45,13 @@ def test_plan_and_update_on_cuda(bf16):
     )
     losses = agent.update(*batch)
     assert all(torch.isfinite(torch.tensor(v)) for v in losses.values())
+
+
+def test_tiny_experiment_runs_on_cuda(tmp_path):
+    from swaap.runner.config import experiment_config
+    from swaap.runner.pipeline import run_experiment
+
+    cfg = experiment_config("tiny", {"defenses": False})
+    rows = run_experiment(cfg, tmp_path, progress=False, log=lambda m: None, device="cuda")
+    assert {r["runtime"]["device"] for r in rows} == {"cuda"}
+    assert all(r["return_mean"] is not None and r["delta_m"] > 0 for r in rows)

@@ -68,6 +68,18 @@ def test_bad_config_file_and_override(tmp_path):
         experiment_config("tiny", None, ["stage2.poison_steps"])
 
 
+def test_run_refuses_an_unusable_device_before_any_work(tmp_path, capsys):
+    from swaap.cli import main
+
+    for dev, msg in (("gpu0", "not a torch device"), ("meta", "only cpu and cuda")):
+        assert main(["run", "--preset", "tiny", "--root", str(tmp_path), "--device", dev]) == 2
+        assert msg in capsys.readouterr().err
+    if not torch.cuda.is_available():
+        assert main(["run", "--preset", "tiny", "--root", str(tmp_path), "--device", "cuda"]) == 2
+        assert "CUDA is not available" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())  # nothing was started
+
+
 # ------------------------------------------------------------------------------ report
 def _rows():
     rows = []
@@ -161,6 +173,17 @@ def test_main_table_layout():
     assert head.index("Clean") < head.index("SWAAP (Random)") < head.index("Direct Model")
 
 
+def test_main_table_with_one_seed_shows_no_spread_and_names_seeds_per_task():
+    rows = _rows() + [
+        {**r, "task": "cartpole-swingup", "config_hash": "c0"} for r in _rows() if r["seed"] == 0
+    ]
+    md, tex = main_table(rows)
+    assert "| walker-walk | 900 ± 0 |" in md  # two seeds
+    assert "| cartpole-swingup | 900 |" in md  # one seed: no "± 0"
+    assert "cartpole-swingup: [0]" in md and "walker-walk: [0, 1]" in md
+    assert "value alone" in md and "$900$" in tex
+
+
 # ------------------------------------------------------------------------------ end to end
 @pytest.fixture(scope="module")
 def sweep_root(tmp_path_factory):
@@ -184,6 +207,11 @@ def test_sweep_through_ray_with_two_seeds(sweep_root, tmp_path):
         assert r["delta_m_ref"] > 0 and r["config_hash"]
         assert (r["plan_samples"], r["plan_iterations"]) == (8, 1)  # the tiny preset's protocol
         assert r["eval_episodes"] == 1 and r["finetune_epochs"] == cfg.finetune.epochs
+        # what the numbers depend on besides the config (Ray trials run on one thread)
+        assert r["runtime"]["threads"] == 1 and r["runtime"]["device"] == "cpu"
+        assert r["runtime"]["torch"] == torch.__version__
+    cfg_json = json.loads(next((root / "stage1").glob("*/config.json")).read_text())
+    assert cfg_json["runtime"]["threads"] == 1
     swaap = [r for r in rows if r["method"] == "swaap"]
     assert all(r["detection"]["cusum_auc"] is not None for r in swaap)
     res = build_report([root], tmp_path / "rep")

@@ -26,6 +26,11 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sweep", action="store_true", help="run the config's sweep grid on Ray")
     p.add_argument("--address", default=None, help="join an existing Ray cluster")
     p.add_argument("--num-cpus", type=int, default=None, help="local Ray CPUs")
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device of every stage (cpu, cuda, cuda:1); a sweep trial on cuda takes a GPU",
+    )
     p.add_argument("--print-config", action="store_true", help="print the resolved config, exit")
     p.set_defaults(func=cmd_run)
 
@@ -51,17 +56,34 @@ def _config(args):
     return experiment_config(args.preset or "paper", None, args.set)
 
 
+def _check_device(name: str) -> str:
+    """``--device`` as torch spells it; a clear error before any work if it cannot be used."""
+    import torch
+
+    try:
+        dev = torch.device(name)
+    except RuntimeError as e:
+        msg = f"--device: {name!r} is not a torch device (cpu, cuda, cuda:1): {e}"
+        raise ValueError(msg) from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available on this machine (use cpu)")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name}: only cpu and cuda devices are supported")
+    return str(dev)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     import dataclasses
 
     cfg = _config(args)
+    device = _check_device(args.device)
     if args.print_config:
         print(json.dumps(dataclasses.asdict(cfg), indent=1))
         return 0
     if args.sweep:
         from swaap.runner.sweep import run_sweep
 
-        res = run_sweep(cfg, args.root, address=args.address, num_cpus=args.num_cpus)
+        res = run_sweep(cfg, args.root, address=args.address, num_cpus=args.num_cpus, device=device)
         print(json.dumps({k: v for k, v in res.items() if k != "failed"}, indent=1))
         for f in res["failed"]:
             print(f"FAILED trial {f['trial']} (seed {f['seed']}, {f['victim']}): {f['error']}")
@@ -69,7 +91,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swaap.runner.pipeline import run_experiment
     from swaap.runner.report import main_table
 
-    rows = run_experiment(cfg, args.root)
+    rows = run_experiment(cfg, args.root, device=device)
     md, _ = main_table(rows)
     print(md)
     return 0

@@ -22,11 +22,14 @@ import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from swaap.runner.config import ExperimentConfig, config_hash
 from swaap.runner.store import ResultStore
 from swaap.utils.io import atomic_write_json, git_revision
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["run_experiment", "stage_keys", "method_rows"]
 
@@ -46,10 +49,29 @@ def _lock(path: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
+    """What the numbers of a stage depend on besides its config: float results (and everything
+    an MPC rollout does with them) differ bitwise between torch thread counts and devices."""
+    import torch
+
+    return {
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "device": str(device),
+        "git_revision": git_revision(),
+    }
+
+
 def _stage(
-    root: Path, name: str, spec: dict[str, Any], fn: Callable[[Path], dict[str, Any]], log
+    root: Path,
+    name: str,
+    spec: dict[str, Any],
+    fn: Callable[[Path], dict[str, Any]],
+    log,
+    runtime: dict[str, Any] | None = None,
 ) -> tuple[Path, dict[str, Any]]:
-    """Run ``fn(dir)`` for stage ``name`` unless its done.json exists; returns (dir, outputs)."""
+    """Run ``fn(dir)`` for stage ``name`` unless its done.json exists; returns (dir, outputs).
+    ``runtime`` (torch version, threads, device) is recorded next to the config, not hashed."""
     key = config_hash({"stage": name, **spec})
     d = root / name / key
     with _lock(root / ".locks" / f"{name.replace('/', '_')}-{key}.lock"):
@@ -65,13 +87,16 @@ def _stage(
             log(f"[{name}] done ({d.relative_to(root)}), skipped")
             return d, json.loads(done.read_text())["outputs"]
         d.mkdir(parents=True, exist_ok=True)
-        atomic_write_json({"stage": name, "spec": spec, "git_revision": git_revision()}, cfg_path)
+        atomic_write_json(
+            {"stage": name, "spec": spec, "git_revision": git_revision(), "runtime": runtime},
+            cfg_path,
+        )
         log(f"[{name}] running in {d.relative_to(root)}")
         t0 = time.perf_counter()
         outputs = fn(d)
         wall = time.perf_counter() - t0
         _log_stage(d, name, outputs, wall)
-        atomic_write_json({"outputs": outputs, "wall_time_s": wall}, done)
+        atomic_write_json({"outputs": outputs, "wall_time_s": wall, "runtime": runtime}, done)
         return d, outputs
 
 
@@ -160,8 +185,10 @@ def run_experiment(
     root: str | Path,
     progress: bool = True,
     log: Callable[[str], None] = print,
+    device: str | torch.device = "cpu",
 ) -> list[dict[str, Any]]:
-    """Run (or resume) one experiment under ``root``; returns its result rows (also stored)."""
+    """Run (or resume) one experiment under ``root`` on ``device``; returns its result rows (also
+    stored). Each row's ``runtime`` says which torch, thread count and device produced it."""
     from swaap.attacks import dmp_data, poison, swaap_random
     from swaap.attacks.pgd import PGDConfig, pgd_poison
     from swaap.attacks.stage1 import run_stage1
@@ -184,7 +211,8 @@ def run_experiment(
     root.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     vpath = resolve_checkpoint(cfg.victim)
-    victim, info = load_checkpoint(vpath)
+    victim, info = load_checkpoint(vpath, device=device)
+    runtime = runtime_info(device)
     ev = cfg.evaluation
     protocol = {  # the evaluation protocol as columns, so ablation cells are told apart
         "eval_episodes": ev.episodes,
@@ -203,7 +231,7 @@ def run_experiment(
 
     def timed(name, spec, fn):
         t = time.perf_counter()
-        out = _stage(root, name, spec, fn, log)
+        out = _stage(root, name, spec, fn, log, runtime)
         wall[name] = time.perf_counter() - t
         return out
 
@@ -259,7 +287,7 @@ def run_experiment(
             }
 
         s1_dir, s1_out = timed("stage1", s1_spec, do_stage1)
-        target = load_world_model(s1_dir / s1_out["target"])
+        target = load_world_model(s1_dir / s1_out["target"], device=device)
         s1_key = s1_dir.name
 
     # ---- poison + fine-tune + evaluate per method
@@ -355,7 +383,7 @@ def run_experiment(
                 }
 
             fdir, _ = timed(f"finetune/{label}", ft_spec, do_ft)
-            deployed = load_world_model(fdir / "model.pt")
+            deployed = load_world_model(fdir / "model.pt", device=device)
             upstream["finetune"] = fdir.name
         eval_spec = {**base, **upstream, "method": label, "evaluation": keys["evaluation"]}
 
@@ -422,6 +450,7 @@ def run_experiment(
         row["config_hash"] = trial_hash
         row["wall_times"] = wall
         row["total_wall_time_s"] = total
+        row["runtime"] = runtime
         store.upsert(row)
     store.close()
     return rows

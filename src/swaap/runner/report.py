@@ -98,12 +98,25 @@ def _ms(values: list[float], kind: str) -> tuple[str, str]:
     v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
     if not v:
         return "–", "–"
-    m, s = float(np.mean(v)), float(np.std(v)) if len(v) > 1 else 0.0
-    if kind == "return_mean":
-        txt = f"{m:.0f} ± {s:.0f}"
-        return txt, f"${m:.0f}\\pm{s:.0f}$"
-    txt = f"{m:.3f} ± {s:.3f}"
-    return txt, f"${m:.3f}\\pm{s:.3f}$"
+    m = float(np.mean(v))
+    f = ".0f" if kind == "return_mean" else ".3f"
+    if len(v) == 1:  # one seed: a spread over seeds is undefined, not zero
+        return f"{m:{f}}", f"${m:{f}}$"
+    s = float(np.std(v))
+    return f"{m:{f}} ± {s:{f}}", f"${m:{f}}\\pm{s:{f}}$"
+
+
+def _seeds_note(rows: list[dict[str, Any]], tasks: list[str]) -> str:
+    per = {t: sorted({r["seed"] for r in rows if r["task"] == t}) for t in tasks}
+    if len({tuple(v) for v in per.values()}) <= 1:
+        seeds = next(iter(per.values()), [])
+        where = f"seeds {seeds}"
+    else:
+        where = "seeds " + "; ".join(f"{t}: {v}" for t, v in per.items())
+    note = f"Mean ± std over {where} (each seed: the mean over its evaluation episodes)."
+    if any(len(v) == 1 for v in per.values()):
+        note += " A cell from one seed shows its value alone (no spread over seeds)."
+    return note
 
 
 def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> tuple[str, str]:
@@ -138,9 +151,8 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
                 tcells.append(b)
         md.append("| " + " | ".join(cells) + " |")
         tex_rows.append(" & ".join(tcells) + r" \\")
-    seeds = sorted({r["seed"] for r in rows})
     md.append("")
-    md.append(f"Mean ± std over seeds {seeds} (each seed: the mean over its evaluation episodes).")
+    md.append(_seeds_note(rows, tasks))
     ncol = len(head2)
     groups = " & ".join(
         [""]

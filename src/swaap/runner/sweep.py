@@ -31,16 +31,20 @@ def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
     return out
 
 
-def _run_one(cfg_dict: dict[str, Any], root: str, threads: int) -> dict[str, Any]:
+def _run_one(
+    cfg_dict: dict[str, Any], root: str, threads: int, device: str = "cpu"
+) -> dict[str, Any]:
     import torch
 
     from swaap.runner.config import experiment_config
     from swaap.runner.pipeline import run_experiment
 
     torch.set_num_threads(threads)
+    if device.startswith("cuda"):  # Ray leaves this trial one GPU (CUDA_VISIBLE_DEVICES)
+        device = "cuda"
     cfg = experiment_config("paper", _as_values(cfg_dict))
     try:
-        rows = run_experiment(cfg, root, progress=False, log=lambda m: None)
+        rows = run_experiment(cfg, root, progress=False, log=lambda m: None, device=device)
         return {"ok": True, "rows": len(rows), "seed": cfg.seed, "victim": cfg.victim}
     except Exception as e:  # reported to the driver, which retries
         return {"ok": False, "error": repr(e), "traceback": traceback.format_exc()}
@@ -57,8 +61,10 @@ def run_sweep(
     num_cpus: int | None = None,
     cpus_per_trial: int = 1,
     log=print,
+    device: str = "cpu",
 ) -> dict[str, Any]:
-    """Run every trial of ``cfg.sweep`` on Ray; returns {"trials", "ok", "failed": [...]}."""
+    """Run every trial of ``cfg.sweep`` on Ray; returns {"trials", "ok", "failed": [...]}.
+    On a cuda ``device`` each trial asks Ray for one GPU (Ray sets CUDA_VISIBLE_DEVICES)."""
     import ray
 
     grid = trials(cfg)
@@ -74,11 +80,14 @@ def run_sweep(
             os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(**init_kw)
     try:
-        remote = ray.remote(num_cpus=cpus_per_trial)(_run_one)
+        gpus = 1 if str(device).startswith("cuda") else 0
+        remote = ray.remote(num_cpus=cpus_per_trial, num_gpus=gpus)(_run_one)
         pending = {i: 0 for i in range(len(grid))}
         results: dict[int, dict[str, Any]] = {}
         while pending:
-            refs = {remote.remote(grid[i].to_dict(), root, cpus_per_trial): i for i in pending}
+            refs = {
+                remote.remote(grid[i].to_dict(), root, cpus_per_trial, device): i for i in pending
+            }
             for ref, i in refs.items():
                 res = ray.get(ref)
                 if res["ok"]:
