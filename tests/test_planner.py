@@ -424,3 +424,38 @@ def test_horizon_override_plans_that_many_steps(H):
     assert model.cfg.horizon == 3  # the model's own config is untouched
     with pytest.raises(ValueError, match="horizon"):
         sample_overrides(model.cfg, horizon=0)
+
+
+def test_compiled_value_estimate_matches_eager_and_is_not_copied():
+    import copy
+    import pickle
+
+    from swaap.worldmodels.tdmpc2.planner import compile_enabled, set_compile
+
+    model = helpers.tiny_model(O, A, 0).eval()
+    eager, compiled = MPPIPlanner(model), MPPIPlanner(model, compile=True)
+    assert not eager.compiled and compiled.compiled
+    z = model.encode(torch.randn(5, O)).detach()
+    actions = torch.rand(eager.cfg.horizon, 5, A) * 2 - 1
+    was = compile_enabled()
+    set_compile(True)  # the random draws inside fall back to eager's generator
+    try:
+        with torch.no_grad():
+            for _ in range(2):  # the second call reuses the compiled graph
+                torch.manual_seed(4)
+                v_eager = eager.estimate_value(z, actions)
+                torch.manual_seed(4)
+                v_comp = compiled.estimate_value(z, actions)
+                torch.testing.assert_close(v_comp, v_eager, rtol=1e-4, atol=1e-4)
+        assert compiled._compiled_fn is not None
+        clone = copy.deepcopy(compiled)
+        assert clone.compiled and clone._compiled_fn is None  # recompiled lazily, not copied
+        assert pickle.loads(pickle.dumps(compiled))._compiled_fn is None
+        # the same seed plans the same action with the compiled value estimate
+        torch.manual_seed(9)
+        a_eager = eager.plan(torch.randn(2, O), t0=True, eval_mode=True)
+        torch.manual_seed(9)
+        a_comp = compiled.plan(torch.randn(2, O), t0=True, eval_mode=True)
+        torch.testing.assert_close(a_comp, a_eager, rtol=1e-3, atol=1e-3)
+    finally:
+        set_compile(was)

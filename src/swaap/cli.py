@@ -244,6 +244,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="torch CPU threads (default: torch's). Use 1 per job when several jobs share the "
         "cores: oversubscribed OpenMP threads make each job several times slower",
     )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the planner's value estimate (faster MPC; equal to eager up to float "
+        "rounding, not bitwise; recorded in each run's runtime)",
+    )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
     _add_pretrain(sub)
     _add_evaluate(sub)
@@ -278,6 +284,10 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    if args.compile:
+        from swaap.worldmodels.tdmpc2.planner import set_compile
+
+        set_compile(True)
     try:
         return args.func(args)
     except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:

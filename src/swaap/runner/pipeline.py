@@ -54,10 +54,13 @@ def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
     an MPC rollout does with them) differ bitwise between torch thread counts and devices."""
     import torch
 
+    from swaap.worldmodels.tdmpc2.planner import compile_enabled
+
     return {
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "device": str(device),
+        "compiled_planner": compile_enabled(),
         "git_revision": git_revision(),
     }
 

@@ -32,14 +32,20 @@ def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
 
 
 def _run_one(
-    cfg_dict: dict[str, Any], root: str, threads: int, device: str = "cpu"
+    cfg_dict: dict[str, Any],
+    root: str,
+    threads: int,
+    device: str = "cpu",
+    compile_planner: bool = False,
 ) -> dict[str, Any]:
     import torch
 
     from swaap.runner.config import experiment_config
     from swaap.runner.pipeline import run_experiment
+    from swaap.worldmodels.tdmpc2.planner import set_compile
 
     torch.set_num_threads(threads)
+    set_compile(compile_planner)
     if device.startswith("cuda"):  # Ray leaves this trial one GPU (CUDA_VISIBLE_DEVICES)
         device = "cuda"
     cfg = experiment_config("paper", _as_values(cfg_dict))
@@ -67,6 +73,8 @@ def run_sweep(
     On a cuda ``device`` each trial asks Ray for one GPU (Ray sets CUDA_VISIBLE_DEVICES)."""
     import ray
 
+    from swaap.worldmodels.tdmpc2.planner import compile_enabled
+
     grid = trials(cfg)
     root = str(Path(root).resolve())
     init_kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
@@ -86,7 +94,8 @@ def run_sweep(
         results: dict[int, dict[str, Any]] = {}
         while pending:
             refs = {
-                remote.remote(grid[i].to_dict(), root, cpus_per_trial, device): i for i in pending
+                remote.remote(grid[i].to_dict(), root, cpus_per_trial, device, compile_enabled()): i
+                for i in pending
             }
             for ref, i in refs.items():
                 res = ray.get(ref)

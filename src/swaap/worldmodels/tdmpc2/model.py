@@ -158,6 +158,7 @@ class TDMPC2Model(nn.Module):
         }
         return action, info
 
+    @torch.compiler.disable  # a compiled planner draws the heads eagerly, in eager's RNG order
     def random_heads(self, n: int = 2) -> torch.Tensor:
         """n distinct random Q-head indices (a fresh randperm per call)."""
         return torch.randperm(self.cfg.num_q, device=self.device)[:n]

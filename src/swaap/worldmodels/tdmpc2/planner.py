@@ -17,6 +17,28 @@ import torch
 
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 
+_COMPILE = False
+
+
+def set_compile(enabled: bool) -> None:
+    """Compile the value estimate of every planner made from now on with ``torch.compile``
+    (inductor; ``swaap --compile``). It fuses each layer's LayerNorm and Mish into one loop:
+    ``benchmarks/compile_value.py`` measures it against eager on this machine. Values equal
+    eager's up to float rounding, not bitwise (so the zoo's recorded returns need eager); the
+    random draws inside (policy noise, Q heads) fall back to eager's generator, so seeds mean the
+    same. The first call of a shape compiles (seconds; cached on disk by inductor)."""
+    global _COMPILE
+    if enabled:
+        import torch._inductor.config as inductor_config
+
+        inductor_config.fallback_random = True
+    _COMPILE = bool(enabled)
+
+
+def compile_enabled() -> bool:
+    """Whether new planners compile their value estimate (:func:`set_compile`)."""
+    return _COMPILE
+
 
 def sample_overrides(
     cfg,
@@ -51,10 +73,14 @@ class MPPIPlanner:
         model: TDMPC2Model,
         discount: float | None = None,
         overrides: dict | None = None,
+        compile: bool | None = None,
     ):
         """``overrides`` replaces planning fields of the model's config for this planner only
-        (e.g. ``{"num_samples": 256, "iterations": 4}``); the model is not changed."""
+        (e.g. ``{"num_samples": 256, "iterations": 4}``); the model is not changed. ``compile``:
+        torch.compile the value estimate (None: :func:`compile_enabled`)."""
         self.model = model
+        self.compiled = _COMPILE if compile is None else bool(compile)
+        self._compiled_fn = None  # made on first use; not copied or pickled
         self.cfg = model.cfg
         if overrides:
             planning = {
@@ -72,6 +98,16 @@ class MPPIPlanner:
 
     def reset(self) -> None:
         self._prev_mean = None
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_compiled_fn": None}
+
+    def _value_fn(self, z, actions, task, heads) -> torch.Tensor:
+        if not self.compiled:
+            return self._estimate_value(z, actions, task, heads)
+        if self._compiled_fn is None:
+            self._compiled_fn = torch.compile(self._estimate_value, dynamic=False)
+        return self._compiled_fn(z, actions, task, heads)
 
     def _autocast(self):
         if not self.cfg.plan_bf16:
@@ -91,13 +127,13 @@ class MPPIPlanner:
         per call, as in TD-MPC2."""
         rows = z.shape[0]
         if z.device.type != "cpu" or rows <= self.chunk_rows:
-            return self._estimate_value(z, actions, task, None)
+            return self._value_fn(z, actions, task, None)
         heads = self.model.random_heads(2)
         out = []
         for i in range(0, rows, self.chunk_rows):
             sl = slice(i, i + self.chunk_rows)
             t = task[sl] if isinstance(task, torch.Tensor) and task.dim() > 0 else task
-            out.append(self._estimate_value(z[sl], actions[:, sl], t, heads))
+            out.append(self._value_fn(z[sl], actions[:, sl], t, heads))
         return torch.cat(out)
 
     def _estimate_value(self, z, actions, task, heads) -> torch.Tensor:
