@@ -3,6 +3,7 @@ with 2 seeds, resume after a stop mid-stage, the results store and the report.""
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 from pathlib import Path
 
@@ -210,6 +211,7 @@ def test_sweep_through_ray_with_two_seeds(sweep_root, tmp_path):
         # what the numbers depend on besides the config (Ray trials run on one thread)
         assert r["runtime"]["threads"] == 1 and r["runtime"]["device"] == "cpu"
         assert r["runtime"]["torch"] == torch.__version__
+        assert r["runtime"]["mujoco"] == importlib.metadata.version("mujoco")
     cfg_json = json.loads(next((root / "stage1").glob("*/config.json")).read_text())
     assert cfg_json["runtime"]["threads"] == 1
     swaap = [r for r in rows if r["method"] == "swaap"]

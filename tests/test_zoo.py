@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 
 import pytest
@@ -38,6 +39,7 @@ def test_manifest_fields(tiny_zoo):
     assert "--no-mpc" in entry["command"]
     ev = entry["evaluation"]
     assert len(ev["returns"]) == 4 and ev["seed"] == 0 and ev["mpc"] is True
+    assert ev["runtime"]["mujoco"] == importlib.metadata.version("mujoco")  # returns depend on it
     assert zoo.list_zoo(directory) == [entry]
     assert (curves / "walker-tiny.csv").exists()
     assert (curves / "walker-tiny.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

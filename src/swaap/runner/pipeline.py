@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
+import importlib.metadata
 import json
 import time
 from collections.abc import Callable
@@ -49,15 +50,25 @@ def _lock(path: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def _version(distribution: str) -> str | None:
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
 def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
     """What the numbers of a stage depend on besides its config: float results (and everything
-    an MPC rollout does with them) differ bitwise between torch thread counts and devices."""
+    an MPC rollout does with them) differ bitwise between torch thread counts and devices, and
+    episode returns move with the MuJoCo release (its physics changes between versions)."""
     import torch
 
     from swaap.worldmodels.tdmpc2.planner import compile_enabled
 
     return {
         "torch": torch.__version__,
+        "mujoco": _version("mujoco"),
+        "dm_control": _version("dm-control"),
         "threads": torch.get_num_threads(),
         "device": str(device),
         "compiled_planner": compile_enabled(),

@@ -82,14 +82,16 @@ def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
     )
 
 
-def _train_command(pretrain_config: dict[str, Any]) -> str:
+def _train_command(pretrain_config: dict[str, Any], steps: int | None = None) -> str:
+    """The ``swaap pretrain`` command of a run; ``steps``: the env steps it reached, which is more
+    than its last ``--steps`` when it was stopped past that and finished with ``--resume``."""
     c = pretrain_config
     args = [
         "swaap", "pretrain",
         "--task", c["task"],
         "--model-size", str(c["model_size"]),
         "--preset", c["preset"],
-        "--steps", str(c["steps"]),
+        "--steps", str(c["steps"] if steps is None else steps),
         "--seed", str(c["seed"]),
         "--eval-every", str(c["eval_every"]),
         "--eval-episodes", str(c["eval_episodes"]),
@@ -188,6 +190,7 @@ def add_to_zoo(
     """Copy a finished ``swaap pretrain`` run's model into the zoo, evaluate it and write its
     manifest and training curves. Refuses to replace an existing entry unless ``overwrite``."""
     from swaap.evaluate import evaluate
+    from swaap.runner.pipeline import runtime_info
     from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
 
     run_dir = Path(run_dir)
@@ -226,7 +229,7 @@ def add_to_zoo(
         "env_steps": summary["steps"],
         "train_wall_time_s": summary["wall_time_s"],
         "git_revision": meta["git_revision"],
-        "command": _train_command(meta["pretrain_config"]),
+        "command": _train_command(meta["pretrain_config"], steps=summary["steps"]),
         "evaluation": {
             k: res[k]
             for k in (
@@ -242,6 +245,8 @@ def add_to_zoo(
             )
         },  # fmt: skip
     }
+    # returns depend on these (torch threads, the MuJoCo release): record them with the evaluation
+    entry["evaluation"]["runtime"] = runtime_info()
     atomic_write_json(entry, directory / f"{name}.json")
     if curves_dir is not None:
         export_curves(run_dir, name, curves_dir)
