@@ -3,6 +3,7 @@ with 2 seeds, resume after a stop mid-stage, the results store and the report.""
 
 from __future__ import annotations
 
+import csv
 import importlib.metadata
 import json
 from pathlib import Path
@@ -120,6 +121,10 @@ def test_store_upserts_and_report_builds(tmp_path):
     assert r"\toprule" in tex and r"\bottomrule" in tex and r"$\delta_m$" in tex
     assert {"alpha_sweep.png", "frontier.png"} <= set(res["figures"])
     assert "![alpha_sweep.png]" in (tmp_path / "report" / "index.md").read_text()
+    with open(tmp_path / "report" / "rows.csv") as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 12 and {r["method"] for r in table} >= {"clean", "swaap"}
+    assert {float(r["return_mean"]) for r in table if r["method"] == "clean"} == {900.0, 901.0}
     with pytest.raises(FileNotFoundError):
         build_report([tmp_path / "nothing"], tmp_path / "r2")
 

@@ -9,11 +9,16 @@ Reads the results store(s) under the given roots and writes to ``out``:
 * ``alpha_sweep.png``: return and δ_m bars per α, SWAAP vs SWAAP (Random);
 * ``frontier.png``: the attack–stealth frontier (return drop vs δ_m) of DMP and SWAAP;
 * ``stage1_curves.png``, ``cusum_roc.png`` and PCA panels copied from the runs;
+* ``rows.csv``: every row the tables and figures were drawn from (the store's columns plus
+  each row's runtime: torch, MuJoCo, threads, device, git revision);
 * ``index.md``: every table and figure on one page.
 """
 
 from __future__ import annotations
 
+import csv
+import io
+import json
 import math
 import shutil
 from collections import defaultdict
@@ -22,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from swaap.runner.store import ResultStore
+from swaap.runner.store import COLUMNS, ResultStore
 from swaap.utils.io import atomic_write_text
 
 __all__ = ["ReportError", "load_rows", "main_table", "build_report"]
@@ -251,6 +256,19 @@ def _frontier(rows, path: Path) -> bool:
     return True
 
 
+def rows_csv(rows: list[dict[str, Any]]) -> str:
+    """The rows as CSV: the store's columns, then ``runtime`` as JSON (empty where none)."""
+    names = [c for c, _ in COLUMNS] + ["runtime"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    key = ("name", "task", "seed", "method", "alpha")
+    for r in sorted(rows, key=lambda r: tuple(str(r.get(k)) for k in key)):
+        rt = r.get("runtime")
+        w.writerow([r.get(c) for c, _ in COLUMNS] + [json.dumps(rt, sort_keys=True) if rt else ""])
+    return buf.getvalue()
+
+
 def build_report(
     roots: list[str | Path], out: str | Path, names: list[str] | None = None
 ) -> dict[str, Any]:
@@ -271,6 +289,7 @@ def build_report(
         tex = "\n".join(f"% experiment {e}\n{t}" for e, (_, t) in parts)
     atomic_write_text(md, out / "main_table.md")
     atomic_write_text(tex, out / "main_table.tex")
+    atomic_write_text(rows_csv(rows), out / "rows.csv")
     figures = []
     # the α sweep: the experiment with the most α values
     sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
