@@ -276,3 +276,28 @@ def test_stopped_run_resumes_with_the_same_rows(sweep_root, tmp_path):
 
     with pytest.raises(StageConflict):
         run_experiment(cfg0, tmp_path, progress=False, log=lambda m: None)
+
+
+def test_report_copies_each_tasks_run_figures(tmp_path):
+    """With several tasks, each task's Stage-1 curves come from its own lowest seed, prefixed."""
+    rows = []
+    for task in ("walker-walk", "cartpole-swingup"):
+        for seed in (1, 0):
+            d = tmp_path / "stage1" / f"{task}-{seed}" / "run"
+            d.mkdir(parents=True)
+            (d / "curves.png").write_bytes(f"{task} {seed}".encode())
+            for r in _rows():
+                if r["seed"] == 0:
+                    rows.append(
+                        {**r, "task": task, "seed": seed, "stage1_dir": f"stage1/{task}-{seed}",
+                         "config_hash": f"{task}-{seed}"}
+                    )  # fmt: skip
+    with ResultStore(tmp_path / "results.sqlite") as s:
+        for r in rows:
+            s.upsert(r)
+    res = build_report([tmp_path], tmp_path / "rep")
+    assert {"walker-walk-stage1_curves.png", "cartpole-swingup-stage1_curves.png"} <= set(
+        res["figures"]
+    )
+    assert (tmp_path / "rep" / "walker-walk-stage1_curves.png").read_bytes() == b"walker-walk 0"
+    assert not (tmp_path / "rep" / "stage1_curves.png").exists()

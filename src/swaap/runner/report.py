@@ -8,7 +8,8 @@ Reads the results store(s) under the given roots and writes to ``out``:
   PGD — mean ± std over seeds;
 * ``alpha_sweep.png``: return and δ_m bars per α, SWAAP vs SWAAP (Random);
 * ``frontier.png``: the attack–stealth frontier (return drop vs δ_m) of DMP and SWAAP;
-* ``stage1_curves.png``, ``cusum_roc.png`` and PCA panels copied from the runs;
+* ``stage1_curves.png``, ``cusum_roc.png`` and PCA panels copied from the runs (each task's
+  from its lowest seed, named ``TASK-...png`` when the results hold several tasks);
 * ``rows.csv``: every row the tables and figures were drawn from (the store's columns plus
   each row's runtime: torch, MuJoCo, threads, device, git revision);
 * ``index.md``: every table and figure on one page.
@@ -297,19 +298,28 @@ def build_report(
         figures.append("alpha_sweep.png")
     if _frontier(rows, out / "frontier.png"):
         figures.append("frontier.png")
-    # figures the runs drew themselves
-    for r in rows:
-        root = Path(r["_root"])
-        for rel, name in ((r.get("stage1_dir"), "stage1_curves.png"),):
+    # figures the runs drew themselves (Stage-1 curves, CUSUM ROC, PCA): each task's from its lowest
+    # seed; with several tasks the file names start with the task
+    tasks = sorted({str(r.get("task")) for r in rows})
+    for task in tasks:
+        prefix = f"{task}-" if len(tasks) > 1 else ""
+        mine = sorted(
+            (r for r in rows if str(r.get("task")) == task),
+            key=lambda r: (r.get("seed") is None, r.get("seed") or 0, str(r.get("name"))),
+        )
+        for r in mine:
+            root = Path(r["_root"])
+            name = prefix + "stage1_curves.png"
+            rel = r.get("stage1_dir")
             if rel and (root / rel / "run" / "curves.png").exists() and name not in figures:
                 shutil.copyfile(root / rel / "run" / "curves.png", out / name)
                 figures.append(name)
-        d = r.get("defenses_dir")
-        if d and (root / d).exists():
-            for png in sorted((root / d).glob("*.png")):
-                if png.name not in figures:
-                    shutil.copyfile(png, out / png.name)
-                    figures.append(png.name)
+            d = r.get("defenses_dir")
+            if d and (root / d).exists():
+                for png in sorted((root / d).glob("*.png")):
+                    if prefix + png.name not in figures:
+                        shutil.copyfile(png, out / (prefix + png.name))
+                        figures.append(prefix + png.name)
     index = ["# swaap report", "", "## Main attack results", "", md, "## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
