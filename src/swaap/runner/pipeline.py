@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
-import importlib.metadata
 import json
 import time
 from collections.abc import Callable
@@ -27,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 from swaap.runner.config import ExperimentConfig, config_hash
 from swaap.runner.store import ResultStore
-from swaap.utils.io import atomic_write_json, git_revision
+from swaap.utils.io import atomic_write_json, git_revision, runtime_info
 
 if TYPE_CHECKING:
     import torch
@@ -48,32 +47,6 @@ def _lock(path: Path):
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
-
-
-def _version(distribution: str) -> str | None:
-    try:
-        return importlib.metadata.version(distribution)
-    except importlib.metadata.PackageNotFoundError:
-        return None
-
-
-def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
-    """What the numbers of a stage depend on besides its config: float results (and everything
-    an MPC rollout does with them) differ bitwise between torch thread counts and devices, and
-    episode returns move with the MuJoCo release (its physics changes between versions)."""
-    import torch
-
-    from swaap.worldmodels.tdmpc2.planner import compile_enabled
-
-    return {
-        "torch": torch.__version__,
-        "mujoco": _version("mujoco"),
-        "dm_control": _version("dm-control"),
-        "threads": torch.get_num_threads(),
-        "device": str(device),
-        "compiled_planner": compile_enabled(),
-        "git_revision": git_revision(),
-    }
 
 
 def _stage(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import json
 import os
 import subprocess
@@ -77,3 +78,27 @@ def git_revision(cwd: str | os.PathLike | None = None) -> str:
         return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def _version(distribution: str) -> str | None:
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
+    """What the numbers of a stage depend on besides its config: float results (and everything
+    an MPC rollout does with them) differ bitwise between torch thread counts and devices, and
+    episode returns move with the MuJoCo release (its physics changes between versions)."""
+    from swaap.worldmodels.tdmpc2.planner import compile_enabled
+
+    return {
+        "torch": torch.__version__,
+        "mujoco": _version("mujoco"),
+        "dm_control": _version("dm-control"),
+        "threads": torch.get_num_threads(),
+        "device": str(device),
+        "compiled_planner": compile_enabled(),
+        "git_revision": git_revision(),
+    }

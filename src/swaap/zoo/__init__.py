@@ -15,7 +15,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from swaap.utils.io import atomic_write_json, sha256_file
+from swaap.utils.io import atomic_write_json, runtime_info, sha256_file
 
 ZOO_DIR = Path(__file__).resolve().parent / "checkpoints"
 MANIFEST_FORMAT = "swaap-zoo-manifest"
@@ -82,7 +82,7 @@ def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
     )
 
 
-def _train_command(pretrain_config: dict[str, Any], steps: int | None = None) -> str:
+def _train_command(pretrain_config: dict[str, Any], steps: int) -> str:
     """The ``swaap pretrain`` command of a run; ``steps``: the env steps it reached, which is more
     than its last ``--steps`` when it was stopped past that and finished with ``--resume``."""
     c = pretrain_config
@@ -91,7 +91,7 @@ def _train_command(pretrain_config: dict[str, Any], steps: int | None = None) ->
         "--task", c["task"],
         "--model-size", str(c["model_size"]),
         "--preset", c["preset"],
-        "--steps", str(c["steps"] if steps is None else steps),
+        "--steps", str(steps),
         "--seed", str(c["seed"]),
         "--eval-every", str(c["eval_every"]),
         "--eval-episodes", str(c["eval_episodes"]),
@@ -190,7 +190,6 @@ def add_to_zoo(
     """Copy a finished ``swaap pretrain`` run's model into the zoo, evaluate it and write its
     manifest and training curves. Refuses to replace an existing entry unless ``overwrite``."""
     from swaap.evaluate import evaluate
-    from swaap.runner.pipeline import runtime_info
     from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
 
     run_dir = Path(run_dir)
