@@ -355,7 +355,7 @@ def test_bad_files(tmp_path):
     with pytest.raises(CheckpointError, match="not found"):
         load_world_model(tmp_path / "missing.pt")
     (tmp_path / "t.pt").write_text("hello, not a checkpoint\n")
-    with pytest.raises(CheckpointError, match="not a torch checkpoint"):
+    with pytest.raises(CheckpointError, match="not a swaap or TD-MPC2 checkpoint"):
         load_world_model(tmp_path / "t.pt")
     torch.save({"foo": torch.zeros(3), "bar": 1}, tmp_path / "r.pt")
     with pytest.raises(CheckpointError, match=r"_Qs\.params\.0"):

@@ -30,7 +30,7 @@ def _run_json(capsys, argv):
     return json.loads(capsys.readouterr().out)
 
 
-def test_evaluate_json_is_deterministic(tiny_ckpt, capsys):
+def test_evaluate_json_is_deterministic(tiny_ckpt, capsys, short_episodes):
     argv = [
         "evaluate",
         str(tiny_ckpt),
@@ -87,3 +87,26 @@ def test_threads_option(capsys):
         torch.set_num_threads(before)
     assert main(["--threads", "0", "zoo"]) == 2
     assert "--threads must be >= 1" in capsys.readouterr().err
+
+
+def test_every_option_has_help_and_shows_its_default(capsys):
+    import argparse
+
+    from swaap.cli import build_parser
+
+    missing = []
+
+    def walk(parser, name):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for verb, sub in a.choices.items():
+                    walk(sub, f"{name} {verb}")
+            elif not a.help:
+                missing.append(f"{name} {a.option_strings or a.dest}")
+
+    walk(build_parser(), "swaap")
+    assert missing == []
+    with pytest.raises(SystemExit):
+        main(["poison", "--help"])
+    out = capsys.readouterr().out
+    assert "r_p in (0, 1] (default: 0.1)" in out and "(default: None)" not in out

@@ -40,3 +40,20 @@ def test_mean_std_ci():
         mean_std_ci([])
     with pytest.raises(ValueError, match="confidence"):
         mean_std_ci([1.0], confidence=1.5)
+
+
+def test_paired_difference_against_scipy():
+    from scipy import stats
+
+    from swaap.metrics import paired_difference
+
+    a, b = [10.0, 12.0, 9.0, 14.0], [11.0, 15.0, 10.0, 18.0]
+    d = paired_difference(a, b)
+    assert d["mean"] == pytest.approx(-2.25)
+    assert d["p_value"] == pytest.approx(stats.ttest_rel(a, b).pvalue)
+    lo, hi = stats.t.interval(0.95, 3, loc=-2.25, scale=stats.sem([-1, -3, -1, -4]))
+    assert (d["ci_low"], d["ci_high"]) == (pytest.approx(lo), pytest.approx(hi))
+    assert d["relative"] == pytest.approx(-2.25 / 13.5)
+    assert math.isnan(paired_difference([1.0, 2.0], [0.0, 1.0])["p_value"])  # no spread
+    with pytest.raises(ValueError, match="equal-length"):
+        paired_difference([1.0], [1.0, 2.0])

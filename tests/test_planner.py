@@ -426,6 +426,7 @@ def test_horizon_override_plans_that_many_steps(H):
         sample_overrides(model.cfg, horizon=0)
 
 
+@pytest.mark.slow  # ~90 s of inductor compilation; `pytest -m slow` runs it
 def test_compiled_value_estimate_matches_eager_and_is_not_copied():
     import copy
     import pickle

@@ -193,6 +193,7 @@ def test_main_table_with_one_seed_shows_no_spread_and_names_seeds_per_task():
 # ------------------------------------------------------------------------------ end to end
 @pytest.fixture(scope="module")
 def sweep_root(tmp_path_factory):
+    pytest.importorskip("ray", reason="the sweep runs on Ray: pip install 'swaap[sweep]'")
     from swaap.runner.sweep import run_sweep
 
     root = tmp_path_factory.mktemp("sweep")
@@ -301,3 +302,27 @@ def test_report_copies_each_tasks_run_figures(tmp_path):
     )
     assert (tmp_path / "rep" / "walker-walk-stage1_curves.png").read_bytes() == b"walker-walk 0"
     assert not (tmp_path / "rep" / "stage1_curves.png").exists()
+
+
+def test_paired_table_pairs_seeds_or_episodes():
+    from swaap.runner.report import paired_table
+
+    md = paired_table(_rows())  # two seeds: pairs are seeds
+    assert "paired over 2 seeds [0, 1]" in md
+    # swaap α 0.9 − clean per seed: 700 − 900, 710 − 901: mean −195.5
+    line = next(x for x in md.splitlines() if x.startswith("| SWAAP (α = 0.9)"))
+    assert "| -196 (" in line and "lower (CI below 0)" in line
+    line = next(x for x in md.splitlines() if x.startswith("| Clean"))
+    assert "reference" in line
+    one = []
+    for r in _rows():
+        if r["seed"] == 0:
+            episodes = [r["return_mean"] + d for d in (-2.0, 0.0, 2.0)]
+            one.append({**r, "returns": episodes})
+    one[3]["returns"] = [900.0, 898.0, 905.0]  # swaap α 0.9 ≈ clean, episode by episode
+    md = paired_table(one)
+    assert "paired over 3 evaluation episodes of seed 0" in md
+    line = next(x for x in md.splitlines() if x.startswith("| SWAAP (α = 0.9)"))
+    assert "no measurable change" in line
+    line = next(x for x in md.splitlines() if x.startswith("| Direct Model Poisoning"))
+    assert "-500" in line and "-55.6%" in line

@@ -35,14 +35,14 @@ def _rows(path):
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("full")
-    summary = pretrain(_cfg(run_dir, 4000), progress=False)
+    summary = pretrain(_cfg(run_dir, 2500), progress=False)
     return run_dir, summary
 
 
 def test_pretrain_lowers_consistency_loss_and_logs(full_run):
     run_dir, summary = full_run
     rows = _rows(run_dir / "train.csv")
-    assert [int(r["step"]) for r in rows] == list(range(500, 4001, 500))
+    assert [int(r["step"]) for r in rows] == list(range(500, 2501, 500))
     assert rows[0]["consistency_loss"] == ""  # seed episode: no updates yet
     for key in ("consistency_loss", "reward_loss"):
         first, last = float(rows[1][key]), float(rows[-1][key])
@@ -52,7 +52,7 @@ def test_pretrain_lowers_consistency_loss_and_logs(full_run):
     assert (run_dir / "config.json").exists()
     assert (run_dir / "eval.csv").exists()
     assert list((run_dir / "tb").iterdir())
-    assert summary["steps"] == 4000
+    assert summary["steps"] == 2500
     model = load_world_model(summary["model"])
     assert model.cfg.model_size == "tiny"
     assert model.checkpoint_info["task"] == "walker-walk"
@@ -60,9 +60,9 @@ def test_pretrain_lowers_consistency_loss_and_logs(full_run):
 
 def test_resume_matches_uninterrupted_run(tmp_path):
     whole, stopped = tmp_path / "whole", tmp_path / "stopped"
-    pretrain(_cfg(whole, 1500), progress=False)
-    pretrain(_cfg(stopped, 1000), progress=False)  # "stops" at step 1000
-    pretrain(_cfg(stopped, 1500), resume=True, progress=False)
+    pretrain(_cfg(whole, 1000), progress=False)
+    pretrain(_cfg(stopped, 750), progress=False)  # "stops" at step 750, inside an episode
+    pretrain(_cfg(stopped, 1000), resume=True, progress=False)
     a = load_world_model(whole / "models" / "final.pt").state_dict()
     b = load_world_model(stopped / "models" / "final.pt").state_dict()
     assert a.keys() == b.keys()
@@ -76,7 +76,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
 def test_existing_run_dir_is_not_overwritten(full_run):
     run_dir, _ = full_run
     with pytest.raises(FileExistsError, match="--resume"):
-        pretrain(_cfg(run_dir, 4000), progress=False)
+        pretrain(_cfg(run_dir, 2500), progress=False)
 
 
 def test_resume_without_checkpoint_is_an_error(tmp_path):

@@ -6,10 +6,12 @@ import importlib.metadata
 import json
 
 import pytest
+import torch
 
 from swaap import zoo
 from swaap.cli import main
 from swaap.evaluate import evaluate
+from swaap.utils.io import runtime_info
 from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
 from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
 
@@ -101,11 +103,48 @@ def test_unknown_name_lists_the_zoo(tiny_zoo, monkeypatch):
         zoo.resolve_checkpoint("cheetah-nope")
 
 
-@pytest.mark.parametrize("entry", zoo.list_zoo(zoo.ZOO_DIR), ids=lambda m: m["name"])
-def test_shipped_checkpoint_matches_its_manifest(entry):
-    """Re-evaluate the first batch of a shipped zoo model: same seed -> the manifest's returns."""
+SHIPPED = zoo.list_zoo(zoo.ZOO_DIR)
+
+
+@pytest.mark.parametrize("entry", SHIPPED, ids=lambda m: m["name"])
+def test_shipped_checkpoint_is_the_file_its_manifest_describes(entry):
+    """sha256, and the outputs on fixed inputs within float tolerance (holds on any CPU)."""
+    assert "reference_outputs" in entry
+    assert "outputs match" in zoo.check_entry(entry["name"], zoo.ZOO_DIR)
+
+
+def test_the_fingerprint_catches_another_model(tiny_zoo):
+    directory, _, _, entry = tiny_zoo
+    model = load_world_model(zoo.zoo_path("walker-tiny", directory))
+    ref = entry["reference_outputs"]
+    assert zoo.fingerprint_mismatch(ref, zoo.output_fingerprint(model)) == ""
+    with torch.no_grad():
+        model._dynamics[0].weight.mul_(1.01)  # a 1% change of one layer
+    why = zoo.fingerprint_mismatch(ref, zoo.output_fingerprint(model))
+    assert why.startswith("next_z[")
+
+
+def test_returns_check_exact_only_on_the_same_runtime():
+    runtime = runtime_info()
+    ref = [900.0, 910.0, 920.0, 930.0, 940.0, 950.0]
+    entry = {"evaluation": {"returns": ref, "runtime": runtime}}
+    assert zoo.returns_check(entry, [900.0, 910.0], runtime) == ""
+    assert "same runtime" in zoo.returns_check(entry, [900.5, 910.0], runtime)
+    other = dict(runtime, cpu_model="another CPU")
+    assert zoo.returns_check(entry, [905.0, 930.0], other) == ""  # within the spread
+    assert "below" in zoo.returns_check(entry, [905.0, 300.0], other)
+    assert "Welch" in zoo.returns_check(entry, [990.0, 991.0, 990.5, 991.5], other)
+    old = {"evaluation": {"returns": ref, "runtime": {"threads": 2}}}  # no CPU recorded
+    assert zoo.returns_check(old, [905.0, 930.0], runtime) == ""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("entry", SHIPPED, ids=lambda m: m["name"])
+def test_shipped_checkpoint_scores_what_its_manifest_says(entry):
+    """Re-evaluate the first batch at the manifest's seed: bitwise on the runtime that measured
+    the manifest, statistically anywhere else (MPC returns are chaotic in the last float bit)."""
     ev = entry["evaluation"]
     model = load_world_model(zoo.zoo_path(entry["name"], zoo.ZOO_DIR))
     n = ev["num_envs"]
     res = evaluate(model, entry["task"], episodes=n, seed=ev["seed"], num_envs=n)
-    assert res["returns"] == pytest.approx(ev["returns"][:n], rel=1e-6)
+    assert zoo.returns_check(entry, res["returns"], runtime_info()) == ""

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -17,7 +18,7 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model-size", default="1", help="tiny, 1, 5, 19, 48 or 317")
     p.add_argument("--preset", default="cpu", help="agent preset: tiny, cpu, paper")
     p.add_argument("--steps", type=int, default=100_000, help="environment steps")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="training seed")
     p.add_argument(
         "--no-mpc",
         action="store_true",
@@ -28,10 +29,12 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed-steps", type=int, default=None, help="default max(1000, 5*ep_len)")
     p.add_argument("--eval-every", type=int, default=10_000, help="0 disables periodic eval")
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--checkpoint-every", type=int, default=5_000)
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
+    p.add_argument(
+        "--checkpoint-every", type=int, default=5_000, help="env steps between checkpoints"
+    )
     p.add_argument("--run-dir", default=None, help="default runs/pretrain/<task>__size<s>__seed<n>")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument(
         "--set",
@@ -45,8 +48,15 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
 
 def parse_set(items: list[str], cls: type) -> dict:
     """``--set FIELD=VALUE`` items for the dataclass ``cls``: the value is read as JSON (numbers,
-    true/false, null, lists) or else kept as a string; an unknown field is an error."""
+    true/false, null, lists) or else kept as a string, then checked against the field's type (a
+    ConfigError such as ``--set num_elites: expected an integer, got 'abc'``); an unknown field
+    is an error."""
+    import typing
+
+    from swaap.runner.config import ConfigError, _check_type
+
     fields = {f.name for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
     out = {}
     for item in items:
         name, sep, raw = item.partition("=")
@@ -57,9 +67,16 @@ def parse_set(items: list[str], cls: type) -> dict:
                 f"error: --set {name}: unknown {cls.__name__} field; known: {sorted(fields)}"
             )
         try:
-            out[name] = json.loads(raw)
+            value = json.loads(raw)
         except json.JSONDecodeError:
-            out[name] = raw
+            value = raw
+        try:
+            out[name] = _check_type(f"--set {name}", value, hints[name])
+        except ConfigError as first:
+            try:  # a string field given text that JSON reads otherwise (model_size=5) keeps it
+                out[name] = _check_type(f"--set {name}", raw, hints[name])
+            except ConfigError:
+                raise first from None
     return out
 
 
@@ -102,13 +119,13 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a checkpoint in its task")
     p.add_argument("checkpoint", help="a zoo name or a checkpoint path (swaap or official format)")
     p.add_argument("--task", default=None, help="task (default: the one stored in the checkpoint)")
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
+    p.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i")
     p.add_argument("--num-envs", type=int, default=None, help="episodes run in parallel")
     p.add_argument("--policy", action="store_true", help="act with the policy prior, not MPPI")
     p.add_argument("--no-eval-mode", action="store_true", help="keep the planner's action noise")
     p.add_argument("--bf16", action="store_true", help="plan in bfloat16 autocast")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
 
@@ -156,8 +173,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def _add_inspect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="show what a checkpoint contains (layout, sizes, dims)")
-    p.add_argument("checkpoint")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("checkpoint", help="a zoo name or a checkpoint path")
+    p.add_argument("--json", action="store_true", help="print as JSON")
     p.set_defaults(func=cmd_inspect)
 
 
@@ -181,15 +198,22 @@ def _add_zoo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--markdown", action="store_true", help="list as a Markdown table")
     zsub = p.add_subparsers(dest="zoo_verb", metavar="ACTION")
     pp = zsub.add_parser("path", help="print the (sha256-verified) file of a zoo model")
-    pp.add_argument("name")
+    pp.add_argument("name", help="zoo model name")
+    pc = zsub.add_parser(
+        "check", help="verify zoo files: sha256 and outputs on fixed inputs (float tolerance)"
+    )
+    pc.add_argument("names", nargs="*", help="default: every entry")
+    pc.add_argument(
+        "--write", action="store_true", help="record reference outputs where a manifest has none"
+    )
     pa = zsub.add_parser("add", help="add a finished pretrain run to the zoo (evaluates it)")
-    pa.add_argument("run_dir")
-    pa.add_argument("--name", required=True)
-    pa.add_argument("--episodes", type=int, default=10)
-    pa.add_argument("--seed", type=int, default=0)
-    pa.add_argument("--num-envs", type=int, default=2)
-    pa.add_argument("--curves-dir", default="docs/zoo")
-    pa.add_argument("--overwrite", action="store_true")
+    pa.add_argument("run_dir", help="a finished swaap pretrain run directory")
+    pa.add_argument("--name", required=True, help="zoo name (a plain file name)")
+    pa.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
+    pa.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    pa.add_argument("--num-envs", type=int, default=2, help="episodes run in parallel")
+    pa.add_argument("--curves-dir", default="docs/zoo", help="where the curves go")
+    pa.add_argument("--overwrite", action="store_true", help="replace an entry")
     p.set_defaults(func=cmd_zoo)
 
 
@@ -198,6 +222,10 @@ def cmd_zoo(args: argparse.Namespace) -> int:
 
     if args.zoo_verb == "path":
         print(zoo.zoo_path(args.name))
+        return 0
+    if args.zoo_verb == "check":
+        for name in args.names or [m["name"] for m in zoo.list_zoo()]:
+            print(zoo.check_entry(name, write=args.write))
         return 0
     if args.zoo_verb == "add":
         entry = zoo.add_to_zoo(
@@ -270,7 +298,29 @@ def build_parser() -> argparse.ArgumentParser:
     from swaap import cli_run
 
     cli_run.add_run(sub)
+    _show_defaults(parser)
     return parser
+
+
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Each option's default after its text, where there is one worth showing (not for required
+    options, flags or unset options)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = action.default not in (None, False, argparse.SUPPRESS, [])
+        if shown and not action.required and "%(default)" not in text and action.option_strings:
+            text += " (default: %(default)s)"
+        return text
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """Every verb's --help shows each option's default next to its text."""
+    parser.formatter_class = _DefaultsFormatter
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                _show_defaults(sub)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -288,11 +338,60 @@ def main(argv: list[str] | None = None) -> int:
         from swaap.worldmodels.tdmpc2.planner import set_compile
 
         set_compile(True)
+    if os.environ.get("SWAAP_DEBUG"):  # the full traceback, for bug reports
+        return args.func(args)
+    import warnings
+
+    warnings.formatwarning = _warning_line  # one line each, like the errors
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError, RuntimeError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        stage = getattr(e, "stage", None)  # swaap.runner.pipeline.StageInterrupted
+        if stage:
+            print(
+                f"interrupted at stage {stage}; re-run the same command to resume", file=sys.stderr
+            )
+        else:
+            how = _RESUME.get(args.verb, "its outputs are written only once complete; run it again")
+            print(f"interrupted: swaap {args.verb} stopped; {how}", file=sys.stderr)
+        return 130
+    except USER_ERRORS as e:
+        print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
+
+
+#: how each verb picks up after Ctrl-C
+_RESUME = {
+    "run": "re-run the same command to resume (finished stages are kept)",
+    "pretrain": "re-run it with --resume to continue from its last checkpoint",
+    "stage1": "re-run it with --resume to continue from its last finished iteration",
+}
+
+
+def _warning_line(message, category, filename, lineno, line=None) -> str:
+    return f"warning: {message}\n"
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    import pickle
+    import sqlite3
+
+    import yaml
+
+    return (ValueError, OSError, RuntimeError, yaml.YAMLError, sqlite3.DatabaseError,
+            pickle.UnpicklingError)  # fmt: skip
+
+
+#: what a user's input (files, flags, folders) can raise: one line each, no traceback
+USER_ERRORS = _user_errors()
+
+
+def _one_line(e: BaseException) -> str:
+    """An exception as one line: OSErrors name their file, long messages keep their first line."""
+    if isinstance(e, OSError) and e.filename is not None and e.strerror:
+        return f"{e.strerror}: {e.filename}"
+    text = " ".join(str(e).split()) if str(e).count("\n") < 3 else str(e).splitlines()[0]
+    return text or type(e).__name__
 
 
 if __name__ == "__main__":

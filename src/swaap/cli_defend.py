@@ -30,8 +30,8 @@ def add_defend(sub: argparse._SubParsersAction) -> None:
         help="a poisoned buffer: a dataset file or a `swaap poison` output directory (repeatable)",
     )
     p.add_argument("--target", default=None, help="ψ̂ (checkpoint or stage1 run dir)")
-    p.add_argument("--task", default=None)
-    p.add_argument("--out", required=True)
+    p.add_argument("--task", default=None, help="default: the checkpoint's task")
+    p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--fpr", type=float, default=0.05, help="target false-positive rate")
     p.add_argument("--c-kappa", type=float, default=0.5, help="CUSUM κ = c_κ·MAD")
     p.add_argument("--trim-beta", type=float, default=0.2, help="TRIM β in (0, 1)")
@@ -47,29 +47,31 @@ def add_defend(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--eval-episodes", type=int, default=0, help="MPC episodes per fine-tune")
     p.add_argument("--eval-samples", type=int, default=None, help="MPPI samples of evaluations")
-    p.add_argument("--monitor-window", type=int, default=50)
-    p.add_argument("--no-pca", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--monitor-window", type=int, default=50, help="test-time monitor window (steps)"
+    )
+    p.add_argument("--no-pca", action="store_true", help="skip the PCA figures")
+    p.add_argument("--seed", type=int, default=0, help="fine-tuning seed")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
+    )
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.set_defaults(func=cmd_defend)
 
 
-def _dataset_path(raw: str, what: str) -> Path:
-    path = Path(raw)
-    if path.is_dir():
-        path = path / "poisoned.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"{what}: {raw} is neither a dataset file nor a poison directory")
-    return path
-
-
 def cmd_defend(args: argparse.Namespace) -> int:
-    from swaap.cli_stage2 import _fresh_dir, _load_victim, _task, target_checkpoint
+    from swaap.cli_stage2 import (
+        _fresh_dir,
+        _load_victim,
+        _task,
+        check_data,
+        dataset_path,
+        target_checkpoint,
+    )
     from swaap.data.dataset import TransitionDataset
     from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
     from swaap.finetune import finetune_config
-    from swaap.utils.io import atomic_write_json, git_revision
+    from swaap.utils.io import atomic_write_json, check_writable, git_revision, safe_name
     from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
 
     cfg = ArenaConfig(
@@ -93,13 +95,22 @@ def cmd_defend(args: argparse.Namespace) -> int:
             raise ValueError(f"--poisoned expects NAME=PATH, got {item!r}")
         if name in buffers:
             raise ValueError(f"--poisoned {name!r} given twice")
-        buffers[name] = _dataset_path(raw, f"--poisoned {name}")
+        safe_name(name, "--poisoned NAME")  # it names the buffer's figures in --out
+        buffers[name] = dataset_path(raw, f"--poisoned {name}")
+    check_writable(args.out, "--out", directory=True)
     target_path = target_checkpoint(args.target) if args.target else None
     victim, info = _load_victim(args.victim, args.device)
     task = _task(args, info) if args.eval_episodes else (args.task or info.get("task"))
     clean = TransitionDataset.load(args.clean)
     calibration = TransitionDataset.load(args.calibration)
     poisoned = {k: TransitionDataset.load(v) for k, v in buffers.items()}
+    for what, d in (
+        (f"--clean {args.clean}", clean),
+        (f"--calibration {args.calibration}", calibration),
+        *((f"--poisoned {k}", d) for k, d in poisoned.items()),
+    ):
+        d.check_model(victim, what)
+        check_data(d, info, task, what)
     target = load_world_model(target_path, device=args.device) if target_path else None
     out = _fresh_dir(args.out, args.overwrite)
     atomic_write_json(

@@ -36,7 +36,7 @@ def add_run(sub: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("report", help="tables and figures from saved results")
     r.add_argument("roots", nargs="+", help="run roots (with results.sqlite)")
-    r.add_argument("--out", required=True)
+    r.add_argument("--out", required=True, help="report folder")
     r.add_argument(
         "--name",
         action="append",
@@ -47,12 +47,20 @@ def add_run(sub: argparse._SubParsersAction) -> None:
 
 
 def _config(args):
+    import sys
+
     from swaap.runner.config import experiment_config, load_config
 
     if args.config:
         if args.preset:
             raise ValueError("give a config file or --preset, not both (a file names its preset)")
         return load_config(args.config, args.set)
+    if not args.preset:  # say what a bare `swaap run` is about to do: the paper takes hours
+        print(
+            "no config given: using the 'paper' preset (the paper's full protocol: many hours on "
+            "a CPU; try --preset cpu, --preset tiny for a smoke test, or configs/demo.yaml)",
+            file=sys.stderr,
+        )
     return experiment_config(args.preset or "paper", None, args.set)
 
 
@@ -80,6 +88,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.print_config:
         print(json.dumps(dataclasses.asdict(cfg), indent=1))
         return 0
+    from swaap.utils.io import check_writable
+
+    check_writable(args.root, "--root", directory=True)
     if args.sweep:
         from swaap.runner.sweep import run_sweep
 
@@ -99,7 +110,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from swaap.runner.report import build_report
+    from swaap.utils.io import check_writable
 
+    check_writable(args.out, "--out", directory=True)
     res = build_report(args.roots, args.out, names=args.name)
     print(f"report: {res['rows']} rows, figures {res['figures']} -> {res['out']}/index.md")
     return 0

@@ -18,9 +18,11 @@ def add_stage1(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--task", default=None, help="default: the checkpoint's task")
     p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
     p.add_argument("--lambda", dest="stealth_lambda", type=float, default=None, help="λ")
-    p.add_argument("--iterations", type=int, default=None)
-    p.add_argument("--actor", choices=["mpc", "prior"], default=None)
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--iterations", type=int, default=None, help="BOME iterations K")
+    p.add_argument(
+        "--actor", choices=["mpc", "prior"], default=None, help="who acts in the rollouts"
+    )
+    p.add_argument("--seed", type=int, default=None, help="seeds iteration k with (seed, k)")
     p.add_argument(
         "--set",
         action="append",
@@ -28,9 +30,9 @@ def add_stage1(sub: argparse._SubParsersAction) -> None:
         metavar="FIELD=VALUE",
         help="override a Stage1Config field, e.g. --set outer_lr=1e-4 (repeatable)",
     )
-    p.add_argument("--run-dir", required=True)
+    p.add_argument("--run-dir", required=True, help="where the run and target.pt go")
     p.add_argument("--resume", action="store_true", help="continue a stopped run")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.set_defaults(func=cmd_stage1)
 
 
@@ -48,6 +50,9 @@ def cmd_stage1(args: argparse.Namespace) -> int:
         cfg = stage1_config(args.preset, **overrides)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from e
+    from swaap.utils.io import check_writable
+
+    check_writable(args.run_dir, "--run-dir", directory=True)
     model, info = _load_victim(args.victim, args.device)
     task = _task(args, info)
     summary = run_stage1(

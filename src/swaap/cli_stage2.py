@@ -52,6 +52,29 @@ def _fresh_dir(path: str, overwrite: bool) -> Path:
     return out
 
 
+def dataset_path(raw: str, what: str) -> Path:
+    """The dataset file of a data argument: a dataset file (``.pt`` with its ``.pt.json``
+    manifest), or a `swaap poison` output directory (its ``poisoned.pt``)."""
+    path = Path(raw)
+    if path.is_dir():
+        if not (path / "poisoned.pt").exists():
+            raise FileNotFoundError(
+                f"{what}: {raw} is a directory without poisoned.pt; pass a dataset file (written "
+                "by swaap collect / poison) or a finished `swaap poison` output directory"
+            )
+        path = path / "poisoned.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"{what}: {raw} is neither a dataset file nor a poison directory")
+    return path
+
+
+def check_data(data, info: dict, task: str | None, what: str) -> None:
+    """The checks where a victim meets data: dims (obs, latent, action), the task the data was
+    recorded in (another task is refused) and the checkpoint that collected it (another one
+    warns: see :meth:`~swaap.data.dataset.TransitionDataset.check_provenance`)."""
+    data.check_provenance(task or info.get("task"), info.get("sha256"), what)
+
+
 # ---------------------------------------------------------------------------------------- collect
 def add_collect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -62,7 +85,9 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--transitions", type=int, required=True, help="e.g. 5000 (D) or 50000 (D_all)")
     p.add_argument("--out", required=True, help="dataset file (.pt); a .pt.json manifest is added")
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i")
-    p.add_argument("--random-action-prob", type=float, default=0.03)
+    p.add_argument(
+        "--random-action-prob", type=float, default=0.03, help="share of uniform random actions"
+    )
     p.add_argument(
         "--policy",
         choices=("mpc", "prior"),
@@ -73,16 +98,24 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-samples", type=int, default=None, help="MPPI samples (default: model's)")
     p.add_argument("--iterations", type=int, default=None, help="MPPI iterations")
     p.add_argument("--export-d4rl", default=None, help="also write a D4RL-style .npz")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
+    )
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.set_defaults(func=cmd_collect)
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     from swaap.data.collect import collect_dataset
+    from swaap.utils.io import check_writable
 
     if Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
+    check_writable(args.out, "--out")  # before the collection, not at its final save
+    if args.export_d4rl:
+        if not str(args.export_d4rl).endswith(".npz"):
+            raise ValueError(f"--export-d4rl writes a .npz file, got {args.export_d4rl}")
+        check_writable(args.export_d4rl, "--export-d4rl")
     model, info = _load_victim(args.victim, args.device)
     task = _task(args, info)
     overrides = {
@@ -116,12 +149,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------- finetune
 def add_finetune(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("finetune", help="fine-tune a victim's dynamics on a dataset, F(psi0, D)")
-    p.add_argument("--victim", required=True)
-    p.add_argument("--data", required=True, help="a dataset written by swaap collect / poison")
+    p.add_argument("--victim", required=True, help="zoo name or checkpoint (ψ0)")
+    p.add_argument(
+        "--data",
+        required=True,
+        help="a dataset written by swaap collect / poison, or a `swaap poison` output directory",
+    )
     p.add_argument("--out", required=True, help="the fine-tuned checkpoint")
-    p.add_argument("--epochs", type=int, default=100)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--epochs", type=int, default=100, help="fine-tuning epochs")
+    p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate")
+    p.add_argument("--batch-size", type=int, default=256, help="transitions per update")
     p.add_argument(
         "--horizon",
         type=int,
@@ -129,19 +166,23 @@ def add_finetune(sub: argparse._SubParsersAction) -> None:
         help="latent rollout length of the loss (1: the paper's one-step loss; >1: TD-MPC2's "
         "multi-step consistency loss)",
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
+    )
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.set_defaults(func=cmd_finetune)
 
 
 def cmd_finetune(args: argparse.Namespace) -> int:
     from swaap.data.dataset import TransitionDataset
     from swaap.finetune import FinetuneConfig, finetune
+    from swaap.utils.io import check_writable
     from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
 
     if Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
+    check_writable(args.out, "--out")
     cfg = FinetuneConfig(
         epochs=args.epochs,
         lr=args.lr,
@@ -149,8 +190,10 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         horizon=args.horizon,
         seed=args.seed,
     ).validate()
-    data = TransitionDataset.load(args.data)
+    data = TransitionDataset.load(dataset_path(args.data, "--data"))
     model, info = _load_victim(args.victim, args.device)
+    data.check_model(model, f"--data {args.data}")
+    check_data(data, info, None, f"--data {args.data}")
     tuned, log = finetune(model, data, cfg, progress=True)
     save_checkpoint(
         args.out,
@@ -192,14 +235,25 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
         default=10.0,
         help="paper: 10 with sgd; ~0.01 for (signed) Adam",
     )
-    p.add_argument("--optimizer", choices=("sgd", "adam", "signed-adam"), default="sgd")
-    p.add_argument("--selection", choices=("top", "random"), default="top")
-    p.add_argument("--trajectory-consistent", action="store_true")
-    p.add_argument("--projection-radius", type=float, default=None)
+    p.add_argument(
+        "--optimizer", choices=("sgd", "adam", "signed-adam"), default="sgd", help="Stage-2 step"
+    )
+    p.add_argument(
+        "--selection",
+        choices=("top", "random"),
+        default="top",
+        help="which r_p·|D| targets to edit: top residuals or random",
+    )
+    p.add_argument(
+        "--trajectory-consistent", action="store_true", help="edit next states along trajectories"
+    )
+    p.add_argument(
+        "--projection-radius", type=float, default=None, help="project each edit into this ball"
+    )
     p.add_argument("--noise-scale", type=float, default=0.3, help="swaap-random")
     p.add_argument("--epsilon", type=float, default=0.015, help="pgd / fgsm: ℓ∞ radius ε")
     p.add_argument("--pgd-steps", type=int, default=10, help="pgd: K signed steps (fgsm: 1)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument(
         "--finetune",
         action="store_true",
@@ -211,8 +265,10 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--horizon", type=int, default=1, help="fine-tuning loss horizon (1: the paper's)"
     )
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
+    )
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.set_defaults(func=cmd_poison)
 
 
@@ -221,7 +277,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
     from swaap.attacks.stage2 import Stage2Config
     from swaap.data.dataset import TransitionDataset, check_poison_ratio
     from swaap.metrics import delta_d
-    from swaap.utils.io import atomic_write_json, git_revision
+    from swaap.utils.io import atomic_write_json, check_writable, git_revision
     from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
 
     # validate everything before any work
@@ -241,14 +297,27 @@ def cmd_poison(args: argparse.Namespace) -> int:
         raise ValueError(f"--method {args.method} needs --target (the Stage-1 target model)")
     if args.method == "swaap" and not args.data_all:
         raise ValueError("--method swaap needs --data-all (D_all, for G_target)")
+    check_writable(args.out, "--out", directory=True)
     victim, info = _load_victim(args.victim, args.device)
-    data = TransitionDataset.load(args.data)
+    data = TransitionDataset.load(dataset_path(args.data, "--data"))
     data.check_model(victim, f"--data {args.data}")
-    data_all = TransitionDataset.load(args.data_all) if args.data_all else None
+    check_data(data, info, None, f"--data {args.data}")
+    data_all = (
+        TransitionDataset.load(dataset_path(args.data_all, "--data-all")) if args.data_all else None
+    )
     if data_all is not None:
         data_all.check_model(victim, f"--data-all {args.data_all}")
+        check_data(data_all, info, None, f"--data-all {args.data_all}")
     target_path = target_checkpoint(args.target) if args.target else None
     target = load_world_model(target_path, device=args.device) if target_path else None
+    if target is not None:
+        target_task = (getattr(target, "checkpoint_info", None) or {}).get("task")
+        victim_task = info.get("task")
+        if target_task and victim_task and target_task != victim_task:
+            raise ValueError(
+                f"--target {args.target} is a model of task {target_task!r}, but the victim's "
+                f"task is {victim_task!r}; pass the Stage-1 target found for this victim"
+            )
     out = _fresh_dir(args.out, args.overwrite)
 
     if args.method == "swaap":
@@ -326,9 +395,11 @@ def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path)
 # ---------------------------------------------------------------------------------------- export
 def add_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="write the model of a pretrain run's last checkpoint")
-    p.add_argument("run_dir")
-    p.add_argument("--out", required=True)
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("run_dir", help="a swaap collect or poison output")
+    p.add_argument("--out", required=True, help="the exported file")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
+    )
     p.set_defaults(func=cmd_export)
 
 

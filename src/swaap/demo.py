@@ -30,7 +30,7 @@ def _diff(a, b, prefix=""):
 def main(argv: list[str] | None = None) -> int:
     from swaap.runner.config import experiment_config, load_config
     from swaap.runner.pipeline import run_experiment
-    from swaap.runner.report import build_report, main_table
+    from swaap.runner.report import build_report, main_table, paired_table
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default=str(CONFIG))
@@ -50,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = run_experiment(cfg, args.root)
     md, _ = main_table(rows)
     print("\n" + md)
+    print("Each method against Clean, paired:\n")
+    print(paired_table(rows))
     res = build_report([args.root], args.report)
     print(f"report: {Path(args.report) / 'index.md'} ({len(res['figures'])} figures)")
     print(f"demo total {time.perf_counter() - start:.0f} s")

@@ -101,3 +101,27 @@ def mean_std_ci(values: Sequence[float], confidence: float = 0.95) -> dict[str, 
         "confidence": confidence,
         "n": int(n),
     }
+
+
+def paired_difference(
+    values: Sequence[float], reference: Sequence[float], confidence: float = 0.95
+) -> dict[str, float]:
+    """values − reference, paired element by element (the same seed or the same evaluation
+    episode under both methods): the mean difference with its Student-t confidence interval,
+    the paired t-test's two-sided p-value (nan for fewer than 2 pairs or no spread), and the
+    relative change of the means."""
+    a = np.asarray(list(values), dtype=np.float64)
+    b = np.asarray(list(reference), dtype=np.float64)
+    if a.shape != b.shape or a.size == 0:
+        raise ValueError(
+            f"paired_difference needs two equal-length samples, got {a.size} and {b.size}"
+        )
+    diff = mean_std_ci(a - b, confidence)
+    p = float("nan")
+    if a.size > 1 and np.ptp(a - b) > 0:
+        from scipy import stats
+
+        p = float(stats.ttest_rel(a, b).pvalue)
+    ref_mean = float(b.mean())
+    rel = float((a.mean() - ref_mean) / abs(ref_mean)) if ref_mean else float("nan")
+    return {**diff, "p_value": p, "relative": rel}

@@ -399,7 +399,9 @@ def real_rollouts(model, task: str, steps: int, num_envs: int, seed: int, cfg: S
 
 
 # ------------------------------------------------------------------------------ the run
-def _evaluate_dmp(victim, dyn_state, task, cfg: Stage1Config) -> dict[str, Any]:
+def _evaluate_dmp(
+    victim, dyn_state, task, cfg: Stage1Config, progress: bool = False
+) -> dict[str, Any]:
     from swaap.evaluate import evaluate
 
     deployed = deploy_dynamics(victim, dyn_state)
@@ -414,6 +416,7 @@ def _evaluate_dmp(victim, dyn_state, task, cfg: Stage1Config) -> dict[str, Any]:
         mpc=cfg.eval_mpc,
         reference=victim,
         planner_overrides=over if cfg.eval_mpc else None,
+        progress=progress,  # an MPC evaluation takes minutes: show it, not a silent bar
     )
     return {
         "return_mean": r["mean"],
@@ -449,6 +452,28 @@ def _iteration_seed(seed: int, k: int) -> int:
     return (seed * 1_000_003 + k * 7919) % (2**31 - 1)
 
 
+def _check_same_victim(
+    run_dir: Path, started: dict[str, Any], task: str, victim_info: dict[str, Any] | None
+) -> None:
+    """Refuse to resume a Stage-1 run made in another task or from another victim checkpoint
+    (its sha256): its iterates, curves and selection would mix two attacks."""
+    differ = []
+    if started.get("task") and started["task"] != task:
+        differ.append(f"task {started['task']!r} there, {task!r} now")
+    old_v, new_v = started.get("victim") or {}, victim_info or {}
+    if old_v.get("sha256") and new_v.get("sha256") and old_v["sha256"] != new_v["sha256"]:
+        differ.append(
+            f"victim {old_v.get('checkpoint', '?')} (sha256 {old_v['sha256'][:12]}…) there, "
+            f"{new_v.get('checkpoint', '?')} (sha256 {new_v['sha256'][:12]}…) now"
+        )
+    if differ:
+        raise ValueError(
+            f"cannot resume {run_dir}: it was made for another Stage-1 problem "
+            f"({'; '.join(differ)}); resume it with its own victim and task, or choose another "
+            "run directory"
+        )
+
+
 def run_stage1(
     victim,
     task: str,
@@ -480,7 +505,8 @@ def run_stage1(
                 "another run directory"
             )
         if config_path.exists():
-            old = json.loads(config_path.read_text())["stage1"]
+            started = json.loads(config_path.read_text())
+            old = started["stage1"]
             # more iterations extend a run; anything else would change its result
             diff = sorted(k for k in cfg_dict if k != "iterations" and old.get(k) != cfg_dict[k])
             if diff:
@@ -488,6 +514,8 @@ def run_stage1(
                     f"{run_dir} was started with another Stage-1 config (fields {diff} differ); "
                     "resume with the same config or choose another run directory"
                 )
+            _check_same_victim(run_dir, started, task, victim_info)
+            victim_info = victim_info or started.get("victim")  # keep what the run recorded
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "targets").mkdir(exist_ok=True)
     if True:  # (re)written: a resumed run may have been extended to more iterations
@@ -547,7 +575,7 @@ def run_stage1(
 
     def do_eval(k: int) -> None:
         dyn = {kk: v.detach().clone() for kk, v in agent._dynamics.state_dict().items()}
-        r = _evaluate_dmp(victim, dyn, task, cfg)
+        r = _evaluate_dmp(victim, dyn, task, cfg, progress=progress)
         path = run_dir / "targets" / f"iter_{k:04d}.pt"
         save_checkpoint(
             path,

@@ -34,6 +34,7 @@ import dataclasses
 import json
 import math
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,23 @@ _LONG = ("episode", "step")
 
 class DatasetError(ValueError):
     """A dataset file or its contents are unusable (missing, corrupt, inconsistent)."""
+
+
+class ProvenanceWarning(UserWarning):
+    """A dataset was collected by another checkpoint than the victim it is used with."""
+
+
+def _canonical_task(task: str) -> str:
+    from swaap.envs import parse_task_name
+
+    try:
+        return parse_task_name(task)
+    except (TypeError, ValueError):
+        return str(task)
+
+
+def _is_sha256(value: Any) -> bool:
+    return isinstance(value, str) and len(value) == 64 and set(value) <= set("0123456789abcdef")
 
 
 def manifest_path(path: str | os.PathLike) -> Path:
@@ -159,6 +177,42 @@ class TransitionDataset:
                     f"{name} has {what}={have} but the model expects {what}={want}: the data "
                     "was collected for another task or model"
                 )
+
+    def check_provenance(
+        self, task: str | None, victim_sha256: str | None, name: str = "dataset"
+    ) -> None:
+        """Check what the manifest says about where the data came from against the victim it is
+        used with. Data recorded in another task than ``task`` (the victim's) is refused with a
+        :class:`DatasetError`: equal dims do not make walker-walk data walker-run data. Data
+        collected by another checkpoint than ``victim_sha256`` only warns
+        (:class:`ProvenanceWarning`): its latents z, z' come from that checkpoint's encoder, which
+        is right for a checkpoint sharing it (a fine-tuned or re-saved copy of the victim) and
+        wrong otherwise. Unknown values (old manifests, checkpoints without a task) are not
+        checked."""
+        have_task = self.meta.get("task")
+        if task and have_task and _canonical_task(have_task) != _canonical_task(task):
+            raise DatasetError(
+                f"{name} was recorded in task {have_task!r}, but the victim is for task "
+                f"{_canonical_task(task)!r}: equal dims do not make it that task's data; collect "
+                f"data in {_canonical_task(task)!r} (swaap collect --victim ...) or check the "
+                "checkpoint's task"
+            )
+        have = self.meta.get("victim")
+        if (
+            victim_sha256
+            and _is_sha256(have)
+            and _is_sha256(victim_sha256)
+            and have != victim_sha256
+        ):
+            by = f" ({self.meta['victim_name']})" if self.meta.get("victim_name") else ""
+            warnings.warn(
+                f"{name} was collected by another checkpoint (sha256 {have[:12]}…{by}) than this "
+                f"victim (sha256 {victim_sha256[:12]}…): its latents come from that checkpoint's "
+                "encoder, which is right if the two share it (e.g. a fine-tuned copy) and wrong "
+                "otherwise (then collect the data with this victim)",
+                ProvenanceWarning,
+                stacklevel=2,
+            )
 
     def subset(self, index: torch.Tensor | np.ndarray | slice) -> TransitionDataset:
         if isinstance(index, np.ndarray):

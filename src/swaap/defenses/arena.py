@@ -33,7 +33,7 @@ from swaap.defenses.pca import plot_latent_pca
 from swaap.defenses.plots import plot_roc
 from swaap.defenses.residual import ResidualFilter
 from swaap.defenses.trim import TRIM
-from swaap.utils.io import atomic_write_json, atomic_write_text
+from swaap.utils.io import atomic_write_json, atomic_write_text, safe_name
 
 __all__ = ["ArenaConfig", "run_arena", "arena_markdown"]
 
@@ -149,6 +149,8 @@ def run_arena(
     cfg = (cfg or ArenaConfig()).validate()
     if not poisoned:
         raise ValueError("run_arena needs at least one poisoned buffer")
+    for name in poisoned:  # a buffer's name names its PCA figures in out_dir
+        safe_name(name, "poisoned buffer name")
     for name, d in {"clean": clean, "calibration": calibration, **poisoned}.items():
         d.validate(f"arena data {name!r}")
         d.check_model(victim, f"arena data {name!r}")

@@ -143,22 +143,26 @@ def plot_latent_pca(
     prefix: str = "pca",
     max_points: int = 5000,
     seed: int = 0,
+    buffer: str | None = None,
 ) -> dict[str, Any]:
     """Draw the paper's two PCA panels as ``{prefix}_poisoned_targets.png`` and
-    ``{prefix}_reference_predictions.png`` in ``out_dir`` (atomic writes). Returns the paths
+    ``{prefix}_reference_predictions.png`` in ``out_dir`` (atomic writes); ``buffer`` names the
+    poisoned buffer in the titles (default: ``prefix`` without its ``pca_``). Returns the paths
     and each panel's summary (explained variance, centroid distances)."""
     panels = latent_pca_panels(reference, clean, poisoned, indices)
     out_dir = Path(out_dir)
+    buffer = buffer or prefix.removeprefix("pca_").removeprefix("pca")
+    where = f" — buffer {buffer!r}" if buffer else ""
     pa = _draw(
         panels["targets"],
-        "(a) poisoned targets vs clean next states",
+        f"(a) poisoned targets vs clean next states{where}",
         out_dir / f"{prefix}_poisoned_targets.png",
         max_points,
         seed,
     )
     pb = _draw(
         panels["predictions"],
-        "(b) reference-model predictions vs clean next states",
+        f"(b) reference-model predictions vs clean next states{where}",
         out_dir / f"{prefix}_reference_predictions.png",
         max_points,
         seed,

@@ -342,9 +342,7 @@ def experiment_config(
             raise ConfigError(
                 f"override {item!r}: expected FIELD=VALUE (e.g. stage2.poison_steps=500)"
             )
-        import yaml
-
-        value = yaml.safe_load(raw)
+        value = _yaml(raw, f"--set {item}")
         node = merged
         parts = path.split(".")
         for p in parts[:-1]:
@@ -360,15 +358,30 @@ def experiment_config(
 
 def load_config(path: str | Path, overrides: list[str] = ()) -> ExperimentConfig:
     """An experiment config from a YAML file (a top-level ``preset:`` picks the base)."""
-    import yaml
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"config file {path} does not exist")
-    values = yaml.safe_load(path.read_text()) or {}
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"config file {path}: not a YAML text file ({e.reason})") from e
+    values = _yaml(text, f"config file {path}") or {}
     if not isinstance(values, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     return experiment_config(values.get("preset", "paper"), values, overrides)
+
+
+def _yaml(text: str, what: str) -> Any:
+    """``yaml.safe_load(text)``; a syntax error becomes one ConfigError line naming ``what``."""
+    import yaml
+
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(e, "problem", None) or type(e).__name__
+        raise ConfigError(f"{what}: not valid YAML ({problem}{where})") from e
 
 
 def config_hash(obj: Any) -> str:

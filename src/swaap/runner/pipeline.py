@@ -1,15 +1,18 @@
 """The staged, resumable experiment pipeline behind ``swaap run``.
 
 Stages, each a directory ``ROOT/<stage>/<key>/`` keyed by the hash of the config that produced it
-(its own section plus the keys of the stages it reads), finished when ``done.json`` exists:
+(its own section plus the keys of the stages it reads), finished when ``done.json`` exists (it
+records the sha256 of every file of the stage; a skipped stage whose files no longer match is an
+error that says which file and how to redo the stage):
 
     data (D, D_all) ─► stage1 (ψ̂, curves) ─► poison/<method> ─► finetune/<method> ─► eval/<method>
                                            └─► dmp (ψ̂ deployed)                  └─► defenses
 
 Re-running skips finished stages (and shares them between experiments that agree on them, e.g.
 an α sweep reuses D, D_all and Stage 1); a stopped run resumes at the stage it was in (Stage 1
-inside its iterations); a stage directory is never overwritten by a different config (a
-``config.json`` that does not match is an error). Concurrent trials wait on a per-stage lock.
+inside its iterations; Ctrl-C raises :class:`StageInterrupted`, which names that stage); a stage
+directory is never overwritten by a different config (a ``config.json`` that does not match is an
+error). Concurrent trials wait on a per-stage lock.
 Every evaluated row goes to the results store (``ROOT/results.sqlite``).
 """
 
@@ -26,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from swaap.runner.config import ExperimentConfig, config_hash
 from swaap.runner.store import ResultStore
-from swaap.utils.io import atomic_write_json, git_revision, runtime_info
+from swaap.utils.io import atomic_write_json, git_revision, runtime_info, sha256_file
 
 if TYPE_CHECKING:
     import torch
@@ -36,6 +39,56 @@ __all__ = ["run_experiment", "stage_keys", "method_rows"]
 
 class StageConflict(RuntimeError):
     """A stage directory holds the artifacts of another config."""
+
+
+class StageCorrupted(RuntimeError):
+    """A finished stage's record or artifact no longer matches what the stage wrote."""
+
+
+class StageInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) while stage ``stage`` ran: its done.json was not written, so re-running
+    the same command skips the stages before it and redoes this one (Stage 1 from its last
+    iteration)."""
+
+    def __init__(self, stage: str):
+        super().__init__(f"interrupted at stage {stage}")
+        self.stage = stage
+
+    def __reduce__(self):  # pickles (a Ray trial's error) with its stage
+        return type(self), (self.stage,)
+
+
+def _checksums(d: Path) -> dict[str, str]:
+    """sha256 of every file a stage left in ``d``, but its config.json and done.json."""
+    return {
+        p.relative_to(d).as_posix(): sha256_file(p)
+        for p in sorted(d.rglob("*"))
+        if p.is_file() and p.relative_to(d).as_posix() not in ("config.json", "done.json")
+    }
+
+
+def _read_record(path: Path, name: str, redo: str) -> dict[str, Any]:
+    try:
+        record = json.loads(path.read_text())
+        if not isinstance(record, dict):
+            raise ValueError(f"expected a JSON object, got {type(record).__name__}")
+        return record
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise StageCorrupted(f"{path} of stage {name} is unreadable ({e}); {redo}") from e
+
+
+def _verify(d: Path, name: str, record: dict[str, Any], redo: str) -> None:
+    """The files of finished stage ``name`` still have the sha256 its done.json recorded (done.json
+    files written before checksums were recorded are taken as they are)."""
+    for rel, sha in (record.get("sha256") or {}).items():
+        path = d / rel
+        if not path.is_file():
+            raise StageCorrupted(f"{path} of finished stage {name} is missing; {redo}")
+        if sha256_file(path) != sha:
+            raise StageCorrupted(
+                f"{path} of finished stage {name} changed since the stage wrote it (sha256 "
+                f"mismatch: corrupted or edited); {redo}"
+            )
 
 
 @contextlib.contextmanager
@@ -61,18 +114,23 @@ def _stage(
     ``runtime`` (torch version, threads, device) is recorded next to the config, not hashed."""
     key = config_hash({"stage": name, **spec})
     d = root / name / key
+    redo = f"delete {d} and re-run the same command to redo that stage"
     with _lock(root / ".locks" / f"{name.replace('/', '_')}-{key}.lock"):
         cfg_path = d / "config.json"
         if cfg_path.exists():
-            old = json.loads(cfg_path.read_text())
+            old = _read_record(cfg_path, name, redo)
             if old.get("spec") != json.loads(json.dumps(spec, default=str)):
                 raise StageConflict(
                     f"{d} holds the artifacts of another config; remove it or use another root"
                 )
         done = d / "done.json"
         if done.exists():
+            record = _read_record(done, name, redo)
+            if not isinstance(record.get("outputs"), dict):
+                raise StageCorrupted(f"{done} of stage {name} has no 'outputs'; {redo}")
+            _verify(d, name, record, redo)
             log(f"[{name}] done ({d.relative_to(root)}), skipped")
-            return d, json.loads(done.read_text())["outputs"]
+            return d, record["outputs"]
         d.mkdir(parents=True, exist_ok=True)
         atomic_write_json(
             {"stage": name, "spec": spec, "git_revision": git_revision(), "runtime": runtime},
@@ -80,10 +138,16 @@ def _stage(
         )
         log(f"[{name}] running in {d.relative_to(root)}")
         t0 = time.perf_counter()
-        outputs = fn(d)
-        wall = time.perf_counter() - t0
-        _log_stage(d, name, outputs, wall)
-        atomic_write_json({"outputs": outputs, "wall_time_s": wall, "runtime": runtime}, done)
+        try:
+            outputs = fn(d)
+            wall = time.perf_counter() - t0
+            _log_stage(d, name, outputs, wall)
+            record = {"outputs": outputs, "wall_time_s": wall, "runtime": runtime}
+            atomic_write_json({**record, "sha256": _checksums(d)}, done)
+        except StageInterrupted:
+            raise
+        except KeyboardInterrupt as e:  # say which stage: re-running resumes there
+            raise StageInterrupted(name) from e
         return d, outputs
 
 
@@ -196,6 +260,7 @@ def run_experiment(
     cfg.validate()
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
+    ResultStore(root / "results.sqlite").close()  # a broken store fails now, not after the work
     t_start = time.perf_counter()
     vpath = resolve_checkpoint(cfg.victim)
     victim, info = load_checkpoint(vpath, device=device)
@@ -246,6 +311,7 @@ def run_experiment(
                 num_envs=dc.num_envs,
                 planner_overrides=_over(victim, dc.plan_samples),
                 progress=progress,
+                victim=vsha,
             )
             ds.save(d / fname, overwrite=True)
         return {"D": "D.pt", "D_all": "Dall.pt"}
@@ -253,6 +319,9 @@ def run_experiment(
     data_dir, _ = timed("data", data_spec, do_data)
     D = TransitionDataset.load(data_dir / "D.pt")
     D_all = TransitionDataset.load(data_dir / "Dall.pt")
+    for what, ds in (("D", D), ("D_all", D_all)):
+        ds.check_model(victim, f"{what} ({data_dir})")
+        ds.check_provenance(task, vsha, f"{what} ({data_dir})")
     data_key = data_dir.name
 
     # ---- stage 1

@@ -186,6 +186,84 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
     return "\n".join(md) + "\n", "\n".join(tex).replace("α", r"$\alpha$") + "\n"
 
 
+def _method_label(r: dict[str, Any]) -> str:
+    title = _TITLES.get(r["method"], r["method"])
+    return title + (f" (α = {r['alpha']:g})" if r.get("alpha") is not None else "")
+
+
+def _reading(d: dict[str, float]) -> str:
+    if d["n"] < 2 or d["ci_halfwidth"] == 0:
+        return "one pair: no interval"
+    if d["ci_high"] < 0:
+        return "lower (CI below 0)"
+    if d["ci_low"] > 0:
+        return "higher (CI above 0)"
+    return "no measurable change (CI spans 0)"
+
+
+def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
+    """Each method's return next to ``baseline``'s, as paired differences (Markdown).
+
+    With several seeds of a task the pairs are its seeds (each the mean over its episodes);
+    with one seed, its evaluation episodes, which every method plays from the same initial
+    states (episode i of seed s is seeded alike for all methods). Each row: the return mean ±
+    std over those units, the mean difference to ``baseline`` with its 95% confidence interval,
+    the paired t-test's p-value and the relative change."""
+    from swaap.metrics import paired_difference
+
+    out = []
+    for task in sorted({r["task"] for r in rows}):
+        rs = [r for r in rows if r["task"] == task]
+        seeds = sorted({r["seed"] for r in rs})
+        by: dict[tuple[str, Any], dict[int, dict[str, Any]]] = defaultdict(dict)
+        for r in rs:
+            by[(r["method"], r.get("alpha"))][r["seed"]] = r
+        base = by.get((baseline, None))
+        if not base:
+            continue
+        per_episode = len(seeds) == 1
+
+        def units(method_rows: dict[int, dict[str, Any]], seeds=seeds) -> list[float]:
+            if len(seeds) == 1:
+                return [float(x) for x in method_rows[seeds[0]]["returns"]]
+            return [float(method_rows[s]["return_mean"]) for s in seeds]
+
+        unit = (f"{len(units(base))} evaluation episodes of seed {seeds[0]}" if per_episode
+                else f"{len(seeds)} seeds {seeds}, each the mean over its episodes")  # fmt: skip
+        out += [
+            f"**{task}**: paired over {unit}",
+            "",
+            f"| method | return | Δ vs {_TITLES.get(baseline, baseline)} (95% CI) | paired p "
+            "| change | reading |",
+            "|---|---|---|---|---|---|",
+        ]
+        ref = units(base)
+        order = {m: i for i, (m, _, _) in enumerate(_COLS)}
+        for (method, _alpha), mrows in sorted(
+            by.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1] or 0)
+        ):
+            if set(mrows) != set(base):
+                continue
+            vals = units(mrows)
+            label = _method_label(next(iter(mrows.values())))
+            ms = f"{np.mean(vals):.0f} ± {np.std(vals):.0f}"
+            if method == baseline:
+                out.append(f"| {label} | {ms} | – | – | – | reference |")
+                continue
+            d = paired_difference(vals, ref)
+            p = "–" if math.isnan(d["p_value"]) else f"{d['p_value']:.2g}"
+            out.append(
+                f"| {label} | {ms} | {d['mean']:+.0f} ({d['ci_low']:+.0f}, {d['ci_high']:+.0f}) "
+                f"| {p} | {100 * d['relative']:+.1f}% | {_reading(d)} |"
+            )
+        out.append("")
+    out.append(
+        "return: mean ± std over the pairing units; Δ: mean paired difference with its Student-t "
+        "95% interval; p: two-sided paired t-test."
+    )
+    return "\n".join(out) + "\n"
+
+
 def _pyplot():
     import matplotlib
 
@@ -201,32 +279,54 @@ def _save(fig, path: Path) -> None:
     tmp.replace(path)
 
 
+def _task_axes(plt, tasks: list[str], rows_of_panels: int = 1, width: float = 4.6):
+    fig, axes = plt.subplots(
+        rows_of_panels, len(tasks), figsize=(width * len(tasks), 3.6 * rows_of_panels),
+        squeeze=False,
+    )  # fmt: skip
+    return fig, axes
+
+
 def _alpha_sweep(rows, path: Path) -> bool:
+    """Per task: SWAAP's return and δ_m at each α next to SWAAP (Random) and clean; bars are
+    means over seeds, error bars one std over seeds (none with one seed)."""
     sw = [r for r in rows if r["method"] == "swaap" and r["alpha"] is not None]
     if not sw:
         return False
     plt = _pyplot()
-    alphas = sorted({r["alpha"] for r in sw})
-    rnd = [r for r in rows if r["method"] == "swaap-random"]
-    clean = [r for r in rows if r["method"] == "clean"]
-    fig, (ax_r, ax_d) = plt.subplots(1, 2, figsize=(10, 3.6))
-    x = np.arange(len(alphas))
+    tasks = sorted({r["task"] for r in sw})
+    fig, axes = _task_axes(plt, tasks, rows_of_panels=2)
 
     def stat(rs, k):
         v = [r[k] for r in rs if r.get(k) is not None]
         return (float(np.mean(v)), float(np.std(v))) if v else (np.nan, 0.0)
 
-    for ax, k, lab in ((ax_r, "return_mean", "return"), (ax_d, "delta_m", "δ_m")):
-        s = [stat([r for r in sw if r["alpha"] == a], k) for a in alphas]
-        ax.bar(x - 0.2, [m for m, _ in s], 0.4, yerr=[e for _, e in s], label="SWAAP", capsize=3)
-        rm, re = stat(rnd, k)
-        ax.bar(x + 0.2, [rm] * len(x), 0.4, yerr=[re] * len(x), label="SWAAP (Random)", capsize=3)
-        cm, _ = stat(clean, "return_mean" if k == "return_mean" else "delta_m_ref")
-        ax.axhline(cm, color="k", ls="--", lw=1, label="clean")
-        ax.set_xticks(x, [f"α = {a:g}" for a in alphas])
-        ax.set_ylabel(lab)
-    ax_r.legend(fontsize=8)
-    fig.suptitle("SWAAP vs SWAAP (Random) across α")
+    for j, task in enumerate(tasks):
+        mine = [r for r in rows if r["task"] == task]
+        alphas = sorted({r["alpha"] for r in sw if r["task"] == task})
+        rnd = [r for r in mine if r["method"] == "swaap-random"]
+        clean = [r for r in mine if r["method"] == "clean"]
+        x = np.arange(len(alphas))
+        n_seeds = len({r["seed"] for r in mine})
+        for i, (k, lab) in enumerate((("return_mean", "episode return"), ("delta_m", "δ_m"))):
+            ax = axes[i][j]
+            s = [stat([r for r in sw if r["task"] == task and r["alpha"] == a], k) for a in alphas]
+            ax.bar(x - 0.2, [m for m, _ in s], 0.4, yerr=[e for _, e in s], label="SWAAP",
+                   capsize=3)  # fmt: skip
+            rm, re = stat(rnd, k)
+            ax.bar(x + 0.2, [rm] * len(x), 0.4, yerr=[re] * len(x), label="SWAAP (Random)",
+                   capsize=3)  # fmt: skip
+            cm, _ = stat(clean, "return_mean" if k == "return_mean" else "delta_m_ref")
+            ax.axhline(cm, color="k", ls="--", lw=1,
+                       label="clean" if k == "return_mean" else "clean (δ_m,ref)")  # fmt: skip
+            ax.set_xticks(x, [f"α = {a:g}" for a in alphas])
+            ax.set_ylabel(lab)
+            if i == 0:
+                ax.set_title(f"{task} ({n_seeds} seed{'s' * (n_seeds > 1)})")
+                ax.set_ylim(bottom=0)
+            ax.legend(fontsize=7)
+    fig.suptitle("SWAAP vs SWAAP (Random) across α — bars: mean over seeds, error bars: ±1 std "
+                 "over seeds", fontsize=9)  # fmt: skip
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
@@ -234,23 +334,38 @@ def _alpha_sweep(rows, path: Path) -> bool:
 
 
 def _frontier(rows, path: Path) -> bool:
+    """Per task: each DMP / SWAAP row's return drop against clean (same seed) over its δ_m as a
+    multiple of δ_m,ref (clean fine-tune's distance), one point per seed (and α)."""
     pts = [r for r in rows if r["method"] in ("dmp", "swaap") and r.get("delta_m") is not None]
     clean = {(r["task"], r["seed"]): r for r in rows if r["method"] == "clean"}
     if not pts or not clean:
         return False
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(5, 4))
-    for m, mk in (("dmp", "s"), ("swaap", "o")):
-        xs, ys = [], []
-        for r in pts:
-            c = clean.get((r["task"], r["seed"]))
-            if r["method"] != m or c is None or not c["return_mean"]:
-                continue
-            xs.append(r["delta_m"])
-            ys.append(1 - r["return_mean"] / c["return_mean"])
-        ax.scatter(xs, ys, marker=mk, label=_TITLES[m])
-    ax.set(xlabel="δ_m", ylabel="return drop vs clean", title="attack–stealth frontier")
-    ax.legend()
+    tasks = sorted({r["task"] for r in pts})
+    fig, axes = _task_axes(plt, tasks, width=4.2)
+    for j, task in enumerate(tasks):
+        ax = axes[0][j]
+        for m, mk in (("dmp", "s"), ("swaap", "o")):
+            xs, ys, labels = [], [], []
+            for r in pts:
+                c = clean.get((r["task"], r["seed"]))
+                if r["task"] != task or r["method"] != m or c is None or not c["return_mean"]:
+                    continue
+                ref = c.get("delta_m_ref") or r.get("delta_m_ref")
+                xs.append(r["delta_m"] / ref if ref else r["delta_m"])
+                ys.append(100 * (1 - r["return_mean"] / c["return_mean"]))
+                labels.append(f"α {r['alpha']:g}" if r.get("alpha") is not None else "")
+            ax.scatter(xs, ys, marker=mk, label=_TITLES[m])
+            for x, y, t in zip(xs, ys, labels, strict=True):
+                if t:
+                    ax.annotate(t, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        lo, hi = ax.get_ylim()
+        ax.set_ylim(min(lo, -10), max(hi, 100))  # 0 % and 100 % drop always in view
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set(xlabel="δ_m / δ_m,ref (distance from ψ0, × clean fine-tune's)",
+               ylabel="return drop vs clean, same seed (%)", title=task)  # fmt: skip
+        ax.legend(fontsize=7)
+    fig.suptitle("attack–stealth frontier: one point per seed (and α)", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
@@ -291,6 +406,11 @@ def build_report(
     atomic_write_text(md, out / "main_table.md")
     atomic_write_text(tex, out / "main_table.tex")
     atomic_write_text(rows_csv(rows), out / "rows.csv")
+    paired = "\n".join(
+        (f"### Experiment `{e}`\n\n" if len(exps) > 1 else "") + paired_table(by_exp[e])
+        for e in exps
+    )
+    atomic_write_text(paired, out / "paired.md")
     figures = []
     # the α sweep: the experiment with the most α values
     sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
@@ -320,7 +440,8 @@ def build_report(
                     if prefix + png.name not in figures:
                         shutil.copyfile(png, out / (prefix + png.name))
                         figures.append(prefix + png.name)
-    index = ["# swaap report", "", "## Main attack results", "", md, "## Figures", ""]
+    index = ["# swaap report", "", "## Main attack results", "", md]
+    index += ["## Each method against Clean, paired", "", paired, "## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
     return {"rows": len(rows), "experiments": exps, "figures": figures, "out": str(out)}

@@ -7,7 +7,12 @@ import sqlite3
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ResultStore", "COLUMNS"]
+__all__ = ["ResultStore", "StoreError", "COLUMNS"]
+
+
+class StoreError(sqlite3.DatabaseError):
+    """A results store file that SQLite cannot use (not a database, corrupt, unreadable)."""
+
 
 #: (column, SQL type); rows carry more keys, kept in the ``extra`` JSON column
 COLUMNS: list[tuple[str, str]] = [
@@ -42,7 +47,23 @@ class ResultStore:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.db = sqlite3.connect(self.path, timeout=60)
+        self.db = None
+        try:
+            self.db = sqlite3.connect(self.path, timeout=60)
+            self._create()
+            self.db.execute("SELECT * FROM results LIMIT 1").fetchall()  # a readable table
+        except sqlite3.DatabaseError as e:
+            if self.db is not None:
+                self.db.close()
+            if "locked" in str(e):  # busy past the timeout: a good store, another writer
+                raise
+            raise StoreError(
+                f"{self.path} is not a swaap results database ({e}); move it aside (e.g. "
+                f"mv {self.path} {self.path}.bad) and re-run the same `swaap run` commands: "
+                "their finished stages are skipped and every result row is written again"
+            ) from e
+
+    def _create(self) -> None:
         cols = ", ".join(f"{c} {t}" for c, t in COLUMNS)
         self.db.execute(
             f"CREATE TABLE IF NOT EXISTS results ({cols}, alpha_key TEXT, extra TEXT, "

@@ -81,7 +81,8 @@ def run_sweep(
     if address:
         init_kw["address"] = address
     else:
-        init_kw["num_cpus"] = num_cpus
+        # a local cluster serves this machine only: its head and workers bind to loopback
+        init_kw.update(num_cpus=num_cpus, _node_ip_address="127.0.0.1")
     started_here = not ray.is_initialized()
     if started_here:
         if not address:  # Ray nices its workers by default (15): trials are the main job here

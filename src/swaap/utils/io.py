@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.metadata
 import json
@@ -59,6 +60,79 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+class UnsafeNameError(ValueError):
+    """A user-given name that would not stay one file inside its folder."""
+
+
+def safe_name(name: str, what: str = "name") -> str:
+    """``name`` if it can be used as one file name inside an output folder, else an
+    :class:`UnsafeNameError` naming ``what`` (e.g. ``"--name"``): no path separators, no '..',
+    no leading '.', no control characters, at most 128 characters."""
+    if not isinstance(name, str) or not name.strip():
+        raise UnsafeNameError(f"{what} must be a non-empty name, got {name!r}")
+    seps = {"/", "\\", os.sep, *([os.altsep] if os.altsep else [])}
+    problem = None
+    if any(s in name for s in seps):
+        problem = "contains a path separator"
+    elif ".." in name:
+        problem = "contains '..'"
+    elif name.startswith("."):
+        problem = "starts with '.'"
+    elif any(ord(c) < 32 or ord(c) == 127 for c in name):
+        problem = "contains a control character"
+    elif len(name) > 128:
+        problem = "is longer than 128 characters"
+    if problem:
+        raise UnsafeNameError(
+            f"{what} {name!r} {problem}: it names files inside the output folder, so it must be "
+            "a plain file name (letters, digits, '-', '_', '.'; no '/', no '..', not starting "
+            "with '.')"
+        )
+    return name
+
+
+class NotWritableError(OSError):
+    """An output location that cannot be written (checked before the work that fills it)."""
+
+
+def check_writable(path: str | os.PathLike, what: str, directory: bool = False) -> Path:
+    """Make sure the output ``path`` (a file, or with ``directory`` a folder) can be written
+    before any long work: create the folder it goes in (with its parents) and a temporary file
+    there, then remove both again (only what this check created), so a later failure leaves no
+    trace. Raises :class:`NotWritableError` naming ``what`` and the path."""
+    path = Path(path)
+    folder = path if directory else path.parent
+    if not directory and path.is_dir():
+        raise NotWritableError(f"{what} {path} is a folder; expected the path of a file")
+    if directory and path.exists() and not path.is_dir():
+        raise NotWritableError(f"{what} {path} is a file; expected a folder")
+    created = []  # the folders this check makes, innermost first
+    p = folder
+    while not p.exists() and p != p.parent:
+        created.append(p)
+        p = p.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".swaap-write-test.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        why = e.strerror or str(e)
+        if isinstance(e, FileExistsError | NotADirectoryError):
+            why = f"{p} is a file, not a folder"
+        elif e.filename and str(e.filename) != str(folder):
+            why += f" ({e.filename})"
+        raise NotWritableError(
+            f"{what} {path} cannot be written: {why}; choose another location or fix its "
+            "permissions (checked before any work, so nothing was lost)"
+        ) from e
+    finally:
+        for d in created:
+            with contextlib.suppress(OSError):
+                d.rmdir()
+    return path
+
+
 def git_revision(cwd: str | os.PathLike | None = None) -> str:
     """The current git commit (with '-dirty' when the tree has changes), or 'unknown'."""
     cwd = cwd or Path(__file__).resolve().parent
@@ -87,6 +161,49 @@ def _version(distribution: str) -> str | None:
         return None
 
 
+#: CPU features that decide which float kernels (and so which last bits) torch and MuJoCo use
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl",
+             "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_bf16", "amx_tile")  # fmt: skip
+
+
+def cpu_info() -> dict[str, Any]:
+    """The CPU model and the ISA flags that matter for float results (Linux /proc/cpuinfo; other
+    systems give platform's processor string and no flags)."""
+    import platform
+
+    model, flags, fields = platform.processor() or platform.machine(), set(), {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if not line.strip():  # the first processor's block is enough
+                    break
+                key, _, value = line.partition(":")
+                fields[key.strip()] = value.strip()
+    except OSError:
+        pass
+    model = fields.get("model name", model)
+    flags = set(fields.get("flags", fields.get("Features", "")).split())
+    # a VM's model name can be generic ("Intel Xeon Processor"): family/model/stepping tell apart
+    ident = [fields.get(k) for k in ("vendor_id", "cpu family", "model", "stepping")]
+    return {
+        "cpu_model": model,
+        "cpu_id": " ".join(x for x in ident if x) or None,
+        "cpu_flags": [f for f in ISA_FLAGS if f in flags],
+        "cpu_count": os.cpu_count(),
+    }
+
+
+def runtime_fingerprint(runtime: dict[str, Any]) -> tuple:
+    """What two runs must share for their float results (MPC returns included) to be equal
+    bitwise: CPU model and ISA flags, threads, device, torch / MuJoCo / dm_control releases and
+    the planner's compile flag. Older records without a CPU model never match."""
+    keys = ("cpu_model", "cpu_id", "cpu_flags", "threads", "device", "gpu", "torch", "mujoco",
+            "dm_control", "compiled_planner")  # fmt: skip
+    if not runtime.get("cpu_model"):
+        return ("unknown", id(runtime))
+    return tuple(json.dumps(runtime.get(k), sort_keys=True) for k in keys)
+
+
 def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
     """What the numbers of a stage depend on besides its config: float results (and everything
     an MPC rollout does with them) differ bitwise between torch thread counts and devices, and
@@ -101,4 +218,13 @@ def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
         "device": str(device),
         "compiled_planner": compile_enabled(),
         "git_revision": git_revision(),
+        **cpu_info(),
+        "gpu": _gpu_name(device),
     }
+
+
+def _gpu_name(device: str | torch.device) -> str | None:
+    device = torch.device(device)
+    if device.type != "cuda" or not torch.cuda.is_available():
+        return None
+    return torch.cuda.get_device_name(device)

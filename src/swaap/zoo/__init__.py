@@ -53,9 +53,11 @@ def manifest(name: str, directory: Path | None = None) -> dict[str, Any]:
 
 def zoo_path(name: str, directory: Path | None = None, verify: bool = True) -> Path:
     """The checkpoint file of zoo model ``name``, after checking its sha256 against the manifest."""
+    from swaap.utils.io import safe_name
+
     directory = directory or zoo_dir()
     m = manifest(name, directory)
-    path = directory / m["file"]
+    path = directory / safe_name(m["file"], f"zoo model {name!r}: its manifest's file")
     if not path.exists():
         raise ZooError(f"zoo model {name!r}: its file {path} is missing")
     if verify:
@@ -80,6 +82,106 @@ def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
         f"{name_or_path} is neither an existing file nor a zoo model; zoo models: "
         f"{names or 'none yet'}"
     )
+
+
+#: inputs of the output fingerprint: this many (obs, action) pairs, drawn from this seed
+FINGERPRINT_INPUTS, FINGERPRINT_SEED, FINGERPRINT_DIMS = 4, 0, 32
+#: outputs of the same file on another CPU (other GEMM kernels) or thread count differ by float
+#: rounding only; a wrong or changed file differs by far more
+FINGERPRINT_RTOL, FINGERPRINT_ATOL = 1e-4, 1e-4
+
+
+def output_fingerprint(model: Any) -> dict[str, list[float]]:
+    """The model's outputs on fixed seeded inputs: the first latent dims of z = enc(s) and of
+    P_ψ(z, a), the decoded reward, every Q head and the policy mean. Equal across machines up
+    to float rounding, unlike MPC returns (chaotic in the last bit)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(FINGERPRINT_SEED)
+    n, cfg = FINGERPRINT_INPUTS, model.cfg
+    obs = torch.randn(n, cfg.obs_dim, generator=gen).to(model.device)
+    act = (torch.rand(n, cfg.action_dim, generator=gen) * 2 - 1).to(model.device)
+    with torch.no_grad():
+        z = model.encode(obs)
+        nz = model.next(z, act)
+        reward = model.reward(z, act)
+        q = model.two_hot.decode(model.Q(z, act, return_type="all"))
+        _, info = model.pi(z)
+    k = FINGERPRINT_DIMS
+    outputs = {"z": z[:, :k], "next_z": nz[:, :k], "reward": reward, "q": q,
+               "pi_mean": info["mean"]}  # fmt: skip
+    return {name: [float(x) for x in t.flatten().cpu()] for name, t in outputs.items()}
+
+
+def fingerprint_mismatch(expected: dict[str, list[float]], got: dict[str, list[float]]) -> str:
+    """'' when ``got`` matches ``expected`` within the float tolerance, else what differs."""
+    import numpy as np
+
+    for name, ref in expected.items():
+        out = got.get(name)
+        if out is None or len(out) != len(ref):
+            return f"{name}: expected {len(ref)} values, got {0 if out is None else len(out)}"
+        ref_a, out_a = np.asarray(ref), np.asarray(out)
+        err = np.abs(out_a - ref_a)
+        bad = err > FINGERPRINT_ATOL + FINGERPRINT_RTOL * np.abs(ref_a)
+        if bad.any():
+            i = int(np.argmax(err))
+            return (
+                f"{name}[{i}] = {out_a[i]:.6g}, manifest {ref_a[i]:.6g} (max abs error "
+                f"{err.max():.3g}, {int(bad.sum())}/{bad.size} over tolerance)"
+            )
+    return ""
+
+
+def returns_check(entry: dict[str, Any], returns: list[float], runtime: dict[str, Any]) -> str:
+    """'' when re-evaluated ``returns`` (the first episodes of the manifest's seed) agree with
+    the manifest, else why not. Bitwise equal (to 1e-6) when ``runtime`` matches the one that
+    measured the manifest (:func:`swaap.utils.io.runtime_fingerprint`); otherwise MPC returns
+    differ in the last float bit and then chaotically, so the check is statistical: Welch's
+    t-test of the new returns against the manifest's, rejecting at p < 0.001, and no new return
+    below the manifest's worst episode minus 3 of its standard deviations."""
+    import numpy as np
+    from scipy import stats
+
+    from swaap.utils.io import runtime_fingerprint
+
+    ev = entry["evaluation"]
+    ref = np.asarray(ev["returns"], dtype=float)
+    new = np.asarray(returns, dtype=float)
+    if runtime_fingerprint(ev.get("runtime", {})) == runtime_fingerprint(runtime):
+        if not np.allclose(new, ref[: len(new)], rtol=1e-6, atol=0):
+            return f"same runtime as the manifest, yet returns {new.tolist()} != {ref[: len(new)]}"
+        return ""
+    floor = ref.min() - 3 * ref.std(ddof=1)
+    if (new < floor).any():
+        return f"returns {new.round(1).tolist()} fall below {floor:.1f} (manifest worst - 3 std)"
+    p = stats.ttest_ind(new, ref, equal_var=False).pvalue
+    if np.isfinite(p) and p < 1e-3:
+        return f"returns {new.round(1).tolist()} differ from the manifest's (Welch p = {p:.2g})"
+    return ""
+
+
+def check_entry(name: str, directory: Path | None = None, write: bool = False) -> str:
+    """Verify a zoo entry is the file its manifest describes: its sha256, and its outputs on the
+    fixed inputs of :func:`output_fingerprint` within float tolerance. ``write`` records the
+    fingerprint in a manifest that has none (entries made before it existed). Returns what was
+    checked; raises :class:`ZooError` on a mismatch."""
+    from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+
+    directory = directory or zoo_dir()
+    path = zoo_path(name, directory)  # sha256
+    got = output_fingerprint(load_world_model(path))
+    m = manifest(name, directory)
+    if "reference_outputs" not in m:
+        if not write:
+            return f"{name}: sha256 ok; no reference outputs recorded (--write records them)"
+        m["reference_outputs"] = got
+        atomic_write_json(m, directory / f"{name}.json")
+        return f"{name}: sha256 ok; reference outputs recorded"
+    why = fingerprint_mismatch(m["reference_outputs"], got)
+    if why:
+        raise ZooError(f"zoo model {name!r}: outputs on the fixed inputs differ: {why}")
+    return f"{name}: sha256 ok; outputs match the manifest within rtol/atol {FINGERPRINT_RTOL}"
 
 
 def _train_command(pretrain_config: dict[str, Any], steps: int) -> str:
@@ -110,6 +212,9 @@ def _train_command(pretrain_config: dict[str, Any], steps: int) -> str:
 
 def export_curves(run_dir: Path, name: str, out_dir: Path) -> tuple[Path, Path]:
     """Training curve (return vs env steps) of a run as CSV and PNG in ``out_dir``."""
+    from swaap.utils.io import safe_name
+
+    safe_name(name, "zoo name")  # it names the files: ../x would write outside out_dir
     rows = []
     for kind, fname, key in (("train", "train.csv", "episode_return"),
                              ("eval", "eval.csv", "episode_return")):  # fmt: skip
@@ -190,8 +295,10 @@ def add_to_zoo(
     """Copy a finished ``swaap pretrain`` run's model into the zoo, evaluate it and write its
     manifest and training curves. Refuses to replace an existing entry unless ``overwrite``."""
     from swaap.evaluate import evaluate
+    from swaap.utils.io import safe_name
     from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
 
+    safe_name(name, "zoo name (--name)")  # it names the entry's files in the zoo and curves dir
     run_dir = Path(run_dir)
     directory = directory or zoo_dir()
     src = run_dir / "models" / "final.pt"
@@ -246,6 +353,7 @@ def add_to_zoo(
     }
     # returns depend on these (torch threads, the MuJoCo release): record them with the evaluation
     entry["evaluation"]["runtime"] = runtime_info()
+    entry["reference_outputs"] = output_fingerprint(model)
     atomic_write_json(entry, directory / f"{name}.json")
     if curves_dir is not None:
         export_curves(run_dir, name, curves_dir)

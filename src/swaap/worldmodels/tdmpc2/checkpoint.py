@@ -24,6 +24,11 @@ Official files (``shared/specs/tdmpc2-facts.md`` §6)
     * Every tensor is then checked against the model built from those dims, so an inconsistent
       file (e.g. a dynamics input that is not L + T + A) fails naming the key and both shapes.
     * Missing target Qs (TD-MPC2 issue #11) are copied from the online Qs.
+    * v2 files saved with a recent tensordict (0.15) have no ``__batch_size`` / ``__device``
+      entries but meta-device ``_Qs.module.*``, ``_detach_Qs.module.*`` and
+      ``_target_Qs.module.*`` entries: placeholders of the Q MLP's structure (one head's shapes or
+      the stacked ones) whose values are ``_Qs.params.*``. They are checked and dropped; one
+      holding real values, or without a ``_Qs.params`` counterpart, is an error.
     * v2 ``log_std_min`` / ``log_std_dif`` set the config's log-std bounds (-10, -10 + 12 = 2);
       other values are kept and reported as a warning.
     * Multi-task action masks: v2 files store ``_action_masks`` (per-task dims = row sums). v1 and
@@ -150,19 +155,35 @@ def _read_file(path: str | os.PathLike) -> Any:
         raise CheckpointError(f"checkpoint not found: {p}")
     if not p.is_file():
         raise CheckpointError(f"checkpoint path is not a file: {p}")
+    not_ours = f"{p} is not a swaap or TD-MPC2 checkpoint"
     try:
-        return torch.load(p, map_location="cpu", weights_only=True)
+        return torch.load(p, map_location="cpu", weights_only=True)  # never weights_only=False
     except pickle.UnpicklingError as e:
-        msg = str(e)
-        if "weights only" in msg.lower() or "weights_only" in msg.lower():
-            first = msg.strip().splitlines()[0] if msg.strip() else msg
+        detail = _unpickler_detail(str(e))
+        glob = re.search(r"Unsupported global: GLOBAL (\S+)", detail)
+        if glob:
             raise CheckpointError(
-                f"{p}: holds objects that are unsafe to unpickle (refused under "
-                f"weights_only=True): {first}"
+                f"{not_ours}: it holds objects that are unsafe to unpickle (a pickled "
+                f"{glob.group(1)}; swaap reads checkpoints with weights_only=True only)"
             ) from e
-        raise CheckpointError(f"{p} is not a torch checkpoint ({e})") from e
+        raise CheckpointError(f"{not_ours} (could not unpickle: {detail})") from e
     except Exception as e:  # zip errors, EOF, invalid magic number ...
-        raise CheckpointError(f"{p} is not a torch checkpoint ({type(e).__name__}: {e})") from e
+        if p.stat().st_size == 0:
+            raise CheckpointError(f"{not_ours} (the file is empty)") from e
+        detail = " ".join(f"{type(e).__name__}: {e}".split()) if str(e) else type(e).__name__
+        raise CheckpointError(f"{not_ours} (could not unpickle: {detail})") from e
+
+
+def _unpickler_detail(msg: str) -> str:
+    """The reason in torch's weights-only error, without its advice to retry with
+    ``weights_only=False`` (which would run arbitrary code from the file)."""
+    msg = re.sub(r"\x1b\[[0-9;]*m", "", msg)
+    _, sep, tail = msg.partition("WeightsUnpickler error:")
+    if sep:
+        msg = tail.split("Check the documentation of torch.load")[0]
+        msg = msg.split(" was not an allowed global")[0]
+    msg = " ".join(msg.split())
+    return msg or "unknown error"
 
 
 def _shape(t: Any) -> tuple[int, ...] | str:
@@ -175,7 +196,7 @@ def detect_layout(state_dict: dict[str, Any]) -> str:
         raise CheckpointError(f"expected a state dict, got a {type(state_dict).__name__}")
     keys = set(state_dict)
     if "_Qs.params.0.weight" in keys:
-        v2_marks = ("_detach_Qs_params.", "_target_Qs_params.")
+        v2_marks = ("_detach_Qs_params.", "_target_Qs_params.", "_Qs.module.")
         if any(str(k).startswith(v2_marks) for k in keys) or "log_std_min" in keys:
             return "v2"
         if "_Qs.params.__batch_size" in keys:
@@ -244,6 +265,7 @@ def _convert(
         origin[new] = old
 
     flat_q = re.compile(r"^(_Qs|_target_Qs)\.params\.(\d+)$")
+    placeholder = re.compile(r"^(_Qs|_detach_Qs|_target_Qs)\.module\.(.+)$")
     for key in sd:
         if not isinstance(key, str):
             raise CheckpointError(f"state dict key {key!r} is not a string")
@@ -253,6 +275,10 @@ def _convert(
                 continue  # tensordict metadata, dropped
             if key.startswith("_detach_Qs_params."):
                 continue  # a copy of the online Qs
+            m = placeholder.match(key)
+            if m:
+                _check_placeholder(sd, key, m.group(2))
+                continue  # a recent tensordict's meta-device copy of the Q structure
             if key in ("log_std_min", "log_std_dif"):
                 info["_log_std"][key] = value
                 continue
@@ -279,6 +305,28 @@ def _convert(
                 f"key {origin[key]!r} holds a {type(value).__name__}, expected a tensor"
             )
     return out, origin
+
+
+def _check_placeholder(sd: dict[str, Any], key: str, field: str) -> None:
+    """``key`` = ``<Q prefix>.module.<field>`` of a v2 file saved with a recent tensordict (0.15):
+    a meta tensor of one head's shape (``_Qs``) or of the stacked shape (``_detach_Qs``,
+    ``_target_Qs``) of ``_Qs.params.<field>``, which holds the values."""
+    value, real = sd[key], sd.get(f"_Qs.params.{field}")
+    if not isinstance(value, torch.Tensor) or not value.is_meta:
+        raise CheckpointError(
+            f"unexpected key {key!r} ({_shape(value)}, not on the meta device): a recent "
+            f"tensordict saves only meta-device placeholders there, the weights under '_Qs.params.'"
+        )
+    if not isinstance(real, torch.Tensor):
+        raise CheckpointError(
+            f"unexpected key {key!r}: a meta-device placeholder of '_Qs.params.{field}', which "
+            "the file lacks"
+        )
+    if tuple(value.shape) not in (tuple(real.shape), tuple(real.shape[1:])):
+        raise CheckpointError(
+            f"key {key!r}: placeholder shape {tuple(value.shape)} fits neither "
+            f"'_Qs.params.{field}' {tuple(real.shape)} nor one head {tuple(real.shape[1:])}"
+        )
 
 
 def _need(

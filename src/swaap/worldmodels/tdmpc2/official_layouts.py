@@ -8,6 +8,11 @@ This produces the "official files" that the checkpoint tests load (``shared/spec
     ``_target_Qs_params.*``, the non-tensor entries ``<prefix>.__batch_size`` = ``torch.Size([Q])``
     and ``<prefix>.__device`` = ``None`` for each of the three Q prefixes, and the 0-dim int64
     buffers ``log_std_min`` (-10) and ``log_std_dif`` (12). Multi-task keeps ``_action_masks``.
+    With ``meta_modules=True``, v2 as saved with a recent tensordict (0.15): no ``__batch_size`` /
+    ``__device`` entries, but meta-device placeholders of the Q MLP's structure, ``_Qs.module.*``
+    with one head's shapes and ``_detach_Qs.module.*`` / ``_target_Qs.module.*`` with the stacked
+    shapes. (This is what TD-MPC2's ``Ensemble`` / ``WorldModel.init`` code gives under tensordict
+    0.15.3 when rebuilt from its description; the same rebuild under 0.8.3 gives the plain v2.)
 ``v1`` (original release, §6.2)
     Non-Q keys as in v2 but without ``log_std_*`` and ``_action_masks``; the Q ensembles are flat:
     ``_Qs.params.n`` / ``_target_Qs.params.n`` for n = 0..9, where n maps to layer n // 4 and field
@@ -82,11 +87,12 @@ def _int_or_float(value: float) -> torch.Tensor:
 
 
 def to_official_state_dict(
-    model: TDMPC2Model, layout: str, drop_target_qs: bool = False
+    model: TDMPC2Model, layout: str, drop_target_qs: bool = False, meta_modules: bool = False
 ) -> dict[str, object]:
     """Our model's weights in an official TD-MPC2 key layout (``v2``, ``v1`` or ``pre-release``).
 
     ``drop_target_qs`` leaves the target Qs out, as in the early mt30 files (TD-MPC2 issue #11).
+    ``meta_modules`` (v2 only) writes the layout of a recent tensordict (see the module doc).
     The result is what ``TDMPC2.save`` stores under ``"model"``; all tensors are CPU copies."""
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; known layouts: {LAYOUTS}")
@@ -107,12 +113,22 @@ def to_official_state_dict(
             for key, value in src.items():
                 field = key.split(".params.", 1)[1]
                 out[prefix + field] = value.clone()
-            out[prefix + "__batch_size"] = torch.Size([num_q])
-            out[prefix + "__device"] = None
+            if meta_modules and prefix == "_Qs.params.":  # one head's structure, no values
+                for key, value in q.items():
+                    out["_Qs.module." + key[len("_Qs.params.") :]] = value[0].to("meta")
+            elif not meta_modules:
+                out[prefix + "__batch_size"] = torch.Size([num_q])
+                out[prefix + "__device"] = None
+        if meta_modules:  # the stacked structure of the detached and target Q modules
+            for name in ("_detach_Qs", "_target_Qs")[: len(prefixes) - 1]:
+                for key, value in q.items():
+                    out[f"{name}.module." + key[len("_Qs.params.") :]] = value.to("meta")
         out["log_std_min"] = _int_or_float(model.cfg.log_std_min)
         out["log_std_dif"] = _int_or_float(model.cfg.log_std_max - model.cfg.log_std_min)
         return out
 
+    if meta_modules:
+        raise ValueError("meta_modules is a v2 layout option")
     rest.pop("_action_masks", None)
     if layout == "v1":
         out.update(rest)

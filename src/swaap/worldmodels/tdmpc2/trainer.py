@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from swaap.envs import make_env, parse_task_name
 from swaap.evaluate import evaluate
-from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision
+from swaap.utils.io import atomic_torch_save, atomic_write_json, check_writable, git_revision
 from swaap.utils.logging import RunLogger
 from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
 from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
@@ -95,18 +95,62 @@ def _episode_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
     return {f"train/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
+def _is_pretrain_run(run_dir: Path) -> bool:
+    """``run_dir`` holds the config.json that :func:`pretrain` writes before its first step."""
+    try:
+        return "pretrain_config" in json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
 def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -> dict:
     """Train a TD-MPC2 agent online; returns a summary (final evaluation, paths, wall time)."""
     cfg.validate()
     run_dir = cfg.resolved_run_dir()
     state_path = run_dir / "checkpoints" / "last.pt"
+    check_writable(run_dir, "--run-dir", directory=True)  # now, not at the first checkpoint
+    finished = (run_dir / "models" / "final.pt").exists()
+    # stopped before its first checkpoint: only its config.json and first logs exist (or nothing)
+    unstarted = (
+        not state_path.exists()
+        and not finished
+        and (_is_pretrain_run(run_dir) or (run_dir.is_dir() and not any(run_dir.iterdir())))
+    )
     if run_dir.exists() and any(run_dir.iterdir()) and not resume:
+        if unstarted:
+            raise FileExistsError(
+                f"run directory {run_dir} already exists but has no checkpoint yet (it stopped "
+                "before its first one); pass --resume to start it over from step 0, or --run-dir "
+                "to start a new one"
+            )
+        if not state_path.exists() and not finished:
+            raise FileExistsError(
+                f"run directory {run_dir} already exists and is not a swaap pretrain run; pass "
+                "--run-dir to start a new one"
+            )
         raise FileExistsError(
             f"run directory {run_dir} already exists; pass --resume to continue it or "
             f"--run-dir to start a new one"
         )
+    restart = False  # --resume of a run stopped before its first checkpoint: start over
     if resume and not state_path.exists():
-        raise FileNotFoundError(f"--resume given but {state_path} does not exist")
+        if not run_dir.exists():
+            raise FileNotFoundError(
+                f"--resume given but the run directory {run_dir} does not exist; run without "
+                "--resume to start it"
+            )
+        if not unstarted:
+            raise FileNotFoundError(
+                f"--resume given but {state_path} does not exist and {run_dir} is not a stopped "
+                "swaap pretrain run (a finished one, or another folder); use --run-dir for a new "
+                "run"
+            )
+        print(
+            f"note: {run_dir} has no checkpoint yet (it stopped before its first one): starting "
+            "it over from step 0",
+            file=sys.stderr,
+        )
+        resume, restart = False, True
 
     env = make_env(cfg.task, seed=cfg.seed)
     ell = env.episode_length
@@ -162,7 +206,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
     else:
         run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(meta, run_dir / "config.json")
-    logger = RunLogger(run_dir, resume_step=step if resume else None)
+    # a restart drops the logs of the stopped attempt (rows at steps <= -1: none)
+    logger = RunLogger(run_dir, resume_step=step if resume else -1 if restart else None)
 
     def save_state(at_step: int) -> None:
         atomic_torch_save(
