@@ -1,7 +1,8 @@
 # `make demo`: the whole attack pipeline on the zoo cartpole in about 15 minutes on a 2-core CPU.
 # What it trims from the paper's protocol is printed at the start of the demo.
-# cartpole-swingup-1: its clean return barely varies between episodes (840.6 ± 0.4 over 10 in the
-# zoo), so an attack's effect shows beyond the spread with few episodes, on any CPU.
+# cartpole-swingup-1: its clean return varies by ~1 between episodes (840.6 ± 0.4 over 10 in the
+# zoo), so with every method playing the same 3 episodes (same seeds), an effect of a few points
+# shows beyond the spread: the demo prints each method paired against Clean, episode by episode.
 preset: cpu
 name: demo
 victim: cartpole-swingup-1
@@ -17,10 +18,12 @@ stage1:
   preset: cpu
   iterations: 30
   eval_every: 30
-  eval_samples: 128
+  # Stage 1 only has to rank ψ0 against its last iterate; eval/dmp measures the target properly
+  eval_episodes: 1
+  eval_samples: 64
 stage2:
   poison_steps: 1000
 evaluation:
-  episodes: 6
-  plan_samples: 128
+  episodes: 3
+  plan_samples: 128  # at 64 samples the clean return drops to ~817 and hides SWAAP's effect
 # fine-tuning (victim and defenses): the cpu preset's one epoch (see swaap.finetune)
