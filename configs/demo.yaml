@@ -6,7 +6,7 @@
 preset: cpu
 name: demo
 victim: cartpole-swingup-1
-methods: [clean, swaap-random, dmp, dmp-data, swaap, pgd]
+methods: [clean, swaap-random, dmp, swaap]  # DMP-data and PGD: configs/main-cpu.yaml
 alphas: [0.9]
 data:
   transitions: 2000
@@ -18,12 +18,13 @@ stage1:
   preset: cpu
   iterations: 30
   eval_every: 30
-  # Stage 1 only has to rank ψ0 against its last iterate; eval/dmp measures the target properly
+  # one evaluation of the last iterate (eval/dmp measures the target next to Clean properly)
+  eval_initial: false
   eval_episodes: 1
   eval_samples: 64
 stage2:
   poison_steps: 1000
 evaluation:
   episodes: 3
-  plan_samples: 128  # at 64 samples the clean return drops to ~817 and hides SWAAP's effect
+  plan_samples: 128  # at 64 the clean return is ~817 and SWAAP shows no effect (docs/results/demo/finetune-epochs-probe-cartpole.jsonl)
 # fine-tuning (victim and defenses): the cpu preset's one epoch (see swaap.finetune)

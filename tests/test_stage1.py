@@ -325,3 +325,11 @@ def test_tiny_run_with_mpc_actor_and_masked_fraction(walker, tmp_path):
         row = next(csv.DictReader(f))
     assert float(row["lambda_k"]) >= 0 and float(row["psi_drift"]) > 0
     assert s["selection"]["iteration"] == 1
+
+
+def test_without_the_initial_evaluation_only_iterates_are_evaluated(walker, tmp_path):
+    cfg = stage1_config("tiny", iterations=2, eval_every=2, eval_initial=False)
+    s = run_stage1(walker, "walker-walk", cfg, tmp_path / "run", progress=False)
+    assert [e["iteration"] for e in s["evaluations"]] == [2]
+    assert s["clean"] is None and s["selection"]["iteration"] == 2
+    assert (tmp_path / "run" / "curves.png").stat().st_size > 0

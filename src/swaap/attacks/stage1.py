@@ -110,6 +110,10 @@ class Stage1Config:
     eval_every: int = 10
     """Evaluate J(P, π_θ0(ψ_k)) and δ_m, and checkpoint ψ_k, every this many iterations
     (and at iteration 0 and the last one)."""
+    eval_initial: bool = True
+    """Also evaluate ψ0 itself at iteration 0 (the reference point of the curves); a run whose
+    target is measured elsewhere (``swaap run``'s eval/dmp, with the clean victim next to it)
+    may skip it."""
     eval_episodes: int = 10
     """Real-environment episodes per evaluation."""
     eval_mpc: bool = True
@@ -596,7 +600,7 @@ def run_stage1(
         )
 
     t_start = time.perf_counter()
-    if start_k == 0 and not evals:
+    if start_k == 0 and not evals and cfg.eval_initial:
         torch.manual_seed(_iteration_seed(cfg.seed, 0))
         do_eval(0)  # ψ0 itself: the clean reference point of the curves
     gamma = victim.cfg.discount
@@ -797,9 +801,12 @@ def plot_stage1_curves(run_dirs: list[str | Path], out: str | Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, (ax_r, ax_d) = plt.subplots(1, 2, figsize=(10, 3.6))
+    tasks = []
     for d in run_dirs:
         d = Path(d)
-        cfg = json.loads((d / "config.json").read_text())["stage1"]
+        meta = json.loads((d / "config.json").read_text())
+        cfg = meta["stage1"]
+        tasks.append(meta.get("task", "?"))
         sel = json.loads((d / "selection.json").read_text())
         ev = sel["evaluations"]
         it = [e["iteration"] for e in ev]
@@ -813,6 +820,12 @@ def plot_stage1_curves(run_dirs: list[str | Path], out: str | Path) -> Path:
     ax_r.set(xlabel="Stage-1 iteration", ylabel="return J(P, π_θ0(ψ_k))", title="return")
     ax_d.set(xlabel="Stage-1 iteration", ylabel="δ_m", title="δ_m (dotted: δ_m,ref)")
     ax_r.legend()
+    n_eps = cfg["eval_episodes"]
+    fig.suptitle(
+        f"Stage 1 on {', '.join(sorted(set(tasks)))}: ψ_k deployed in the victim; error bars ±1 "
+        f"std over {n_eps} evaluation episode{'s' * (n_eps > 1)}",
+        fontsize=9,
+    )
     fig.tight_layout()
     out = Path(out)
     tmp = out.with_name(out.stem + ".tmp.png")

@@ -187,7 +187,8 @@ def run_arena(
         row.pop("metrics", None)
         report["cusum"]["rows"][name] = row
     if curves:
-        plot_roc(curves, out / "cusum_roc.png", title="CUSUM ROC")
+        where = f" on {task}" if task else ""
+        plot_roc(curves, out / "cusum_roc.png", title=f"CUSUM ROC{where}, one panel per buffer")
         report["figures"] = ["cusum_roc.png"]
     else:
         report["figures"] = []
