@@ -279,9 +279,9 @@ def _save(fig, path: Path) -> None:
     tmp.replace(path)
 
 
-def _task_axes(plt, tasks: list[str], rows_of_panels: int = 1, width: float = 4.6):
+def _task_axes(plt, tasks: list[str], rows_of_panels: int = 1, width: float = 5.0):
     fig, axes = plt.subplots(
-        rows_of_panels, len(tasks), figsize=(width * len(tasks), 3.6 * rows_of_panels),
+        rows_of_panels, len(tasks), figsize=(max(width * len(tasks), 6.0), 3.6 * rows_of_panels),
         squeeze=False,
     )  # fmt: skip
     return fig, axes
@@ -325,8 +325,8 @@ def _alpha_sweep(rows, path: Path) -> bool:
                 ax.set_title(f"{task} ({n_seeds} seed{'s' * (n_seeds > 1)})")
                 ax.set_ylim(bottom=0)
             ax.legend(fontsize=7)
-    fig.suptitle("SWAAP vs SWAAP (Random) across α — bars: mean over seeds, error bars: ±1 std "
-                 "over seeds", fontsize=9)  # fmt: skip
+    fig.suptitle("SWAAP vs SWAAP (Random) across α\nbars: mean over seeds, error bars: ±1 std "
+                 "over seeds (none with one seed)", fontsize=9)  # fmt: skip
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
@@ -342,7 +342,7 @@ def _frontier(rows, path: Path) -> bool:
         return False
     plt = _pyplot()
     tasks = sorted({r["task"] for r in pts})
-    fig, axes = _task_axes(plt, tasks, width=4.2)
+    fig, axes = _task_axes(plt, tasks, width=5.0)
     for j, task in enumerate(tasks):
         ax = axes[0][j]
         for m, mk in (("dmp", "s"), ("swaap", "o")):
@@ -362,10 +362,11 @@ def _frontier(rows, path: Path) -> bool:
         lo, hi = ax.get_ylim()
         ax.set_ylim(min(lo, -10), max(hi, 100))  # 0 % and 100 % drop always in view
         ax.axhline(0, color="k", lw=0.8)
-        ax.set(xlabel="δ_m / δ_m,ref (distance from ψ0, × clean fine-tune's)",
-               ylabel="return drop vs clean, same seed (%)", title=task)  # fmt: skip
+        ax.set(xlabel="δ_m / δ_m,ref", ylabel="return drop vs clean, same seed (%)",
+               title=task)  # fmt: skip
         ax.legend(fontsize=7)
-    fig.suptitle("attack–stealth frontier: one point per seed (and α)", fontsize=9)
+    fig.suptitle("attack–stealth frontier: one point per seed (and α)\nx: the deployed model's "
+                 "δ_m over the clean fine-tune's δ_m,ref", fontsize=9)  # fmt: skip
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
