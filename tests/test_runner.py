@@ -326,3 +326,16 @@ def test_paired_table_pairs_seeds_or_episodes():
     assert "no measurable change" in line
     line = next(x for x in md.splitlines() if x.startswith("| Direct Model Poisoning"))
     assert "-500" in line and "-55.6%" in line
+
+
+def test_a_local_ray_cluster_is_on_loopback():
+    ray = pytest.importorskip("ray", reason="the sweep runs on Ray: pip install 'swaap[sweep]'")
+    from swaap.runner.sweep import _local_cluster_on_loopback
+
+    _local_cluster_on_loopback()
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:  # its GCS, raylet and workers listen on this address only
+        assert ray.util.get_node_ip_address() == "127.0.0.1"
+        assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:")
+    finally:
+        ray.shutdown()

@@ -71,6 +71,8 @@ def run_sweep(
 ) -> dict[str, Any]:
     """Run every trial of ``cfg.sweep`` on Ray; returns {"trials", "ok", "failed": [...]}.
     On a cuda ``device`` each trial asks Ray for one GPU (Ray sets CUDA_VISIBLE_DEVICES)."""
+    if not address:  # read by Ray at import: see _local_cluster_on_loopback
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
 
     from swaap.worldmodels.tdmpc2.planner import compile_enabled
@@ -81,8 +83,8 @@ def run_sweep(
     if address:
         init_kw["address"] = address
     else:
-        # a local cluster serves this machine only: its head and workers bind to loopback
-        init_kw.update(num_cpus=num_cpus, _node_ip_address="127.0.0.1")
+        init_kw["num_cpus"] = num_cpus
+        _local_cluster_on_loopback()
     started_here = not ray.is_initialized()
     if started_here:
         if not address:  # Ray nices its workers by default (15): trials are the main job here
@@ -119,3 +121,17 @@ def run_sweep(
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _local_cluster_on_loopback() -> None:
+    """A local Ray cluster serves this machine only: with Ray's cluster mode off, its node IP is
+    127.0.0.1 and the GCS, raylet, workers and agents listen on loopback alone (with it on, as by
+    default on Linux, they listen on every interface, even given ``_node_ip_address``). Ray reads
+    the switch at import; if it was imported before, set the constant it read."""
+    os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+    try:
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False
+    except (ImportError, AttributeError):  # pragma: no cover - another Ray layout
+        pass
