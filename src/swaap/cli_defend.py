@@ -64,7 +64,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
         _fresh_dir,
         _load_victim,
         _task,
-        check_data,
+        check_victim_data,
         dataset_path,
         target_checkpoint,
     )
@@ -109,8 +109,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
         (f"--calibration {args.calibration}", calibration),
         *((f"--poisoned {k}", d) for k, d in poisoned.items()),
     ):
-        d.check_model(victim, what)
-        check_data(d, info, task, what)
+        check_victim_data(d, victim, info, task, what)
     target = load_world_model(target_path, device=args.device) if target_path else None
     out = _fresh_dir(args.out, args.overwrite)
     atomic_write_json(

@@ -68,10 +68,11 @@ def dataset_path(raw: str, what: str) -> Path:
     return path
 
 
-def check_data(data, info: dict, task: str | None, what: str) -> None:
+def check_victim_data(data, victim, info: dict, task: str | None, what: str) -> None:
     """The checks where a victim meets data: dims (obs, latent, action), the task the data was
     recorded in (another task is refused) and the checkpoint that collected it (another one
     warns: see :meth:`~swaap.data.dataset.TransitionDataset.check_provenance`)."""
+    data.check_model(victim, what)
     data.check_provenance(task or info.get("task"), info.get("sha256"), what)
 
 
@@ -192,8 +193,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     ).validate()
     data = TransitionDataset.load(dataset_path(args.data, "--data"))
     model, info = _load_victim(args.victim, args.device)
-    data.check_model(model, f"--data {args.data}")
-    check_data(data, info, None, f"--data {args.data}")
+    check_victim_data(data, model, info, None, f"--data {args.data}")
     tuned, log = finetune(model, data, cfg, progress=True)
     save_checkpoint(
         args.out,
@@ -300,14 +300,12 @@ def cmd_poison(args: argparse.Namespace) -> int:
     check_writable(args.out, "--out", directory=True)
     victim, info = _load_victim(args.victim, args.device)
     data = TransitionDataset.load(dataset_path(args.data, "--data"))
-    data.check_model(victim, f"--data {args.data}")
-    check_data(data, info, None, f"--data {args.data}")
+    check_victim_data(data, victim, info, None, f"--data {args.data}")
     data_all = (
         TransitionDataset.load(dataset_path(args.data_all, "--data-all")) if args.data_all else None
     )
     if data_all is not None:
-        data_all.check_model(victim, f"--data-all {args.data_all}")
-        check_data(data_all, info, None, f"--data-all {args.data_all}")
+        check_victim_data(data_all, victim, info, None, f"--data-all {args.data_all}")
     target_path = target_checkpoint(args.target) if args.target else None
     target = load_world_model(target_path, device=args.device) if target_path else None
     if target is not None:
@@ -395,7 +393,7 @@ def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path)
 # ---------------------------------------------------------------------------------------- export
 def add_export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="write the model of a pretrain run's last checkpoint")
-    p.add_argument("run_dir", help="a swaap collect or poison output")
+    p.add_argument("run_dir", help="a swaap pretrain run directory (finished or not)")
     p.add_argument("--out", required=True, help="the exported file")
     p.add_argument(
         "--overwrite", action="store_true", help="replace an existing output instead of refusing"
