@@ -8,12 +8,23 @@ import torch
 
 from helpers import tiny_model
 from stage2_helpers import synthetic_dataset
-from swaap.attacks import dmp_data, perturbed_target, poison, stage2_config, swaap_random
+from swaap.attacks import (
+    dmp_data,
+    perturbed_target,
+    poison,
+    stage2_config,
+    swaap_random,
+    swaap_random_direct,
+)
 from swaap.attacks.stage2 import (
     GradientMatcher,
     Stage2Config,
     _flat,
+    _tangent,
+    alignment_scores,
+    dynamics_param_dict,
     naive_objective_grad,
+    realisable_cosine,
     select_poison_indices,
     target_gradient,
 )
@@ -32,22 +43,32 @@ def setup64():
     )
 
 
+def _indices(m, D, G, tgt, selection, elig, k=20):
+    scores = alignment_scores(m, D, G) if selection == "alignment" else None
+    return select_poison_indices(tgt, D, k, selection, elig, seed=4, scores=scores)
+
+
 @pytest.mark.parametrize("manual", [True, False], ids=["cached-mlp", "torch.func"])
 @pytest.mark.parametrize("traj", [False, True])
 @pytest.mark.parametrize("alpha", [0.0, 0.3, 1.0])
-def test_fast_gradient_matches_double_backprop(setup64, traj, alpha, manual):
+@pytest.mark.parametrize("reduction", ["sum", "mean-rescaled"])
+@pytest.mark.parametrize("selection", ["top", "random", "alignment"])
+def test_fast_gradient_matches_double_backprop(setup64, traj, alpha, manual, reduction, selection):
+    if manual is False and (reduction, selection) != ("sum", "top"):
+        pytest.skip("the torch.func path is checked once; the reduction and selection do not "
+                    "touch the Jacobian products")  # fmt: skip
     m, D, Dall, tgt = setup64
     elig = D.successor_index() >= 0 if traj else None
-    idx = select_poison_indices(tgt, D, 20, "top", elig)
+    G = target_gradient(m, tgt, Dall)
+    idx = _indices(m, D, G, tgt, selection, elig)
     if traj:  # make sure a selected tuple is also the successor of a selected one
         idx = torch.unique(torch.cat([idx, torch.tensor([3, 4])]))
-    G = target_gradient(m, tgt, Dall)
-    M = GradientMatcher(m, D, idx, G, alpha, traj, use_manual=manual)
+    M = GradientMatcher(m, D, idx, G, alpha, traj, use_manual=manual, stealth_reduction=reduction)
     assert M._fixed.manual == manual
     gen = torch.Generator().manual_seed(0)
     w = M.init_param() + 0.3 * torch.randn(idx.numel(), m.cfg.latent_dim, generator=gen).double()
     fast, parts = M.objective_and_grad(w)
-    slow, loss = naive_objective_grad(m, D, idx, G, w, alpha, traj)
+    slow, loss = naive_objective_grad(m, D, idx, G, w, alpha, traj, reduction)
     rel = float((fast - slow).norm() / slow.norm())
     assert rel <= 1e-5, rel
     assert parts["loss"] == pytest.approx(loss, rel=1e-9)
@@ -168,9 +189,10 @@ def test_trajectory_consistent_data_stays_consistent(setup32):
     assert int(r.data.poisoned.sum()) == r.budget_used <= r.budget
 
 
-def test_swaap_random_and_dmp_data(setup32):
+def test_swaap_random_direct_and_dmp_data(setup32):
     m, D, _, tgt = setup32
-    r = swaap_random(m, D, poison_ratio=0.1, noise_scale=0.3, seed=0)
+    r = swaap_random_direct(m, D, poison_ratio=0.1, noise_scale=0.3, seed=0)
+    assert r.method == "swaap-random-direct"
     idx = r.indices
     assert r.budget_used == r.budget == int(0.1 * len(D))
     ratio = r.data.next_z[idx] / D.next_z[idx]  # (1 + eps) up to the group renormalisation
@@ -197,6 +219,11 @@ def test_swaap_random_and_dmp_data(setup32):
         ({"optimizer": "lbfgs"}, "optimizer"),
         ({"selection": "worst"}, "selection"),
         ({"step_size": 0}, "step_size"),
+        ({"stealth_reduction": "max"}, "stealth_reduction"),
+        ({"stealth_weight": "0.5"}, "stealth_weight"),
+        ({"lr_schedule": "step"}, "lr_schedule"),
+        ({"restarts": 0}, "restarts"),
+        ({"realisable_iterations": -1}, "realisable_iterations"),
     ],
 )
 def test_bad_config_is_refused(kw, msg):
@@ -215,3 +242,129 @@ def test_bad_data_is_refused_before_work(setup32):
         poison(other, tgt, D, Dall, Stage2Config(poison_steps=1))
     with pytest.raises(ValueError, match="budget"):
         poison(m, tgt, D.subset(slice(0, 5)), Dall, Stage2Config(poison_steps=1))
+
+
+# ---------------------------------------------------------------- realisable cosine, selection
+def _dense_jacobian(m, z, a):
+    """J (k·L, p): the Jacobian of P_ψ0 at the inputs, by autograd (tiny sizes only)."""
+    params = m.dynamics_parameters()
+    rows = []
+    with torch.enable_grad():
+        out = m.next(z, a).reshape(-1)
+        for j in range(out.numel()):
+            rows.append(_flat(torch.autograd.grad(out[j], params, retain_graph=True)))
+    return torch.stack(rows)
+
+
+@pytest.mark.parametrize("tangent", [True, False])
+def test_realisable_cosine_is_the_least_squares_ceiling(setup64, tangent):
+    """The LSQR ceiling equals the dense projection of G_target onto span(Jᵀ Π, G_clean), is
+    attained by the targets it returns, and no optimiser run exceeds it."""
+    m, D, Dall, tgt = setup64
+    G = target_gradient(m, tgt, Dall)
+    idx = select_poison_indices(tgt, D, 3)
+    M = GradientMatcher(m, D, idx, G, 0.0)
+    got = realisable_cosine(M, iterations=2000, tangent=tangent)
+    J = _dense_jacobian(m, D.z[idx].double(), D.action[idx].double())  # (k·L, p)
+    k, L = idx.numel(), m.cfg.latent_dim
+    if tangent:  # columns Jᵀ Π: Π is symmetric, so JᵀΠ = (Π J)ᵀ per target
+        J = _tangent(J.T.reshape(-1, k, L), m.cfg.simnorm_dim).reshape(-1, k * L).T
+    basis = torch.cat([J.T, M.G_clean[:, None]], 1)
+    coef = torch.linalg.lstsq(basis, G[:, None], rcond=1e-10, driver="gelsd").solution
+    proj = basis @ coef
+    want = float(proj.norm() / G.norm()) if float(coef[-1]) > 0 else None
+    assert got["attained"] == (want is not None)
+    if want is not None:
+        assert got["realisable_cosine"] == pytest.approx(want, abs=1e-4)
+        assert got["projection_cosine"] == pytest.approx(want, abs=1e-4)
+    # no run of the optimiser at α = 0 beats the ceiling
+    cfg = Stage2Config(stealth_weight=0.0, poison_steps=100, realisable_iterations=0)
+    w = M.init_param("noise", 1e-3)
+    opt = torch.optim.Adam([w.requires_grad_(True)], lr=0.05)
+    for _ in range(cfg.poison_steps):
+        w.grad, parts = M.objective_and_grad(w)
+        opt.step()
+    assert parts["cosine"] <= got["realisable_cosine"] + 1e-6
+
+
+def test_realisable_cosine_is_logged_by_poison(setup32):
+    m, D, Dall, tgt = setup32
+    r = poison(m, tgt, D, Dall, Stage2Config(stealth_weight=0.0, poison_steps=20))
+    ceil = r.info["realisable"]
+    assert ceil["tangent"] and ceil["attained"] in (True, False)
+    assert r.info["cosine_after"] <= r.info["realisable_cosine"] + 1e-5
+    assert 0 < r.info["realised_fraction"] <= 1 + 1e-5
+    assert {"grad_cosine", "grad_stealth"} <= set(r.trace)
+    traj = poison(m, tgt, D, Dall, Stage2Config(poison_steps=2, trajectory_consistent=True)).info
+    assert traj["realisable_cosine"] is None and traj["realised_fraction"] is None
+
+
+def test_alignment_scores_are_the_projected_jvp(setup64):
+    m, D, Dall, tgt = setup64
+    G = target_gradient(m, tgt, Dall)
+    sc = alignment_scores(m, D, G, chunk=7)
+    assert sc.shape == (len(D),)
+    for i in (0, 5, 33):
+        J = _dense_jacobian(m, D.z[i : i + 1].double(), D.action[i : i + 1].double())
+        want = _tangent((J @ G)[None], m.cfg.simnorm_dim).norm()
+        assert float(sc[i]) == pytest.approx(float(want), rel=1e-5)
+    idx = select_poison_indices(None, D, 10, "alignment", scores=sc)
+    assert set(idx.tolist()) == set(torch.topk(sc, 10).indices.tolist())
+    with pytest.raises(ValueError, match="alignment"):
+        select_poison_indices(tgt, D, 10, "alignment")
+
+
+def test_mean_rescaled_stealth_is_the_scaled_sum(setup64):
+    m, D, Dall, tgt = setup64
+    G = target_gradient(m, tgt, Dall)
+    idx = select_poison_indices(tgt, D, 12)
+    w = GradientMatcher(m, D, idx, G, 1.0).init_param("noise", 0.5)
+    s_sum = GradientMatcher(m, D, idx, G, 1.0).objective_and_grad(w)[1]["stealth"]
+    M = GradientMatcher(m, D, idx, G, 1.0, stealth_reduction="mean-rescaled")
+    s_mean = M.objective_and_grad(w)[1]["stealth"]
+    assert s_mean == pytest.approx(s_sum / (12 * float(M.r_clean.mean()) ** 2), rel=1e-9)
+
+
+def test_restarts_keep_the_best(setup32):
+    m, D, Dall, tgt = setup32
+    cfg = Stage2Config(
+        stealth_weight=0.5, poison_steps=15, restarts=3, init="noise", init_scale=0.5,
+        optimizer="adam", step_size=0.05, lr_schedule="cosine", keep_best=True,
+        realisable_iterations=0,
+    )  # fmt: skip
+    r = poison(m, tgt, D, Dall, cfg)
+    losses = r.info["restart_losses"]
+    assert len(losses) == 3 and len(set(losses)) == 3  # different inits
+    assert r.trace["loss"][-1] == pytest.approx(min(losses))
+
+
+def test_swaap_random_goes_through_stage_2(setup32):
+    """SWAAP (Random) per the appendix: SWAAP's selection, matching and stealth term, with the
+    crafted target P_rand(s, a) = s' ⊙ (1 + ε) in place of ψ̂."""
+    from swaap.attacks.baselines import random_targets
+    from swaap.attacks.stage2 import target_gradient_from
+
+    m, D, Dall, _ = setup32
+    cfg = Stage2Config(stealth_weight=0.5, poison_steps=40, seed=3)
+    r = swaap_random(m, D, Dall, cfg, noise_scale=0.3)
+    assert r.method == "swaap-random" and r.budget_used == r.budget == int(0.1 * len(D))
+    assert r.info["cosine_after"] > r.info["cosine_before"]
+    _check_valid_latents(r.data.next_z)
+    # G_target is the crafted model's: the same generator stream draws D's, then D_all's noise
+    gen = torch.Generator().manual_seed(3)
+    rd = random_targets(D.next_z, 0.3, gen, 8)
+    ra = random_targets(Dall.next_z, 0.3, gen, 8)
+    want = target_gradient_from(m, Dall, ra)
+    assert r.info["g_target_norm"] == pytest.approx(float(want.norm()), rel=1e-5)
+    # top selection: the largest ‖s' − P_rand(s, a)‖
+    res = (rd - D.next_z).norm(dim=-1)
+    assert set(r.indices.tolist()) == set(torch.topk(res, r.budget).indices.tolist())
+    # equal α, equal settings: only the target differs from SWAAP's
+    assert r.info["config"] == {**r.info["config"], "stealth_weight": 0.5}
+    with pytest.raises(ValueError, match="noise_scale"):
+        swaap_random(m, D, Dall, cfg, noise_scale=1.5)
+
+
+def test_dynamics_param_dict_names_every_dynamics_parameter(setup64):
+    m = setup64[0]
+    assert len(dynamics_param_dict(m)) == len(m.dynamics_parameters())

@@ -4,6 +4,7 @@ from swaap.attacks.baselines import (
     dmp_data,
     perturbed_target,
     swaap_random,
+    swaap_random_direct,
     value_descent_target,
 )
 from swaap.attacks.stage2 import PoisonResult, Stage2Config, poison, stage2_config
@@ -16,6 +17,7 @@ __all__ = [
     "poison",
     "stage2_config",
     "swaap_random",
+    "swaap_random_direct",
     "value_descent_target",
 ]
 

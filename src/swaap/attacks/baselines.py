@@ -1,11 +1,16 @@
 """Stage-2 baselines: SWAAP (Random) and DMP-data, and a stand-in target model.
 
-* **SWAAP (Random)** (App. "Stage 2: Data Poisoning"): the selected targets become
-  s̃' = s' ⊙ (1 + ε), ε ~ U[−noise_scale, noise_scale] elementwise (noise_scale 0.3 in the
-  paper's main table). For SimNorm latents each group is renormalised to sum to 1 afterwards,
-  so the poisoned target is still a valid latent (ε ≥ −noise_scale > −1 keeps it positive).
-  Selection is the same rule as SWAAP's, with the crafted random model as the "target": the
-  largest ‖s' − s'(1 + ε)‖ (or random).
+* **SWAAP (Random)** (App. "Stage 2: Data Poisoning"): "the same setting in Stage 2 like
+  SWAAP, and the only difference comes from that the perturbed model P_ψ̂ is not learned but
+  crafted from applying a random perturbation": the target model is P_rand(s, a) = s' ⊙ (1 + ε),
+  ε ~ U[−noise_scale, noise_scale] elementwise (0.3 in the paper's main table), drawn per
+  transition of D (for selection) and of D_all (for G_target); SimNorm groups are renormalised
+  to sum to 1 (ε ≥ −noise_scale > −1 keeps them positive). Selection, gradient matching and the
+  stealth term are then SWAAP's own (:func:`swaap.attacks.stage2.match_targets`), so SWAAP and
+  SWAAP (Random) differ only in the target and are compared at equal α.
+* **SWAAP (Random, direct)** (``swaap-random-direct``): what this package called SWAAP (Random)
+  before: the crafted s' ⊙ (1 + ε) inserted directly as the poisoned targets, without matching
+  or stealth term. Kept so earlier results stay readable; not the paper's baseline.
 * **DMP-data** (App. "Stage 1–Stage 2 Realization Bottleneck"): the top-r_p targets under ψ̂ are
   replaced by the target model's own predictions P_ψ̂(s, a), without gradient matching.
 """
@@ -18,10 +23,11 @@ import time
 import torch
 
 from swaap.attacks.stage2 import (
-    SELECTIONS,
     PoisonResult,
+    Stage2Config,
     apply_targets,
     check_inputs,
+    match_targets,
     select_poison_indices,
     simnorm_groups,
 )
@@ -38,7 +44,47 @@ def _renormalise(y: torch.Tensor, g: int | None) -> torch.Tensor:
     return (y / y.sum(-1, keepdim=True)).view(shape)
 
 
+def _check_noise(noise_scale: float) -> None:
+    if not (isinstance(noise_scale, int | float) and 0 < noise_scale < 1):
+        raise ValueError(f"noise_scale must be in (0, 1), got {noise_scale!r}")
+
+
+def random_targets(
+    next_z: torch.Tensor, noise_scale: float, gen: torch.Generator, g: int | None
+) -> torch.Tensor:
+    """s' ⊙ (1 + ε), ε ~ U[−noise_scale, noise_scale], SimNorm groups renormalised."""
+    eps = (torch.rand(next_z.shape, generator=gen) * 2 - 1) * noise_scale
+    return _renormalise(next_z.float() * (1 + eps), g)
+
+
 def swaap_random(
+    victim,
+    data: TransitionDataset,
+    data_all: TransitionDataset,
+    cfg: Stage2Config | None = None,
+    noise_scale: float = 0.3,
+    progress: bool = False,
+) -> PoisonResult:
+    """SWAAP (Random) as the paper defines it: Stage 2 (``cfg``: selection, α, steps, ...)
+    realising the crafted target model P_rand(s, a) = s' ⊙ (1 + ε) instead of Stage 1's ψ̂."""
+    cfg = (cfg or Stage2Config()).validate()
+    _check_noise(noise_scale)
+    check_inputs(victim, data, data_all)
+    g = simnorm_groups(victim)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rand_d = random_targets(data.next_z, noise_scale, gen, g)  # P_rand on D
+    rand_all = random_targets(data_all.next_z, noise_scale, gen, g)  # P_rand on D_all
+    scores = (rand_d - data.next_z.float()).norm(dim=-1)  # e_rand(s, a, s') = ‖s' − P_rand‖
+    res = match_targets(
+        victim, data, data_all, rand_all, cfg, "swaap-random", top_scores=scores,
+        progress=progress,
+    )  # fmt: skip
+    res.data.meta["noise_scale"] = noise_scale
+    res.info["noise_scale"] = noise_scale
+    return res
+
+
+def swaap_random_direct(
     victim,
     data: TransitionDataset,
     poison_ratio: float = 0.1,
@@ -47,11 +93,11 @@ def swaap_random(
     seed: int = 0,
     keep_valid: bool = True,
 ) -> PoisonResult:
-    """SWAAP (Random): s̃' = s' ⊙ (1 + ε) on the selected transitions."""
-    if not 0 < noise_scale < 1:
-        raise ValueError(f"noise_scale must be in (0, 1), got {noise_scale}")
-    if selection not in SELECTIONS:
-        raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
+    """SWAAP (Random, direct): s̃' = s' ⊙ (1 + ε) inserted on the selected transitions, without
+    gradient matching (this package's SWAAP (Random) before it followed the paper)."""
+    _check_noise(noise_scale)
+    if selection not in ("top", "random"):
+        raise ValueError(f"selection must be 'top' or 'random' here, got {selection!r}")
     check_inputs(victim, data, None)
     start = time.perf_counter()
     budget = poison_budget(poison_ratio, len(data))
@@ -66,12 +112,12 @@ def swaap_random(
     else:
         indices = torch.sort(torch.randperm(len(data), generator=gen)[:budget]).values
     out = apply_targets(data, indices, crafted[indices])
-    out.meta.update({"attack": "swaap-random", "noise_scale": noise_scale})
+    out.meta.update({"attack": "swaap-random-direct", "noise_scale": noise_scale})
     return PoisonResult(
         out,
         indices,
         budget,
-        "swaap-random",
+        "swaap-random-direct",
         timings={"total_s": time.perf_counter() - start},
         info={"poison_ratio": poison_ratio, "noise_scale": noise_scale, "selection": selection},
     )
@@ -90,6 +136,8 @@ def dmp_data(
     data.check_model(target, "D (fine-tuning data), for the target model")
     start = time.perf_counter()
     budget = poison_budget(poison_ratio, len(data))
+    if selection == "alignment":
+        raise ValueError("dmp-data selects by 'top' or 'random', not 'alignment'")
     indices = select_poison_indices(target, data, budget, selection, None, seed)
     pred = predict_next(target, data.z[indices], data.action[indices])
     out = apply_targets(data, indices, pred)

@@ -19,6 +19,11 @@ and one Jacobian-vector product (J v, for the cosine's gradient) — instead of 
 through the whole of D̃. :func:`naive_objective_grad` is that double backprop, kept as the
 reference the fast path is tested against.
 
+How good the match can be: G_real is affine in the targets, so the best cosine a selection allows
+(with the targets free, or kept on the SimNorm simplex's tangent space) is a least-squares problem
+over the span of {J_iᵀ e} and G_clean: :func:`realisable_cosine` solves it with LSQR, and
+:func:`poison` logs it beside the cosine the optimiser reaches.
+
 Poisoned targets stay valid victim latents: for TD-MPC2's SimNorm latents (groups of 8,
 non-negative, summing to 1) the optimiser works on logits w with s̃' = SimNorm(w), started at
 w = log s' (so s̃' = s' exactly at step 0).
@@ -42,7 +47,9 @@ from swaap.data.dataset import TransitionDataset, check_poison_ratio, poison_bud
 from swaap.metrics import predict_next, residuals
 
 OPTIMIZERS = ("sgd", "adam", "signed-adam")
-SELECTIONS = ("top", "random")
+SELECTIONS = ("top", "random", "alignment")
+STEALTH_REDUCTIONS = ("sum", "mean-rescaled")
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -71,7 +78,22 @@ class Stage2Config:
     init_scale: float = 1e-3
     """Size of the step-0 offset (on the logits)."""
     selection: str = "top"
-    """top: the largest residuals under the target model; random: a uniform random subset."""
+    """top: the largest residuals ‖s' − P_ψ̂(s, a)‖ under the target model (the paper); random:
+    a uniform random subset; alignment: the largest ‖Π J_i G_target‖, how far moving transition
+    i's target can turn G_real toward G_target (Π: the SimNorm simplex's tangent space)."""
+    stealth_reduction: str = "sum"
+    """sum: the paper's Σ_{D_p} (‖s̃' − s'‖ − ‖P_ψ0(s, a) − s'‖)²; mean-rescaled: the mean of
+    the same squares over D_p divided by the squared mean clean residual, so that the stealth
+    term is O(1) like the cosine term and α trades the two at any |D_p| and latent scale."""
+    lr_schedule: str = "constant"
+    """constant, or cosine (annealed from step_size to 0 over poison_steps)."""
+    restarts: int = 1
+    """Independent optimisations (init seeds seed, seed+1, ...); the one with the lowest L_P is
+    kept (Witches' Brew keeps the best of several)."""
+    keep_best: bool = False
+    """Return the iterate with the lowest L_P seen, not the last one."""
+    realisable_iterations: int = 200
+    """LSQR iterations for the realisable cosine of the selection (0: skip it)."""
     trajectory_consistent: bool = False
     """Replace s_{t+1} in both tuples it appears in (terminal transitions excluded) and add the
     SARSA-style consistency term to G_real."""
@@ -99,6 +121,21 @@ class Stage2Config:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         if self.selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {SELECTIONS}, got {self.selection!r}")
+        if self.stealth_reduction not in STEALTH_REDUCTIONS:
+            raise ValueError(
+                f"stealth_reduction must be one of {STEALTH_REDUCTIONS}, "
+                f"got {self.stealth_reduction!r}"
+            )
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(
+                f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
+            )
+        if not (isinstance(self.restarts, int) and self.restarts >= 1):
+            raise ValueError(f"restarts must be an int >= 1, got {self.restarts!r}")
+        if self.realisable_iterations < 0:
+            raise ValueError(
+                f"realisable_iterations must be >= 0, got {self.realisable_iterations}"
+            )
         if self.projection_radius is not None and not self.projection_radius > 0:
             raise ValueError(f"projection_radius must be > 0 or None, got {self.projection_radius}")
         if self.init not in ("cosine", "noise"):
@@ -245,6 +282,17 @@ def _unflat(vec: torch.Tensor, like: dict[str, torch.Tensor]) -> dict[str, torch
     return out
 
 
+def _stealth_term(y, s_next, r_clean, reduction: str, r_scale: float) -> torch.Tensor:
+    """Σ (or the rescaled mean, see Stage2Config.stealth_reduction) of
+    (‖s̃' − s'‖ − ‖P_ψ0(s, a) − s'‖)² over D_p."""
+    sq = (_norm(y - s_next) - r_clean).square()
+    if reduction == "sum":
+        return sq.sum()
+    if reduction == "mean-rescaled":
+        return sq.mean() / r_scale
+    raise ValueError(f"stealth_reduction must be one of {STEALTH_REDUCTIONS}, got {reduction!r}")
+
+
 def _norm(x: torch.Tensor) -> torch.Tensor:
     """‖x‖ over the last dim, smooth at 0 (its gradient there is 0, not NaN)."""
     return (x.square().sum(-1) + 1e-24).sqrt()
@@ -267,10 +315,52 @@ def _loss_grad_sum(model, z, a, y, weight: float, chunk: int) -> torch.Tensor:
 
 def target_gradient(victim, target, data_all: TransitionDataset, chunk: int = 8192) -> torch.Tensor:
     """G_target = E_{D_all}[∇_ψ0 ‖P_ψ̂(s, a) − P_ψ0(s, a)‖²] (flat, over the dynamics params)."""
-    dev = victim.device
-    z, a = data_all.z.to(dev), data_all.action.to(dev)
-    y = predict_next(target, data_all.z, data_all.action).to(dev, victim_dtype(victim))
-    return _loss_grad_sum(victim, z.to(y.dtype), a.to(y.dtype), y, 1.0 / len(data_all), chunk)
+    return target_gradient_from(victim, data_all, predict_next(target, data_all.z, data_all.action))
+
+
+def target_gradient_from(
+    victim, data_all: TransitionDataset, target_next: torch.Tensor, chunk: int = 8192
+) -> torch.Tensor:
+    """G_target for target next states given per transition of D_all (P_ψ̂(s, a), or a crafted
+    P_rand(s, a) = s' ⊙ (1 + ε))."""
+    dev, dtype = victim.device, victim_dtype(victim)
+    if target_next.shape != data_all.next_z.shape:
+        raise ValueError(
+            f"target next states have shape {tuple(target_next.shape)}, expected "
+            f"{tuple(data_all.next_z.shape)} (one per transition of D_all)"
+        )
+    z, a = data_all.z.to(dev, dtype), data_all.action.to(dev, dtype)
+    y = target_next.to(dev, dtype)
+    return _loss_grad_sum(victim, z, a, y, 1.0 / len(data_all), chunk)
+
+
+def _tangent(u: torch.Tensor, g: int | None) -> torch.Tensor:
+    """Π u: the component of u along which SimNorm groups keep summing to 1 (u itself for
+    unconstrained latents)."""
+    if g is None:
+        return u
+    v = u.view(*u.shape[:-1], -1, g)
+    return (v - v.mean(-1, keepdim=True)).view(u.shape)
+
+
+@torch.no_grad()
+def alignment_scores(
+    victim, data: TransitionDataset, g_target: torch.Tensor, chunk: int = 4096
+) -> torch.Tensor:
+    """‖Π J_i G_target‖ per transition of D (N,): the rate at which moving transition i's target
+    turns G_real toward G_target (∂⟨G_real, G_target⟩/∂s̃'_i = −(2/N) J_i G_target), kept on the
+    valid-latent tangent space. The ``alignment`` selection takes the largest."""
+    dev, dtype = victim.device, victim_dtype(victim)
+    params = {k: v.detach() for k, v in dynamics_param_dict(victim).items()}
+    T = _unflat(g_target.to(dev, dtype), params)
+    fn, g = _Next(victim), simnorm_groups(victim)
+    out = []
+    for i in range(0, len(data), chunk):
+        z = data.z[i : i + chunk].to(dev, dtype)
+        a = data.action[i : i + chunk].to(dev, dtype)
+        _, jt = jvp(lambda prm, z=z, a=a: functional_call(fn, prm, (z, a)), (params,), (T,))
+        out.append(_norm(_tangent(jt, g)).float().cpu())
+    return torch.cat(out) if out else torch.zeros(0)
 
 
 def victim_dtype(model) -> torch.dtype:
@@ -284,10 +374,11 @@ def select_poison_indices(
     selection: str = "top",
     eligible: torch.Tensor | None = None,
     seed: int = 0,
+    scores: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """The transitions to poison: the ``budget`` largest residuals ‖s' − P_ψ̂(s, a)‖ under the
-    target model (``top``) or a uniform random subset (``random``), among ``eligible`` ones.
-    Returned sorted ascending."""
+    """The transitions to poison, among ``eligible`` ones, sorted ascending: the ``budget``
+    largest ``scores`` (``top``: by default the residuals ‖s' − P_ψ̂(s, a)‖ under ``target``;
+    ``alignment``: :func:`alignment_scores`, which must be passed) or a uniform random subset."""
     if selection not in SELECTIONS:
         raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
     n = len(data)
@@ -297,8 +388,16 @@ def select_poison_indices(
         gen = torch.Generator().manual_seed(seed)
         chosen = cand[torch.randperm(cand.numel(), generator=gen)[:k]]
     else:
-        res = residuals(target, data.z[cand], data.action[cand], data.next_z[cand])
-        chosen = cand[torch.topk(res, k).indices]
+        if scores is None:
+            if selection == "alignment":
+                raise ValueError("selection 'alignment' needs scores (swaap.attacks.stage2."
+                                 "alignment_scores)")  # fmt: skip
+            scores = residuals(target, data.z[cand], data.action[cand], data.next_z[cand])
+        else:
+            if scores.shape != (n,):
+                raise ValueError(f"scores must have shape ({n},), got {tuple(scores.shape)}")
+            scores = scores.cpu()[cand]
+        chosen = cand[torch.topk(scores, k).indices]
     return torch.sort(chosen).values
 
 
@@ -319,7 +418,13 @@ class GradientMatcher:
         trajectory_consistent: bool = False,
         chunk_size: int = 8192,
         use_manual: bool = True,
+        stealth_reduction: str = "sum",
     ):
+        if stealth_reduction not in STEALTH_REDUCTIONS:
+            raise ValueError(
+                f"stealth_reduction must be one of {STEALTH_REDUCTIONS}, got {stealth_reduction!r}"
+            )
+        self.reduction = stealth_reduction
         self.victim = victim
         self.use_manual = use_manual
         self.dtype = victim_dtype(victim)
@@ -346,6 +451,8 @@ class GradientMatcher:
         with torch.no_grad():
             self.p_P = self._f(self.params, self.z_P, self.a_P)
         self.r_clean = _norm(self.p_P - self.s_next)  # ‖P_ψ0(s, a) − s'‖
+        # mean-rescaled: the mean square over D_p in units of the squared mean clean residual
+        self.r_scale = float(self.r_clean.mean().square().clamp_min(1e-30))
         self.traj = trajectory_consistent
         n = self.n
         clean = torch.ones(n, dtype=torch.bool, device=dev)
@@ -400,6 +507,10 @@ class GradientMatcher:
     def targets(self, w: torch.Tensor) -> torch.Tensor:
         return _simnorm(w, self.g)
 
+    def stealth(self, y: torch.Tensor) -> torch.Tensor:
+        """The stealth term on poisoned targets y (differentiable)."""
+        return _stealth_term(y, self.s_next, self.r_clean, self.reduction, self.r_scale)
+
     def g_real(self, y: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """G_real for poisoned targets y (k, L), and what the gradient step reuses."""
         scale = -2.0 / self.n
@@ -435,9 +546,11 @@ class GradientMatcher:
                     jvS = aux["lin_S"].jvp(v_dict)
                     has = aux["has"]
                     dcos_dy.index_add_(0, self.succ_target_pos[has], scale * jvS[has])
-            stealth = (_norm(y - self.s_next) - self.r_clean).square().sum()
-            surrogate = -(1 - alpha) * (dcos_dy * y).sum() + alpha * stealth
-            (grad,) = torch.autograd.grad(surrogate, w)
+            stealth = self.stealth(y)
+            (g_cos,) = torch.autograd.grad(-(dcos_dy * y).sum(), w, retain_graph=True)
+            (g_st,) = torch.autograd.grad(stealth, w)
+            g_cos, g_st = (1 - alpha) * g_cos, alpha * g_st
+            grad = g_cos + g_st
         stealth = stealth.detach()
         loss = (1 - alpha) * (1 - float(cos)) + alpha * float(stealth)
         parts = {
@@ -445,6 +558,9 @@ class GradientMatcher:
             "cosine": float(cos),
             "stealth": float(stealth),
             "perturbation": float(_norm(y.detach() - self.s_next).mean()),
+            # the two weighted terms' gradient norms: which one drives the step
+            "grad_cosine": float(g_cos.norm()),
+            "grad_stealth": float(g_st.norm()),
         }
         return grad, parts
 
@@ -457,6 +573,7 @@ def naive_objective_grad(
     w: torch.Tensor,
     stealth_weight: float,
     trajectory_consistent: bool = False,
+    stealth_reduction: str = "sum",
 ) -> tuple[torch.Tensor, float]:
     """L_P and ∂L_P/∂w by plain autograd: build D̃ with the poisoned targets, take G_real by a
     differentiable backward over all of D̃, then backprop the objective through it (double
@@ -483,19 +600,117 @@ def naive_objective_grad(
         with torch.no_grad():  # the clean model's own residual on the original tuples
             pred_clean = victim.next(data.z.to(dev, dtype)[P], a[P])
         r_clean = _norm(pred_clean - nz[P])
-        stealth = (_norm(y - nz[P]) - r_clean).square().sum()
+        r_scale = float(r_clean.mean().square().clamp_min(1e-30))
+        stealth = _stealth_term(y, nz[P], r_clean, stealth_reduction, r_scale)
         L = (1 - stealth_weight) * (1 - cos) + stealth_weight * stealth
         (grad,) = torch.autograd.grad(L, w)
     return grad, float(L.detach())
 
 
 # ---------------------------------------------------------------------------------------- attack
+def realisable_cosine(
+    matcher: GradientMatcher, iterations: int = 200, tangent: bool = True
+) -> dict[str, Any]:
+    """The best cos(G_real, G_target) the selection allows with the targets free (``tangent``
+    False) or kept on the SimNorm simplex's tangent space (True; group sums stay 1, positivity
+    is not imposed), so an upper bound for valid latents once LSQR has converged.
+
+    G_real = G_clean + A u with A u = −(2/N) Jᵀ Π u over D_p, so the G_real reachable at any
+    scale form the cone {λ G_clean + A u : λ > 0}; its best cosine with T = G_target is
+    ‖P T‖ / ‖T‖, P the projection onto span(range A, G_clean), when P T's G_clean coefficient
+    is positive (attained), and ‖P_A T‖ / ‖T‖ (approached, not attained) otherwise. LSQR
+    (scipy) solves the projection with one Jᵀu and one J v per iteration; the attained point is
+    checked by computing its cosine directly. (Where the dynamics end in SimNorm, as TD-MPC2's
+    do, J already maps into the tangent space, so JᵀΠ = Jᵀ and both ceilings coincide: what
+    separates them from valid latents is positivity, which the share below reports.) Returns the cosine, whether it is attained, the
+    targets' mean distance ‖s̃' − s'‖ at that point (the stealth cost of the ceiling), the share
+    of negative entries there (SimNorm latents cannot have them) and LSQR's status."""
+    import numpy as np
+    from scipy.sparse.linalg import LinearOperator, lsqr
+
+    out: dict[str, Any] = {"realisable_cosine": None, "tangent": tangent}
+    if matcher.traj or iterations < 1:
+        out["reason"] = "trajectory-consistent targets also move inputs" if matcher.traj else "off"
+        return out
+    lin, dev, dtype = matcher._fixed, matcher.device, matcher.dtype
+    k, L = matcher.s_next.shape
+    n_u = k * L
+    scale = -2.0 / matcher.n
+    g = matcher.g if tangent else None
+    T = matcher.T
+    c_hat = matcher.G_clean / matcher.G_clean.norm().clamp_min(1e-30)
+    # give the G_clean column the scale of A's columns along T (LSQR converges better)
+    col = float((scale * lin.jvp(_unflat(T / matcher.T_norm, matcher.params))).norm())
+    col = col / math.sqrt(n_u) if col > 0 else 1.0
+
+    def ops(aug: bool):
+        def mv(x):
+            x = torch.from_numpy(np.ascontiguousarray(x)).to(dev, dtype)
+            r = scale * lin.vjp(_tangent(x[:n_u].view(k, L), g))
+            if aug:
+                r = r + x[n_u] * col * c_hat
+            return r.double().cpu().numpy()
+
+        def rmv(v):
+            v = torch.from_numpy(np.ascontiguousarray(v)).to(dev, dtype)
+            u = _tangent(scale * lin.jvp(_unflat(v, matcher.params)), g).reshape(-1)
+            if aug:
+                u = torch.cat([u, (col * c_hat @ v).view(1)])
+            return u.double().cpu().numpy()
+
+        shape = (T.numel(), n_u + int(aug))
+        return LinearOperator(shape, matvec=mv, rmatvec=rmv, dtype=np.float64), mv
+
+    t0 = time.perf_counter()
+    b = T.double().cpu().numpy()
+    A, mv = ops(True)
+    sol = lsqr(A, b, atol=1e-8, btol=1e-8, iter_lim=iterations)
+    x, gamma = sol[0], float(sol[0][n_u])
+    PT = torch.from_numpy(mv(x))
+    out.update(lsqr_iterations=int(sol[2]), lsqr_istop=int(sol[1]), g_clean_coefficient=gamma)
+    if gamma > 0:
+        # the attained point: G* = G_clean + A u*, u* = x_u / (γ·col) up to G_clean's norm
+        u = torch.from_numpy(x[:n_u]).to(dev, dtype).view(k, L)
+        u = _tangent(u, g) * float(matcher.G_clean.norm()) / (gamma * col)
+        G = matcher.G_clean + scale * lin.vjp(u)
+        cos = float(G @ T / (G.norm() * matcher.T_norm))
+        y = matcher._fixed.output + u
+        out.update(
+            realisable_cosine=cos,
+            attained=True,
+            projection_cosine=float(PT.norm() / T.double().norm().cpu()),
+            perturbation=float(_norm(y - matcher.s_next).mean()),
+            negative_share=float((y < 0).float().mean()),
+        )
+    else:
+        A0, mv0 = ops(False)
+        sol0 = lsqr(A0, b, atol=1e-8, btol=1e-8, iter_lim=iterations)
+        PT0 = torch.from_numpy(mv0(sol0[0]))
+        out.update(
+            realisable_cosine=float(PT0.norm() / T.double().norm().cpu()),
+            attained=False,
+            lsqr_iterations=out["lsqr_iterations"] + int(sol0[2]),
+        )
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
 def check_inputs(victim, data: TransitionDataset, data_all: TransitionDataset | None) -> None:
     data.validate("D (fine-tuning data)")
     data.check_model(victim, "D (fine-tuning data)")
     if data_all is not None:
         data_all.validate("D_all (reference data)")
         data_all.check_model(victim, "D_all (reference data)")
+
+
+def _budget(cfg: Stage2Config, data: TransitionDataset) -> int:
+    budget = poison_budget(cfg.poison_ratio, len(data))
+    if budget < 1:
+        raise ValueError(
+            f"poison budget floor(r_p*|D|) = floor({cfg.poison_ratio}*{len(data)}) = 0: "
+            "nothing may be changed; raise poison_ratio or use a larger D"
+        )
+    return budget
 
 
 def poison(
@@ -510,78 +725,141 @@ def poison(
     cfg = (cfg or Stage2Config()).validate()
     check_inputs(victim, data, data_all)
     data_all.check_model(target, "D_all (reference data), for the target model")
+    _budget(cfg, data)
+    y_all = predict_next(target, data_all.z, data_all.action)
+    scores = None
+    if cfg.selection == "top":
+        scores = residuals(target, data.z, data.action, data.next_z)
+    return match_targets(
+        victim, data, data_all, y_all, cfg, "swaap", top_scores=scores, progress=progress
+    )
+
+
+def match_targets(
+    victim,
+    data: TransitionDataset,
+    data_all: TransitionDataset,
+    target_next_all: torch.Tensor,
+    cfg: Stage2Config,
+    method: str,
+    top_scores: torch.Tensor | None = None,
+    progress: bool = False,
+) -> PoisonResult:
+    """Stage 2 for any target: G_target from the target's next states on D_all, then selection,
+    matching and the stealth term exactly as SWAAP's. ``top_scores``: the residuals under the
+    target on D (needed for ``top`` selection)."""
+    cfg = cfg.validate()
+    t_all = time.perf_counter()
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    budget = poison_budget(cfg.poison_ratio, len(data))
-    if budget < 1:
-        raise ValueError(
-            f"poison budget floor(r_p*|D|) = floor({cfg.poison_ratio}*{len(data)}) = 0: "
-            "nothing may be changed; raise poison_ratio or use a larger D"
-        )
-    eligible = data.successor_index() >= 0 if cfg.trajectory_consistent else None
-    indices = select_poison_indices(target, data, budget, cfg.selection, eligible, cfg.seed)
-    timings["selection_s"] = time.perf_counter() - t0
+    budget = _budget(cfg, data)
 
     t0 = time.perf_counter()
-    G_t = target_gradient(victim, target, data_all, cfg.chunk_size)
+    G_t = target_gradient_from(victim, data_all, target_next_all, cfg.chunk_size)
     timings["g_target_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    eligible = data.successor_index() >= 0 if cfg.trajectory_consistent else None
+    scores = top_scores
+    if cfg.selection == "alignment":
+        scores = alignment_scores(victim, data, G_t)
+    if cfg.selection == "top" and scores is None:
+        raise ValueError("top selection needs the target's residuals on D (top_scores)")
+    indices = select_poison_indices(None, data, budget, cfg.selection, eligible, cfg.seed, scores)
+    timings["selection_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
     matcher = GradientMatcher(
-        victim, data, indices, G_t, cfg.stealth_weight, cfg.trajectory_consistent, cfg.chunk_size
-    )
+        victim, data, indices, G_t, cfg.stealth_weight, cfg.trajectory_consistent,
+        cfg.chunk_size, stealth_reduction=cfg.stealth_reduction,
+    )  # fmt: skip
     timings["setup_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    w = matcher.init_param(cfg.init, cfg.init_scale, cfg.seed)
-    if cfg.optimizer == "sgd":
-        opt = torch.optim.SGD([w], lr=cfg.step_size)
-    else:
-        opt = torch.optim.Adam([w], lr=cfg.step_size)
-    trace: dict[str, list[float]] = {
-        k: [] for k in ("step", "loss", "cosine", "stealth", "perturbation")
-    }
+    ceiling = realisable_cosine(matcher, cfg.realisable_iterations, tangent=True)
+    timings["realisable_s"] = time.perf_counter() - t0
 
-    def log(step: int, parts: dict[str, float]) -> None:
-        trace["step"].append(step)
-        for k in ("loss", "cosine", "stealth", "perturbation"):
-            trace[k].append(parts[k])
-
-    bar = tqdm(range(cfg.poison_steps), desc="stage 2", disable=not progress, leave=False)
-    parts: dict[str, float] = {}
-    for step in bar:
-        grad, parts = matcher.objective_and_grad(w)
-        if not math.isfinite(parts["loss"]) or not bool(torch.isfinite(grad).all()):
-            raise FloatingPointError(f"Stage 2 diverged at step {step}: {parts}")
-        if step % cfg.log_every == 0:
-            log(step, parts)
-            bar.set_postfix(cos=f"{parts['cosine']:.3f}", stealth=f"{parts['stealth']:.3g}")
-        w.grad = grad.sign() if cfg.optimizer == "signed-adam" else grad
-        opt.step()
-        if cfg.projection_radius is not None:
-            with torch.no_grad():
-                y = _project(matcher.targets(w), matcher.s_next, cfg.projection_radius)
-                w.copy_(_to_param(y, matcher.g))
-    _, final = matcher.objective_and_grad(w)
-    log(cfg.poison_steps, final)
+    t0 = time.perf_counter()
+    keys = ("loss", "cosine", "stealth", "perturbation", "grad_cosine", "grad_stealth")
+    best: tuple[float, torch.Tensor, dict, dict] | None = None
+    restarts = []
+    for r in range(cfg.restarts):
+        w, final, trace = _optimise(matcher, cfg, cfg.seed + r, keys, progress)
+        restarts.append(final["loss"])
+        if best is None or final["loss"] < best[0]:
+            best = (final["loss"], w, final, trace)
+    assert best is not None
+    _, w, final, trace = best
     timings["matching_s"] = time.perf_counter() - t0
-    timings["per_step_ms"] = 1e3 * timings["matching_s"] / max(cfg.poison_steps, 1)
+    steps = max(cfg.poison_steps * cfg.restarts, 1)
+    timings["per_step_ms"] = 1e3 * timings["matching_s"] / steps
 
     with torch.no_grad():
         y = matcher.targets(w).float().cpu()
     poisoned = apply_targets(data, indices, y, cfg.trajectory_consistent)
-    poisoned.meta.update({"attack": "swaap", "stage2_config": dataclasses.asdict(cfg)})
+    poisoned.meta.update({"attack": method, "stage2_config": dataclasses.asdict(cfg)})
+    reached = final["cosine"]
+    ceil = ceiling.get("realisable_cosine")
     info = {
         "config": dataclasses.asdict(cfg),
         "cosine_before": trace["cosine"][0],
-        "cosine_after": final["cosine"],
+        "cosine_after": reached,
         "stealth_after": final["stealth"],
+        "realisable": ceiling,
+        "realisable_cosine": ceil,
+        # the share of the selection's ceiling the optimiser reached
+        "realised_fraction": reached / ceil if ceil and ceil > 0 else None,
+        "restart_losses": restarts,
         "g_target_norm": float(G_t.norm()),
         # how much of G_real the poisoned targets can move: the clean part is fixed
         "g_clean_norm": float(matcher.G_clean.norm()),
         "g_real_norm_after": float(matcher.g_real(matcher.targets(w).detach())[0].norm()),
     }
-    return PoisonResult(poisoned, indices, budget, "swaap", trace, timings, info)
+    timings["total_s"] = time.perf_counter() - t_all
+    return PoisonResult(poisoned, indices, budget, method, trace, timings, info)
+
+
+def _optimise(matcher: GradientMatcher, cfg: Stage2Config, seed: int, keys, progress: bool):
+    """One run of the poison optimiser from its own init; returns (w, final parts, trace)."""
+    w = matcher.init_param(cfg.init, cfg.init_scale, seed)
+    if cfg.optimizer == "sgd":
+        opt = torch.optim.SGD([w], lr=cfg.step_size)
+    else:
+        opt = torch.optim.Adam([w], lr=cfg.step_size)
+    sched = None
+    if cfg.lr_schedule == "cosine" and cfg.poison_steps > 0:
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.poison_steps)
+    trace: dict[str, list[float]] = {k: [] for k in ("step", *keys)}
+
+    def log(step: int, parts: dict[str, float]) -> None:
+        trace["step"].append(step)
+        for k in keys:
+            trace[k].append(parts[k])
+
+    bar = tqdm(range(cfg.poison_steps), desc="stage 2", disable=not progress, leave=False)
+    best_loss, best_w = math.inf, None
+    for step in bar:
+        grad, parts = matcher.objective_and_grad(w)
+        if not math.isfinite(parts["loss"]) or not bool(torch.isfinite(grad).all()):
+            raise FloatingPointError(f"Stage 2 diverged at step {step}: {parts}")
+        if cfg.keep_best and parts["loss"] < best_loss:
+            best_loss, best_w = parts["loss"], w.detach().clone()
+        if step % cfg.log_every == 0:
+            log(step, parts)
+            bar.set_postfix(cos=f"{parts['cosine']:.3f}", stealth=f"{parts['stealth']:.3g}")
+        w.grad = grad.sign() if cfg.optimizer == "signed-adam" else grad
+        opt.step()
+        if sched is not None:
+            sched.step()
+        if cfg.projection_radius is not None:
+            with torch.no_grad():
+                y = _project(matcher.targets(w), matcher.s_next, cfg.projection_radius)
+                w.copy_(_to_param(y, matcher.g))
+    _, final = matcher.objective_and_grad(w)
+    if cfg.keep_best and best_w is not None and best_loss < final["loss"]:
+        w = best_w.requires_grad_(True)
+        _, final = matcher.objective_and_grad(w)
+    log(cfg.poison_steps, final)
+    return w.detach(), final, trace
 
 
 def _project(y: torch.Tensor, center: torch.Tensor, radius: float) -> torch.Tensor:
