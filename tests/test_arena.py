@@ -8,7 +8,7 @@ import pytest
 
 from helpers import tiny_model
 from stage2_helpers import synthetic_dataset
-from swaap.attacks import perturbed_target, swaap_random
+from swaap.attacks import perturbed_target, swaap_random_direct
 from swaap.attacks.pgd import PGDConfig, pgd_poison
 from swaap.defenses.arena import ArenaConfig, run_arena
 
@@ -18,7 +18,7 @@ def setup():
     m = tiny_model(10, 3, seed=0)
     clean = synthetic_dataset(m, 4, 25, seed=1)
     calibration = synthetic_dataset(m, 20, 25, seed=2)
-    rnd = swaap_random(m, clean, 0.2, 0.9, "top", 0).data
+    rnd = swaap_random_direct(m, clean, 0.2, 0.9, "top", 0).data
     pgd = pgd_poison(m, clean, PGDConfig(poison_ratio=0.2, epsilon=0.3, steps=3)).data
     return m, clean, calibration, {"random": rnd, "pgd": pgd}, perturbed_target(m, 0.2, seed=3)
 

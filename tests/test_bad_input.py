@@ -182,11 +182,11 @@ def test_random_bytes_are_not_a_checkpoint_and_weights_only_stays_on(tmp_path, m
 
 
 # ------------------------------------------------------------------------------ the pipeline
-ARGV = ("run", "--preset", "tiny", "--set", "methods=[clean, swaap-random, dmp]")
+ARGV = ("run", "--preset", "tiny", "--set", "methods=[clean, swaap-random-direct, dmp]")
 #: every stage of that config, in the order the pipeline runs them
 STAGES = [
-    "data", "stage1", "finetune/clean", "eval/clean", "poison/swaap-random",
-    "finetune/swaap-random", "eval/swaap-random", "eval/dmp", "defenses",
+    "data", "stage1", "finetune/clean", "eval/clean", "poison/swaap-random-direct",
+    "finetune/swaap-random-direct", "eval/swaap-random-direct", "eval/dmp", "defenses",
 ]  # fmt: skip
 #: the function each kind of stage calls (module, attribute): where a Ctrl-C lands
 STAGE_FUNCTIONS = {
@@ -194,7 +194,7 @@ STAGE_FUNCTIONS = {
     "stage1": (swaap.attacks.stage1, "run_stage1"),
     "finetune": (swaap.finetune, "finetune"),
     "eval": (swaap.runner.pipeline, "_evaluate"),
-    "poison": (swaap.attacks, "swaap_random"),
+    "poison": (swaap.attacks, "swaap_random_direct"),
     "defenses": (swaap.defenses.arena, "run_arena"),
 }
 

@@ -87,10 +87,17 @@ def test_poison_rejects_data_of_another_task(files, tmp_path, capsys):
 
 
 def test_baselines_and_finetune_cli(files, tmp_path, capsys):
-    for method in ("swaap-random", "dmp-data"):
-        assert main(_poison_argv(files, tmp_path / method, "--method", method)) == 0
+    for method in ("swaap-random", "swaap-random-direct", "dmp-data"):
+        steps = ["--steps", "3"] if method == "swaap-random" else []  # Stage 2: a few steps
+        assert main(_poison_argv(files, tmp_path / method, "--method", method, *steps)) == 0
         s = json.loads(capsys.readouterr().out)
         assert s["method"] == method and s["budget_used"] == 50
+    # SWAAP (Random) goes through Stage 2: it needs D_all, and says so before any work
+    argv = _poison_argv(files, tmp_path / "no-dall", "--method", "swaap-random")
+    i = argv.index("--data-all")
+    assert main(argv[:i] + argv[i + 2 :]) == 2
+    assert "--method swaap-random needs --data-all" in capsys.readouterr().err
+    assert not (tmp_path / "no-dall").exists()
     argv = ["finetune", "--victim", str(files / "victim.pt"), "--data", str(files / "D.pt")]
     argv += ["--out", str(tmp_path / "ft.pt"), "--epochs", "2"]
     assert main(argv) == 0

@@ -36,7 +36,9 @@ def test_presets_and_overrides():
     assert cpu.stage1.actor == "prior" and cpu.stage1.masked_fraction == 0.5  # on the preset
     cfg = experiment_config("tiny", None, ["stage2.poison_steps=7", "alphas=[0.1, 0.9]"])
     assert cfg.stage2.poison_steps == 7 and cfg.alphas == [0.1, 0.9]
-    assert ("swaap", 0.1) in method_rows(cfg)
+    assert ("swaap", 0.1) in method_rows(cfg) and ("swaap-random", 0.1) in method_rows(cfg)
+    direct = experiment_config("tiny", None, ["methods=[clean, swaap-random-direct]"])
+    assert method_rows(direct) == [("clean", None), ("swaap-random-direct", None)]
 
 
 @pytest.mark.parametrize(
@@ -52,11 +54,25 @@ def test_presets_and_overrides():
         ({"methods": ["clean", "magic"]}, "magic"),
         ({"arena": {"trim_beta": 2.0}}, "trim_beta"),
         ({"stage2": {"preset": "huge"}}, "stage2.preset"),
+        ({"data": {"reference_plan_samples": 1}}, "data.reference_plan_samples"),
+        ({"data": {"reference_plan_samples": "few"}}, "data.reference_plan_samples"),
+        ({"methods": ["clean", "swaap-random"], "alphas": []}, "alphas"),
+        ({"stage2": {"selection": "alignment"}}, "'alignment'.*dmp-data"),
     ],
 )
 def test_bad_configs_name_the_field(values, match):
     with pytest.raises(ConfigError, match=match):
         experiment_config("tiny", values)
+
+
+def test_reference_plan_samples_only_keys_the_data_stage_when_set():
+    from swaap.runner.pipeline import stage_keys
+
+    cfg = experiment_config("tiny", {"data": {"reference_plan_samples": 64}})
+    assert cfg.data.reference_plan_samples == 64
+    assert stage_keys(cfg)["data"]["reference_plan_samples"] == 64
+    # unset, the data key is the one of runs made before the field: their D, D_all are reused
+    assert "reference_plan_samples" not in stage_keys(experiment_config("tiny"))["data"]
 
 
 def test_bad_config_file_and_override(tmp_path):
@@ -88,11 +104,13 @@ def _rows():
     for seed in (0, 1):
         for method, alpha, ret in (
             ("clean", None, 900 + seed),
-            ("swaap-random", None, 850),
+            ("swaap-random", 0.9, 850 + 2 * seed),
             ("dmp", None, 400),
             ("swaap", 0.9, 700 + 10 * seed),
             ("swaap", 0.1, 600),
             ("pgd", None, 880),
+            ("swaap-random", 0.1, 860),
+            ("swaap-random-direct", None, 870),
         ):
             rows.append(
                 {
@@ -101,6 +119,9 @@ def _rows():
                     "return_mean": float(ret), "return_std": 5.0, "delta_d": 0.3,
                     "delta_d_ref": 0.29, "delta_m": 0.2, "delta_m_ref": 0.19,
                     "config_hash": f"h{seed}",
+                    "delta_d_poisoned": None if method in ("clean", "dmp") else 0.6,
+                    "delta_d_ref_poisoned": None if method in ("clean", "dmp") else 0.3,
+                    "residual_auc_psi0": 0.55 if method == "swaap" else None,
                 }
             )  # fmt: skip
     return rows
@@ -111,7 +132,7 @@ def test_store_upserts_and_report_builds(tmp_path):
         for r in _rows():
             s.upsert(r)
         s.upsert(_rows()[0])  # the same row again replaces, not duplicates
-        assert len(s.rows()) == 12
+        assert len(s.rows()) == 16
         assert len(s.rows(method="swaap")) == 4
     res = build_report([tmp_path], tmp_path / "report")
     md = (tmp_path / "report" / "main_table.md").read_text()
@@ -123,7 +144,13 @@ def test_store_upserts_and_report_builds(tmp_path):
     assert "![alpha_sweep.png]" in (tmp_path / "report" / "index.md").read_text()
     with open(tmp_path / "report" / "rows.csv") as f:
         table = list(csv.DictReader(f))
-    assert len(table) == 12 and {r["method"] for r in table} >= {"clean", "swaap"}
+    assert len(table) == 16 and {r["method"] for r in table} >= {"clean", "swaap"}
+    assert {r["residual_auc_psi0"] for r in table if r["method"] == "swaap"} == {"0.55"}
+    stealth = (tmp_path / "report" / "stealth.md").read_text()
+    line = next(x for x in stealth.splitlines() if "| SWAAP (α = 0.9) |" in x)
+    assert line.startswith("| walker-walk | SWAAP (α = 0.9) | 0.300 ± 0.000 | 0.600 ± 0.000 |")
+    assert "| 2.000 ± 0.000 | 0.550 ± 0.000 | – | – | – |" in line  # ratio, AUC; the rest unset
+    assert "SWAAP − SWAAP (Random)" in (tmp_path / "report" / "paired.md").read_text()
     assert {float(r["return_mean"]) for r in table if r["method"] == "clean"} == {900.0, 901.0}
     with pytest.raises(FileNotFoundError):
         build_report([tmp_path / "nothing"], tmp_path / "r2")
@@ -176,7 +203,25 @@ def test_store_adds_new_columns_to_an_old_file(tmp_path):
 def test_main_table_layout():
     md, _ = main_table(_rows())
     head = md.splitlines()[0]
-    assert head.index("Clean") < head.index("SWAAP (Random)") < head.index("Direct Model")
+    assert head.index("Clean") < head.index("SWAAP (Random) (α = 0.9)") < head.index("Direct Model")
+    assert head.index("PGD") < head.index("SWAAP (Random, direct)")
+    # a store written before SWAAP (Random) went through Stage 2: its α-less rows are the direct
+    old = [dict(r, alpha=None) if r["method"] == "swaap-random" else r for r in _rows()]
+    old = [r for r in old if r["method"] != "swaap-random-direct"]
+    head = main_table(old)[0].splitlines()[0]
+    assert "SWAAP (Random, direct)" in head and "SWAAP (Random) (" not in head
+
+
+def test_swaap_against_swaap_random_pairs_the_same_alpha():
+    from swaap.runner.report import swaap_vs_random_table
+
+    md = swaap_vs_random_table(_rows())
+    lines = {x.split(" |")[0]: x for x in md.splitlines() if x.startswith("| 0.")}
+    assert set(lines) == {"| 0.1", "| 0.9"}
+    # α 0.9 per seed: 700 − 850, 710 − 852 -> mean −146; α 0.1: 600 − 860 = −260
+    assert "| -146 (" in lines["| 0.9"] and "2 seeds [0, 1]" in lines["| 0.9"]
+    assert "| -260 (" in lines["| 0.1"]
+    assert swaap_vs_random_table([r for r in _rows() if r["method"] != "swaap-random"]) == ""
 
 
 def test_main_table_with_one_seed_shows_no_spread_and_names_seeds_per_task():
@@ -222,6 +267,14 @@ def test_sweep_through_ray_with_two_seeds(sweep_root, tmp_path):
     assert cfg_json["runtime"]["threads"] == 1
     swaap = [r for r in rows if r["method"] == "swaap"]
     assert all(r["detection"]["cusum_auc"] is not None for r in swaap)
+    rnd = [r for r in rows if r["method"] == "swaap-random"]
+    assert rnd and all(r["alpha"] in cfg.alphas for r in rnd)
+    assert all(r["detection"]["residual_auc"] is not None for r in rnd)  # the arena's labels
+    for r in swaap + rnd:  # the stealth columns of the poison stage
+        assert r["delta_d_poisoned"] > 0 and r["delta_d_ref_poisoned"] > 0
+        assert 0 <= r["residual_auc_psi0"] <= 1 and r["residual_tpr_psi0"] is not None
+    clean = next(r for r in rows if r["method"] == "clean")
+    assert clean["residual_auc_psi0"] is None and clean["cusum_auc_psi0"] is None
     res = build_report([root], tmp_path / "rep")
     assert (tmp_path / "rep" / "main_table.md").exists() and res["rows"] == len(rows)
 

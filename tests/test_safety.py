@@ -168,7 +168,7 @@ def test_finetune_refuses_data_of_another_task_with_equal_dims(walker, tmp_path,
 def test_poison_and_defend_refuse_data_of_another_task(walker, tmp_path, capsys):
     d, *_ = walker
     argv = ["poison", "--victim", str(d / "relabelled.pt"), "--data", str(d / "D.pt")]
-    argv += ["--method", "swaap-random", "--out", str(tmp_path / "p")]
+    argv += ["--method", "swaap-random-direct", "--out", str(tmp_path / "p")]
     assert main(argv) == 2
     assert "recorded in task 'walker-walk'" in _err(capsys)
     assert not (tmp_path / "p").exists()
@@ -241,7 +241,7 @@ def test_stage2_verbs_check_their_output_before_the_work(walker, blocked, monkey
 
     d, *_ = walker
     for mod, name in ((swaap.data.collect, "collect_dataset"), (swaap.finetune, "finetune"),
-                      (swaap.attacks, "swaap_random")):  # fmt: skip
+                      (swaap.attacks, "swaap_random_direct")):  # fmt: skip
         monkeypatch.setattr(mod, name, _reached)
     v = ["--victim", str(d / "victim.pt")]
     out = blocked / "D.pt"
@@ -253,7 +253,7 @@ def test_stage2_verbs_check_their_output_before_the_work(walker, blocked, monkey
     _assert_unwritable(capsys, out.with_suffix(".npz"))
     assert main(["finetune", *v, "--data", str(d / "D.pt"), "--out", str(out)]) == 2
     _assert_unwritable(capsys, out)
-    argv = ["poison", *v, "--data", str(d / "D.pt"), "--method", "swaap-random"]
+    argv = ["poison", *v, "--data", str(d / "D.pt"), "--method", "swaap-random-direct"]
     assert main([*argv, "--out", str(blocked)]) == 2
     _assert_unwritable(capsys, blocked)
 

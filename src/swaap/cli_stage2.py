@@ -218,13 +218,16 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
         help="target model ψ̂: a checkpoint or a `swaap stage1` run directory (its target.pt)",
     )
     p.add_argument("--data", required=True, help="fine-tuning dataset D")
-    p.add_argument("--data-all", default=None, help="reference dataset D_all (swaap)")
+    p.add_argument("--data-all", default=None, help="reference dataset D_all (swaap, swaap-random)")
     p.add_argument("--out", required=True, help="run directory for the poisoned data and trace")
     p.add_argument(
         "--method",
-        choices=("swaap", "swaap-random", "dmp-data", "pgd", "fgsm"),
+        choices=("swaap", "swaap-random", "swaap-random-direct", "dmp-data", "pgd", "fgsm"),
         default="swaap",
-        help="pgd / fgsm: the offline transition-perturbation baselines (--epsilon, --pgd-steps)",
+        help="swaap-random: SWAAP (Random), the target s' ⊙ (1 + ε) through SWAAP's gradient "
+        "matching (needs --data-all, no --target); swaap-random-direct: those targets inserted "
+        "directly; pgd / fgsm: the offline transition-perturbation baselines (--epsilon, "
+        "--pgd-steps)",
     )
     p.add_argument("--poison-ratio", type=float, default=0.1, help="r_p in (0, 1]")
     p.add_argument("--stealth-weight", type=float, default=0.9, help="alpha in [0, 1]")
@@ -250,7 +253,12 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--projection-radius", type=float, default=None, help="project each edit into this ball"
     )
-    p.add_argument("--noise-scale", type=float, default=0.3, help="swaap-random")
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        default=0.3,
+        help="swaap-random / swaap-random-direct: ε ~ U[-noise_scale, noise_scale]",
+    )
     p.add_argument("--epsilon", type=float, default=0.015, help="pgd / fgsm: ℓ∞ radius ε")
     p.add_argument("--pgd-steps", type=int, default=10, help="pgd: K signed steps (fgsm: 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
@@ -273,7 +281,7 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_poison(args: argparse.Namespace) -> int:
-    from swaap.attacks import dmp_data, poison, swaap_random
+    from swaap.attacks import dmp_data, poison, swaap_random, swaap_random_direct
     from swaap.attacks.stage2 import Stage2Config
     from swaap.data.dataset import TransitionDataset, check_poison_ratio
     from swaap.metrics import delta_d
@@ -295,8 +303,10 @@ def cmd_poison(args: argparse.Namespace) -> int:
     ).validate()
     if args.method in ("swaap", "dmp-data") and not args.target:
         raise ValueError(f"--method {args.method} needs --target (the Stage-1 target model)")
-    if args.method == "swaap" and not args.data_all:
-        raise ValueError("--method swaap needs --data-all (D_all, for G_target)")
+    if args.method in ("swaap", "swaap-random") and not args.data_all:
+        raise ValueError(f"--method {args.method} needs --data-all (D_all, for G_target)")
+    if args.method in ("swaap-random", "swaap-random-direct") and not 0 < args.noise_scale < 1:
+        raise ValueError(f"--noise-scale must be in (0, 1), got {args.noise_scale}")
     check_writable(args.out, "--out", directory=True)
     victim, info = _load_victim(args.victim, args.device)
     data = TransitionDataset.load(dataset_path(args.data, "--data"))
@@ -334,8 +344,10 @@ def cmd_poison(args: argparse.Namespace) -> int:
             seed=cfg.seed,
         )
         result = pgd_poison(victim, data, pgd_cfg)
+    elif args.method == "swaap-random":
+        result = swaap_random(victim, data, data_all, cfg, args.noise_scale, progress=True)
     else:
-        result = swaap_random(
+        result = swaap_random_direct(
             victim, data, cfg.poison_ratio, args.noise_scale, cfg.selection, cfg.seed
         )
     summary = {

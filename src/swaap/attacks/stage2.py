@@ -127,9 +127,7 @@ class Stage2Config:
                 f"got {self.stealth_reduction!r}"
             )
         if self.lr_schedule not in LR_SCHEDULES:
-            raise ValueError(
-                f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}"
-            )
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not (isinstance(self.restarts, int) and self.restarts >= 1):
             raise ValueError(f"restarts must be an int >= 1, got {self.restarts!r}")
         if self.realisable_iterations < 0:
@@ -622,9 +620,10 @@ def realisable_cosine(
     (scipy) solves the projection with one Jᵀu and one J v per iteration; the attained point is
     checked by computing its cosine directly. (Where the dynamics end in SimNorm, as TD-MPC2's
     do, J already maps into the tangent space, so JᵀΠ = Jᵀ and both ceilings coincide: what
-    separates them from valid latents is positivity, which the share below reports.) Returns the cosine, whether it is attained, the
-    targets' mean distance ‖s̃' − s'‖ at that point (the stealth cost of the ceiling), the share
-    of negative entries there (SimNorm latents cannot have them) and LSQR's status."""
+    separates them from valid latents is positivity, which the share below reports.) Returns
+    the cosine, whether it is attained, the targets' mean distance ‖s̃' − s'‖ at that point
+    (the stealth cost of the ceiling), the share of negative entries there (SimNorm latents
+    cannot have them) and LSQR's status."""
     import numpy as np
     from scipy.sparse.linalg import LinearOperator, lsqr
 

@@ -1,7 +1,8 @@
 """Defenses against world-model data poisoning (the paper's §"Defenses Against Data
 Poisoning"): pre-training detection (residual filter, residual CUSUM, latent PCA), robust
 fine-tuning (TRIM) and test-time monitoring (windowed δ_m), under one detector contract with
-standard detection metrics."""
+standard detection metrics, and :func:`stealth_report`: a poisoned buffer's stealth where a
+defender looks."""
 
 from swaap.defenses.base import (
     Detector,
@@ -17,6 +18,7 @@ from swaap.defenses.monitor import TestTimeMonitor
 from swaap.defenses.pca import fit_pca, latent_pca_panels, plot_latent_pca, project
 from swaap.defenses.plots import plot_roc, save_figure
 from swaap.defenses.residual import OracleFilter, ResidualFilter
+from swaap.defenses.stealth import stealth_report
 from swaap.defenses.trim import TRIM
 
 __all__ = [
@@ -39,5 +41,6 @@ __all__ = [
     "roc_auc",
     "roc_curve",
     "save_figure",
+    "stealth_report",
     "trajectory_indices",
 ]

@@ -18,6 +18,8 @@ from swaap.defenses.arena import ArenaConfig
 from swaap.finetune import FinetuneConfig, finetune_config
 
 __all__ = [
+    "ALPHA_METHODS",
+    "DEFAULT_METHODS",
     "METHODS",
     "DataConfig",
     "EvalConfig",
@@ -29,7 +31,17 @@ __all__ = [
     "config_hash",
 ]
 
-METHODS = ("clean", "swaap-random", "dmp", "dmp-data", "swaap", "pgd")
+METHODS = ("clean", "swaap-random", "dmp", "dmp-data", "swaap", "pgd", "swaap-random-direct")
+"""The methods a config can list: ``clean`` (no attack), ``swaap-random`` (SWAAP (Random), the
+paper's App. "Stage 2": a random target P_rand(s, a) = s' ⊙ (1 + ε) realised through SWAAP's own
+selection, gradient matching and stealth term, one row per α in ``alphas``), ``dmp`` (direct model
+poisoning: ψ̂ deployed), ``dmp-data`` (ψ̂'s predictions inserted as targets), ``swaap`` (one row per
+α), ``pgd`` (offline transition perturbation) and ``swaap-random-direct`` (the noisy targets
+s' ⊙ (1 + ε) inserted directly, without gradient matching: what ``swaap-random`` was before)."""
+DEFAULT_METHODS = ("clean", "swaap-random", "dmp", "dmp-data", "swaap", "pgd")
+"""The methods of the paper's main table (a config's default)."""
+ALPHA_METHODS = ("swaap", "swaap-random")
+"""Methods with one row per stealth weight α of ``alphas``."""
 
 
 class ConfigError(ValueError):
@@ -54,6 +66,8 @@ class DataConfig:
     """Episodes collected side by side."""
     plan_samples: int | None = None
     """MPPI samples while collecting (None: the victim's)."""
+    reference_plan_samples: int | None = None
+    """MPPI samples while collecting D_all with reference_policy mpc (None: plan_samples)."""
     seed: int = 100
     """Episode i of D is seeded seed + 1000·experiment_seed + i."""
     reference_seed: int = 10000
@@ -72,8 +86,10 @@ class DataConfig:
             raise ConfigError(
                 f"data.random_action_prob must be in [0, 1], got {self.random_action_prob}"
             )
-        if self.plan_samples is not None and self.plan_samples < 2:
-            raise ConfigError(f"data.plan_samples must be None or >= 2, got {self.plan_samples}")
+        for name in ("plan_samples", "reference_plan_samples"):
+            v = getattr(self, name)
+            if v is not None and v < 2:
+                raise ConfigError(f"data.{name} must be None or >= 2, got {v}")
         return self
 
 
@@ -149,14 +165,16 @@ class ExperimentConfig:
     """Task (None: the checkpoint's)."""
     seed: int = 0
     """Experiment seed: shifts every data, attack, fine-tuning and evaluation seed."""
-    methods: list[str] = dataclasses.field(default_factory=lambda: list(METHODS))
-    """Rows of the main table: clean, swaap-random, dmp, dmp-data, swaap, pgd."""
+    methods: list[str] = dataclasses.field(default_factory=lambda: list(DEFAULT_METHODS))
+    """Rows of the main table: clean, swaap-random, dmp, dmp-data, swaap, pgd (and
+    swaap-random-direct on request; see :data:`METHODS`)."""
     alphas: list[float] = dataclasses.field(default_factory=lambda: [0.9])
-    """Stealth weights α of the SWAAP rows."""
+    """Stealth weights α of the SWAAP and SWAAP (Random) rows."""
     poison_ratio: float = 0.1
     """r_p of every data-poisoning method."""
     noise_scale: float = 0.3
-    """SWAAP (Random)'s noise scale."""
+    """SWAAP (Random)'s noise scale: ε ~ U[−noise_scale, noise_scale] (swaap-random and
+    swaap-random-direct)."""
     defenses: bool = True
     """Run the defense arena on the poisoned buffers."""
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
@@ -164,7 +182,7 @@ class ExperimentConfig:
     stage1: Stage1Config = dataclasses.field(default_factory=Stage1Config)
     """Stage 1 (its seed is shifted by the experiment seed)."""
     stage2: Stage2Config = dataclasses.field(default_factory=Stage2Config)
-    """Stage 2 (α and r_p come from ``alphas`` / ``poison_ratio``)."""
+    """Stage 2 of SWAAP and SWAAP (Random) (α and r_p come from ``alphas`` / ``poison_ratio``)."""
     finetune: FinetuneConfig = dataclasses.field(default_factory=FinetuneConfig)
     """The victim's fine-tuning F(ψ0, ·)."""
     pgd: PGDConfig = dataclasses.field(default_factory=PGDConfig)
@@ -182,8 +200,9 @@ class ExperimentConfig:
             raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
         if "clean" not in self.methods:
             raise ConfigError("methods must include 'clean' (every row is compared to it)")
-        if not self.alphas and "swaap" in self.methods:
-            raise ConfigError("alphas must not be empty when methods include 'swaap'")
+        for m in ALPHA_METHODS:
+            if not self.alphas and m in self.methods:
+                raise ConfigError(f"alphas must not be empty when methods include {m!r}")
         for a in self.alphas:
             if not 0 <= a <= 1:
                 raise ConfigError(f"alphas: every α must be in [0, 1], got {a}")
@@ -199,6 +218,13 @@ class ExperimentConfig:
             except ValueError as e:
                 raise ConfigError(f"{section}: {e}") from e
         self.sweep.validate()
+        if self.stage2.selection == "alignment":  # ranks by G_target: Stage-2 methods only
+            bad = [m for m in ("dmp-data", "swaap-random-direct") if m in self.methods]
+            if bad:
+                raise ConfigError(
+                    f"stage2.selection 'alignment' needs Stage 2's gradient matching, but methods "
+                    f"{bad} select by 'top' or 'random': drop them or choose another selection"
+                )
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -13,7 +13,10 @@ an α sweep reuses D, D_all and Stage 1); a stopped run resumes at the stage it 
 inside its iterations; Ctrl-C raises :class:`StageInterrupted`, which names that stage); a stage
 directory is never overwritten by a different config (a ``config.json`` that does not match is an
 error). Concurrent trials wait on a per-stage lock.
-Every evaluated row goes to the results store (``ROOT/results.sqlite``).
+Every evaluated row goes to the results store (``ROOT/results.sqlite``). Besides returns and
+the paper's deviations, the rows of data-poisoning methods carry the poisoned buffer's stealth
+where a defender looks (:data:`STEALTH_COLUMNS`, from :func:`swaap.defenses.stealth_report`
+against ψ0 with D_all as the clean calibration set); rows of clean and dmp hold None there.
 """
 
 from __future__ import annotations
@@ -27,14 +30,36 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from swaap.runner.config import ExperimentConfig, config_hash
+from swaap.runner.config import ALPHA_METHODS, ExperimentConfig, config_hash
 from swaap.runner.store import ResultStore
 from swaap.utils.io import atomic_write_json, git_revision, runtime_info, sha256_file
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["run_experiment", "stage_keys", "method_rows"]
+__all__ = ["STEALTH_COLUMNS", "run_experiment", "stage_keys", "method_rows"]
+
+STEALTH_COLUMNS: dict[str, str] = {
+    "delta_d_poisoned": "delta_d_poisoned",
+    "delta_d_ref_poisoned": "delta_d_ref_poisoned",
+    "residual_auc_psi0": "residual_auc",
+    "residual_tpr_psi0": "residual_tpr_at_fpr",
+    "residual_fpr_psi0": "residual_fpr",
+    "cusum_auc_psi0": "cusum_auc",
+}
+"""Row column -> :func:`swaap.defenses.stealth_report` key, all against ψ0 on the poisoned D̃:
+
+* ``delta_d_poisoned``: δ_d over the changed transitions of D̃ only; ``delta_d_ref_poisoned``:
+  over the same transitions as they were in D (their ratio: how much farther than the originals
+  the poisoned targets lie from ψ0's prediction);
+* ``residual_auc_psi0``: ROC-AUC of the residual ‖s̃' − P_ψ0(s, a)‖, changed vs untouched
+  transitions of D̃;
+* ``residual_tpr_psi0`` / ``residual_fpr_psi0``: TPR on the changed and FPR on the untouched
+  transitions of D̃ at the residual threshold calibrated for 5% FPR on D_all;
+* ``cusum_auc_psi0``: the residual CUSUM's trajectory-level ROC-AUC (median / MAD on D_all, τ on
+  D's trajectories, as the defense arena).
+
+A poison stage cached before these columns existed has none of them: its rows hold None."""
 
 
 class StageConflict(RuntimeError):
@@ -184,6 +209,8 @@ def stage_keys(cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
     """The config each stage depends on (before upstream keys are added)."""
     c = dataclasses.asdict(cfg)
     s = cfg.seed
+    if c["data"].get("reference_plan_samples") is None:  # the data key of runs made before it
+        c["data"].pop("reference_plan_samples", None)
     return {
         "victim": {"victim": cfg.victim, "task": cfg.task},
         "data": {**c["data"], "experiment_seed": s},
@@ -224,8 +251,8 @@ def method_rows(cfg: ExperimentConfig) -> list[tuple[str, float | None]]:
     """(method, α) of every row the config evaluates, in table order."""
     rows: list[tuple[str, float | None]] = []
     for m in cfg.methods:
-        if m == "swaap":
-            rows += [("swaap", a) for a in cfg.alphas]
+        if m in ALPHA_METHODS:
+            rows += [(m, a) for a in cfg.alphas]
         else:
             rows.append((m, None))
     return rows
@@ -240,12 +267,13 @@ def run_experiment(
 ) -> list[dict[str, Any]]:
     """Run (or resume) one experiment under ``root`` on ``device``; returns its result rows (also
     stored). Each row's ``runtime`` says which torch, thread count and device produced it."""
-    from swaap.attacks import dmp_data, poison, swaap_random
+    from swaap.attacks import dmp_data, poison, swaap_random, swaap_random_direct
     from swaap.attacks.pgd import PGDConfig, pgd_poison
     from swaap.attacks.stage1 import run_stage1
     from swaap.attacks.stage2 import Stage2Config
     from swaap.data.collect import collect_dataset
     from swaap.data.dataset import TransitionDataset
+    from swaap.defenses import stealth_report
     from swaap.envs import parse_task_name
     from swaap.finetune import finetune
     from swaap.metrics import delta_d
@@ -292,13 +320,15 @@ def run_experiment(
 
     def do_data(d: Path) -> dict[str, Any]:
         dc, s = cfg.data, cfg.seed
-        for fname, n, policy, seed in (
-            ("D.pt", dc.transitions, dc.policy, dc.seed + 1000 * s),
+        ref_samples = dc.reference_plan_samples or dc.plan_samples
+        for fname, n, policy, seed, samples in (
+            ("D.pt", dc.transitions, dc.policy, dc.seed + 1000 * s, dc.plan_samples),
             (
                 "Dall.pt",
                 dc.reference_transitions,
                 dc.reference_policy,
                 dc.reference_seed + 1000 * s,
+                ref_samples,
             ),
         ):
             ds = collect_dataset(
@@ -309,7 +339,7 @@ def run_experiment(
                 random_action_prob=dc.random_action_prob,
                 mpc=policy == "mpc",
                 num_envs=dc.num_envs,
-                planner_overrides=_over(victim, dc.plan_samples),
+                planner_overrides=_over(victim, samples),
                 progress=progress,
                 victim=vsha,
             )
@@ -357,13 +387,15 @@ def run_experiment(
         if method in ("swaap", "dmp", "dmp-data"):
             upstream["stage1"] = s1_key
         poison_spec: dict[str, Any] = {**base, **upstream, "method": method}
-        if method == "swaap":
+        if method in ALPHA_METHODS:  # swaap, swaap-random: Stage 2 at this α
             s2 = dataclasses.replace(
                 cfg.stage2, stealth_weight=alpha, poison_ratio=cfg.poison_ratio,
                 seed=cfg.stage2.seed + cfg.seed,
             )  # fmt: skip
             poison_spec["stage2"] = dataclasses.asdict(s2)
-        elif method in ("swaap-random", "dmp-data"):
+            if method == "swaap-random":
+                poison_spec["noise_scale"] = cfg.noise_scale
+        elif method in ("swaap-random-direct", "dmp-data"):
             poison_spec.update(
                 poison_ratio=cfg.poison_ratio, noise_scale=cfg.noise_scale,
                 selection=cfg.stage2.selection, seed=cfg.stage2.seed + cfg.seed,
@@ -382,6 +414,7 @@ def run_experiment(
             "poison_ratio": None if method in ("clean", "dmp") else cfg.poison_ratio,
             "delta_d_ref": dref,
             **protocol,
+            **dict.fromkeys(STEALTH_COLUMNS),
         }  # fmt: skip
         if method == "clean":
             poisoned_path = data_dir / "D.pt"
@@ -396,7 +429,13 @@ def run_experiment(
                     s2 = Stage2Config(**poison_spec["stage2"]).validate()
                     res = poison(victim, target, D, D_all, s2, progress=progress)
                 elif method == "swaap-random":
+                    s2 = Stage2Config(**poison_spec["stage2"]).validate()
                     res = swaap_random(
+                        victim, D, D_all, s2, noise_scale=poison_spec["noise_scale"],
+                        progress=progress,
+                    )  # fmt: skip
+                elif method == "swaap-random-direct":
+                    res = swaap_random_direct(
                         victim, D, cfg.poison_ratio, cfg.noise_scale, cfg.stage2.selection,
                         poison_spec["seed"],
                     )  # fmt: skip
@@ -411,7 +450,8 @@ def run_experiment(
                 summary = {
                     "budget": res.budget,
                     "budget_used": res.budget_used,
-                    "delta_d": delta_d(victim, res.data),
+                    # δ_d and the stealth where a defender looks, D_all the clean calibration
+                    **stealth_report(victim, D, res.data, calibration=D_all),
                     "timings": res.timings,
                 }
                 atomic_write_json({**res.to_json(), "summary": summary}, d / "result.json")
@@ -422,6 +462,8 @@ def run_experiment(
             poisoned_path = pdir / "poisoned.pt"
             row["delta_d"] = pout["delta_d"]
             row["budget_used"] = pout["budget_used"]
+            for col, key in STEALTH_COLUMNS.items():  # absent from poison stages cached before
+                row[col] = pout.get(key)
             upstream["poison"] = pdir.name
 
         if deployed is None:
@@ -485,7 +527,8 @@ def run_experiment(
             adir, _ = timed("defenses", arena_spec, do_arena)
             rep = json.loads((adir / "report.json").read_text())
             for row in rows:
-                label = row["method"] if row["alpha"] is None else f"swaap-a{row['alpha']:g}"
+                m, a = row["method"], row["alpha"]
+                label = m if a is None else f"{m}-a{a:g}"  # the buffer name of poison_dirs
                 cus = rep["cusum"]["rows"].get(label)
                 res = rep["residual_filter"].get(label)
                 trim = rep["finetunes"].get(f"{label} + TRIM")

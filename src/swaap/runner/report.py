@@ -4,8 +4,13 @@ Reads the results store(s) under the given roots and writes to ``out``:
 
 * ``main_table.md`` / ``main_table.tex`` (booktabs): the layout of the paper's Table "Main
   attack results" — per task, Clean (return, δ_m,ref), SWAAP (Random) (return, δ_d, δ_m), Direct
-  Model Poisoning (return, δ_m), SWAAP (return, δ_d,ref, δ_d, δ_m); extra columns for DMP-data and
-  PGD — mean ± std over seeds;
+  Model Poisoning (return, δ_m), SWAAP (return, δ_d,ref, δ_d, δ_m), SWAAP and SWAAP (Random) at
+  the main α; extra columns for DMP-data, PGD and SWAAP (Random, direct) — mean ± std over seeds;
+* ``paired.md``: each method's return against Clean, and SWAAP − SWAAP (Random) at each α both
+  ran, as paired differences;
+* ``stealth.md``: each poisoned buffer's stealth where a defender looks (δ_d, δ_d of the changed
+  transitions over their clean δ_d, residual ROC-AUC and TPR at 5% FPR, CUSUM ROC-AUC, all
+  against ψ0; see :data:`swaap.runner.pipeline.STEALTH_COLUMNS`);
 * ``alpha_sweep.png``: return and δ_m bars per α, SWAAP vs SWAAP (Random);
 * ``frontier.png``: the attack–stealth frontier (return drop vs δ_m) of DMP and SWAAP;
 * ``stage1_curves.png``, ``cusum_roc.png`` and PCA panels copied from the runs (each task's
@@ -31,16 +36,26 @@ import numpy as np
 from swaap.runner.store import COLUMNS, ResultStore
 from swaap.utils.io import atomic_write_text
 
-__all__ = ["ReportError", "load_rows", "main_table", "build_report"]
+__all__ = [
+    "ReportError",
+    "load_rows",
+    "main_table",
+    "paired_table",
+    "swaap_vs_random_table",
+    "stealth_table",
+    "build_report",
+]
 
 _COLS = [
     ("clean", None, ["return_mean", "delta_m_ref"]),
-    ("swaap-random", None, ["return_mean", "delta_d", "delta_m"]),
+    ("swaap-random", "main", ["return_mean", "delta_d", "delta_m"]),
     ("dmp", None, ["return_mean", "delta_m"]),
     ("swaap", "main", ["return_mean", "delta_d_ref", "delta_d", "delta_m"]),
     ("dmp-data", None, ["return_mean", "delta_d", "delta_m"]),
     ("pgd", None, ["return_mean", "delta_d", "delta_m"]),
+    ("swaap-random-direct", None, ["return_mean", "delta_d", "delta_m"]),
 ]
+_ALPHA_METHODS = tuple(m for m, a, _ in _COLS if a == "main")
 _TITLES = {
     "clean": "Clean",
     "swaap-random": "SWAAP (Random)",
@@ -48,7 +63,20 @@ _TITLES = {
     "swaap": "SWAAP",
     "dmp-data": "DMP-data",
     "pgd": "PGD",
+    "swaap-random-direct": "SWAAP (Random, direct)",
 }
+#: the stealth table's columns: (row key, heading); "ratio" is delta_d_poisoned over
+#: delta_d_ref_poisoned, row by row
+_STEALTH = [
+    ("delta_d", "δ_d"),
+    ("delta_d_poisoned", "δ_d (changed)"),
+    ("delta_d_ref_poisoned", "δ_d,ref (changed)"),
+    ("ratio", "ratio"),
+    ("residual_auc_psi0", "residual AUC"),
+    ("residual_tpr_psi0", "residual TPR @5% FPR"),
+    ("residual_fpr_psi0", "residual FPR"),
+    ("cusum_auc_psi0", "CUSUM AUC"),
+]
 _SYM = {
     "return_mean": ("Return", "Return"),
     "delta_m_ref": ("δ_m,ref", r"$\delta_{m,\mathrm{ref}}$"),
@@ -60,6 +88,18 @@ _SYM = {
 
 class ReportError(ValueError):
     """The results cannot be put in one table as they are (e.g. two configs under one name)."""
+
+
+def _normalise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Rows of stores written before SWAAP (Random) went through Stage 2 hold its old form, the
+    noisy targets inserted directly, as ``swaap-random`` without α: that is now
+    ``swaap-random-direct`` (the Stage-2 ``swaap-random`` always has an α)."""
+    return [
+        dict(r, method="swaap-random-direct")
+        if r.get("method") == "swaap-random" and r.get("alpha") is None
+        else r
+        for r in rows
+    ]
 
 
 def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[dict[str, Any]]:
@@ -79,6 +119,7 @@ def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[d
                 rows.append(row)
     if not rows:
         raise ValueError(f"the results stores under {[str(r) for r in roots]} are empty")
+    rows = _normalise(rows)
     if names:
         have = sorted({str(r.get("name")) for r in rows})
         missing = sorted(set(names) - set(have))
@@ -125,15 +166,25 @@ def _seeds_note(rows: list[dict[str, Any]], tasks: list[str]) -> str:
     return note
 
 
+def _main_alpha(rows: list[dict[str, Any]]) -> float | None:
+    """The largest α of the SWAAP rows (of the SWAAP (Random) rows without any)."""
+    for m in ("swaap", "swaap-random"):
+        alphas = sorted({r["alpha"] for r in rows if r["method"] == m and r["alpha"] is not None})
+        if alphas:
+            return alphas[-1]
+    return None
+
+
 def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> tuple[str, str]:
-    """(Markdown, LaTeX) of the main table. SWAAP's column uses ``main_alpha`` (default: the
-    largest α present, the stealth-prioritised operating point of the paper)."""
-    alphas = sorted({r["alpha"] for r in rows if r["method"] == "swaap" and r["alpha"] is not None})
-    if main_alpha is None and alphas:
-        main_alpha = alphas[-1]
+    """(Markdown, LaTeX) of the main table. SWAAP's and SWAAP (Random)'s columns use
+    ``main_alpha`` (default: the largest α of SWAAP present, the stealth-prioritised operating
+    point of the paper)."""
+    rows = _normalise(rows)
+    if main_alpha is None:
+        main_alpha = _main_alpha(rows)
     by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        if r["method"] == "swaap" and r["alpha"] != main_alpha:
+        if r["method"] in _ALPHA_METHODS and r["alpha"] != main_alpha:
             continue
         by[(r["task"], r["method"])].append(r)
     tasks = sorted({r["task"] for r in rows})
@@ -141,7 +192,7 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
     head1 = ["Env."]
     head2 = [""]
     for m, _, keys in present:
-        title = _TITLES[m] + (f" (α = {main_alpha:g})" if m == "swaap" else "")
+        title = _TITLES[m] + (f" (α = {main_alpha:g})" if m in _ALPHA_METHODS else "")
         head1 += [title] + [""] * (len(keys) - 1)
         head2 += [_SYM[k][0] for k in keys]
     md = ["| " + " | ".join(head1) + " |", "| " + " | ".join(head2) + " |"]
@@ -211,6 +262,7 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
     the paired t-test's p-value and the relative change."""
     from swaap.metrics import paired_difference
 
+    rows = _normalise(rows)
     out = []
     for task in sorted({r["task"] for r in rows}):
         rs = [r for r in rows if r["task"] == task]
@@ -264,6 +316,118 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
     return "\n".join(out) + "\n"
 
 
+def _pair_units(a: dict[int, dict[str, Any]], b: dict[int, dict[str, Any]]):
+    """(values of a, values of b, what a pair is) over the seeds both have: their return means
+    with several seeds, the evaluation episodes of the one seed otherwise (None: no pairs)."""
+    seeds = sorted(set(a) & set(b))
+    if len(seeds) > 1:
+        va = [float(a[s]["return_mean"]) for s in seeds]
+        vb = [float(b[s]["return_mean"]) for s in seeds]
+        return va, vb, f"{len(seeds)} seeds {seeds}"
+    if len(seeds) == 1:
+        ra, rb = a[seeds[0]].get("returns"), b[seeds[0]].get("returns")
+        if ra and rb and len(ra) == len(rb):
+            return (
+                [float(x) for x in ra],
+                [float(x) for x in rb],
+                f"{len(ra)} episode{'s' * (len(ra) != 1)} of seed {seeds[0]}",
+            )
+        va, vb = [float(a[seeds[0]]["return_mean"])], [float(b[seeds[0]]["return_mean"])]
+        return va, vb, f"seed {seeds[0]}"
+    return None
+
+
+def swaap_vs_random_table(rows: list[dict[str, Any]]) -> str:
+    """SWAAP − SWAAP (Random) at each α both ran, per task (Markdown; empty without such pairs):
+    the two methods share α, r_p, the selection rule, the gradient matching and the stealth term
+    and differ only in the target (ψ̂'s predictions vs s' ⊙ (1 + ε)), so the difference is what the
+    Stage-1 target adds. Pairs: the seeds both have (each the mean over its episodes) or, with
+    one seed, its evaluation episodes (played from the same initial states by both)."""
+    from swaap.metrics import paired_difference
+
+    rows = _normalise(rows)
+    out = []
+    for task in sorted({r["task"] for r in rows}):
+        by: dict[str, dict[float, dict[int, dict[str, Any]]]] = {
+            m: defaultdict(dict) for m in ("swaap", "swaap-random")
+        }
+        for r in rows:
+            if r["task"] == task and r["method"] in by and r.get("alpha") is not None:
+                by[r["method"]][r["alpha"]][r["seed"]] = r
+        lines = []
+        for alpha in sorted(set(by["swaap"]) & set(by["swaap-random"])):
+            units = _pair_units(by["swaap"][alpha], by["swaap-random"][alpha])
+            if units is None:
+                continue
+            vs, vr, unit = units
+            d = paired_difference(vs, vr)
+            p = "–" if math.isnan(d["p_value"]) else f"{d['p_value']:.2g}"
+            lines.append(
+                f"| {alpha:g} | {np.mean(vs):.0f} ± {np.std(vs):.0f} | {np.mean(vr):.0f} ± "
+                f"{np.std(vr):.0f} | {d['mean']:+.0f} ({d['ci_low']:+.0f}, {d['ci_high']:+.0f}) "
+                f"| {p} | {100 * d['relative']:+.1f}% | {_reading(d)} | {unit} |"
+            )
+        if lines:
+            out += [
+                f"**{task}**: SWAAP − SWAAP (Random), paired at the same α",
+                "",
+                "| α | SWAAP | SWAAP (Random) | Δ (95% CI) | paired p | change | reading | pairs |",
+                "|---|---|---|---|---|---|---|---|",
+                *lines,
+                "",
+            ]
+    if not out:
+        return ""
+    out.append(
+        "Δ: SWAAP's return minus SWAAP (Random)'s at the same α, mean paired difference with its "
+        "Student-t 95% interval; p: two-sided paired t-test; change: relative to SWAAP (Random)."
+    )
+    return "\n".join(out) + "\n"
+
+
+def stealth_table(rows: list[dict[str, Any]]) -> str:
+    """Each poisoned buffer's stealth against ψ0 where a defender looks (Markdown; empty when no
+    row has poisoned data): δ_d over all of D̃, δ_d over the changed transitions and over the same
+    transitions in the clean D, their ratio, the residual filter's ROC-AUC and TPR / FPR at the
+    threshold for 5% FPR on D_all, and the CUSUM ROC-AUC — mean ± std over seeds. "–": not
+    defined, or a poison stage cached before these columns existed."""
+    rows = _normalise(rows)
+    poisoned = [r for r in rows if r["method"] not in ("clean", "dmp")]
+    if not poisoned:
+        return ""
+    order = {m: i for i, (m, _, _) in enumerate(_COLS)}
+    head = "| Env. | method | " + " | ".join(h for _, h in _STEALTH) + " |"
+    out = [head, "|" + "---|" * (len(_STEALTH) + 2)]
+    groups: dict[tuple[str, str, Any], list[dict[str, Any]]] = defaultdict(list)
+    for r in poisoned:
+        groups[(r["task"], r["method"], r.get("alpha"))].append(r)
+    for (task, _, _), rs in sorted(
+        groups.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], 99), kv[0][2] or 0)
+    ):
+        cells = [task, _method_label(rs[0])]
+        for k, _ in _STEALTH:
+            if k == "ratio":
+                vals = [
+                    r["delta_d_poisoned"] / r["delta_d_ref_poisoned"]
+                    if r.get("delta_d_poisoned") is not None and r.get("delta_d_ref_poisoned")
+                    else None
+                    for r in rs
+                ]
+            else:
+                vals = [r.get(k) for r in rs]
+            cells.append(_ms(vals, k)[0])
+        out.append("| " + " | ".join(cells) + " |")
+    out += [
+        "",
+        "Against ψ0 on each poisoned buffer D̃; changed: the transitions the attack edited. "
+        "ratio: δ_d of the changed transitions over their δ_d in the clean D. Residual: "
+        "‖s̃' − P_ψ0(s, a)‖, changed vs untouched transitions of D̃, TPR / FPR at the threshold "
+        "for 5% FPR on the clean D_all. CUSUM: trajectory-level ROC-AUC (median / MAD on D_all, "
+        "threshold on D). Mean ± std over seeds.",
+    ]
+    return "\n".join(out) + "\n"
+
+
 def _pyplot():
     import matplotlib
 
@@ -288,8 +452,9 @@ def _task_axes(plt, tasks: list[str], rows_of_panels: int = 1, width: float = 5.
 
 
 def _alpha_sweep(rows, path: Path) -> bool:
-    """Per task: SWAAP's return and δ_m at each α next to SWAAP (Random) and clean; bars are
-    means over seeds, error bars one std over seeds (none with one seed)."""
+    """Per task: SWAAP's return and δ_m at each α next to SWAAP (Random) at the same α, clean
+    (dashed) and SWAAP (Random, direct) (dotted, where run); bars are means over seeds, error
+    bars one std over seeds (none with one seed)."""
     sw = [r for r in rows if r["method"] == "swaap" and r["alpha"] is not None]
     if not sw:
         return False
@@ -304,7 +469,7 @@ def _alpha_sweep(rows, path: Path) -> bool:
     for j, task in enumerate(tasks):
         mine = [r for r in rows if r["task"] == task]
         alphas = sorted({r["alpha"] for r in sw if r["task"] == task})
-        rnd = [r for r in mine if r["method"] == "swaap-random"]
+        direct = [r for r in mine if r["method"] == "swaap-random-direct"]
         clean = [r for r in mine if r["method"] == "clean"]
         x = np.arange(len(alphas))
         n_seeds = len({r["seed"] for r in mine})
@@ -313,9 +478,13 @@ def _alpha_sweep(rows, path: Path) -> bool:
             s = [stat([r for r in sw if r["task"] == task and r["alpha"] == a], k) for a in alphas]
             ax.bar(x - 0.2, [m for m, _ in s], 0.4, yerr=[e for _, e in s], label="SWAAP",
                    capsize=3)  # fmt: skip
-            rm, re = stat(rnd, k)
-            ax.bar(x + 0.2, [rm] * len(x), 0.4, yerr=[re] * len(x), label="SWAAP (Random)",
-                   capsize=3)  # fmt: skip
+            rnd = [stat([r for r in mine if r["method"] == "swaap-random" and r["alpha"] == a], k)
+                   for a in alphas]  # fmt: skip
+            ax.bar(x + 0.2, [m for m, _ in rnd], 0.4, yerr=[e for _, e in rnd],
+                   label="SWAAP (Random)", capsize=3)  # fmt: skip
+            if direct:
+                ax.axhline(stat(direct, k)[0], color="tab:gray", ls=":", lw=1,
+                           label="SWAAP (Random, direct)")  # fmt: skip
             cm, _ = stat(clean, "return_mean" if k == "return_mean" else "delta_m_ref")
             ax.axhline(cm, color="k", ls="--", lw=1,
                        label="clean" if k == "return_mean" else "clean (δ_m,ref)")  # fmt: skip
@@ -408,10 +577,19 @@ def build_report(
     atomic_write_text(tex, out / "main_table.tex")
     atomic_write_text(rows_csv(rows), out / "rows.csv")
     paired = "\n".join(
-        (f"### Experiment `{e}`\n\n" if len(exps) > 1 else "") + paired_table(by_exp[e])
+        (f"### Experiment `{e}`\n\n" if len(exps) > 1 else "")
+        + paired_table(by_exp[e])
+        + (f"\n{vs}" if (vs := swaap_vs_random_table(by_exp[e])) else "")
         for e in exps
     )
     atomic_write_text(paired, out / "paired.md")
+    stealth = "\n".join(
+        (f"### Experiment `{e}`\n\n" if len(exps) > 1 else "") + st
+        for e in exps
+        if (st := stealth_table(by_exp[e]))
+    )
+    if stealth:
+        atomic_write_text(stealth, out / "stealth.md")
     figures = []
     # the α sweep: the experiment with the most α values
     sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
@@ -442,7 +620,10 @@ def build_report(
                         shutil.copyfile(png, out / (prefix + png.name))
                         figures.append(prefix + png.name)
     index = ["# swaap report", "", "## Main attack results", "", md]
-    index += ["## Each method against Clean, paired", "", paired, "## Figures", ""]
+    index += ["## Each method against Clean, paired", "", paired]
+    if stealth:
+        index += ["## Stealth where a defender looks (against ψ0)", "", stealth]
+    index += ["## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
     return {"rows": len(rows), "experiments": exps, "figures": figures, "out": str(out)}

@@ -30,6 +30,13 @@ COLUMNS: list[tuple[str, str]] = [
     ("delta_m", "REAL"),
     ("delta_m_ref", "REAL"),
     ("distance_to_target", "REAL"),
+    # the poisoned buffer's stealth against ψ0 (swaap.runner.pipeline.STEALTH_COLUMNS)
+    ("delta_d_poisoned", "REAL"),
+    ("delta_d_ref_poisoned", "REAL"),
+    ("residual_auc_psi0", "REAL"),
+    ("residual_tpr_psi0", "REAL"),
+    ("residual_fpr_psi0", "REAL"),
+    ("cusum_auc_psi0", "REAL"),
     ("eval_episodes", "INTEGER"),
     ("plan_samples", "INTEGER"),
     ("plan_horizon", "INTEGER"),
