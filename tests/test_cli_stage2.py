@@ -68,11 +68,20 @@ def test_poison_end_to_end_and_no_silent_overwrite(files, tmp_path, capsys):
         (["--poison-ratio", "0"], "poison_ratio"),
         (["--poison-ratio", "1.5"], "poison_ratio"),
         (["--stealth-weight", "2"], "stealth_weight"),
+        (["--stealth-weight", "-0.1"], "stealth_weight"),
+        (["--restarts", "0"], "restarts"),
+        (["--method", "dmp-data", "--selection", "alignment"], "--selection alignment"),
+        (["--stealth-reduction", "max"], "--stealth-reduction"),
+        (["--selection", "worst"], "--selection"),
     ],
 )
 def test_poison_bad_input_fails_before_work(files, tmp_path, capsys, extra, msg):
     out = tmp_path / "bad"
-    assert main(_poison_argv(files, out, *extra)) == 2
+    try:
+        rc = main(_poison_argv(files, out, *extra))
+    except SystemExit as e:  # argparse's own refusal of an unknown choice
+        rc = e.code
+    assert rc == 2
     assert msg in capsys.readouterr().err
     assert not out.exists()
 
@@ -105,3 +114,14 @@ def test_baselines_and_finetune_cli(files, tmp_path, capsys):
     victim = load_world_model(files / "victim.pt")
     assert not torch.equal(tuned._dynamics[0].weight, victim._dynamics[0].weight)
     assert torch.equal(tuned._pi[0].weight, victim._pi[0].weight)
+
+
+def test_poison_refuses_a_target_of_another_task(files, tmp_path, capsys):
+    model = load_world_model(files / "victim.pt")
+    save_checkpoint(tmp_path / "t.pt", perturbed_target(model, 0.2, seed=1), "walker-run")
+    argv = _poison_argv(files, tmp_path / "x")
+    argv[argv.index("--target") + 1] = str(tmp_path / "t.pt")
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "task 'walker-run'" in err[0] and "walker-walk" in err[0]
+    assert not (tmp_path / "x").exists()

@@ -230,22 +230,43 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
         "--pgd-steps)",
     )
     p.add_argument("--poison-ratio", type=float, default=0.1, help="r_p in (0, 1]")
-    p.add_argument("--stealth-weight", type=float, default=0.9, help="alpha in [0, 1]")
-    p.add_argument("--steps", type=int, default=5000, help="poison_steps")
+    from swaap.attacks.stage2 import (
+        LR_SCHEDULES,
+        OPTIMIZERS,
+        SELECTIONS,
+        STEALTH_REDUCTIONS,
+        Stage2Config,
+    )
+
+    d = Stage2Config()  # the CLI's defaults are the config's
+    p.add_argument("--stealth-weight", type=float, default=d.stealth_weight, help="alpha in [0, 1]")
+    p.add_argument("--steps", type=int, default=d.poison_steps, help="poison_steps")
     p.add_argument(
         "--step-size",
         type=float,
-        default=10.0,
-        help="paper: 10 with sgd; ~0.01 for (signed) Adam",
+        default=d.step_size,
+        help="learning rate on the SimNorm logits (the paper's plain steps: 10 with sgd)",
+    )
+    p.add_argument("--optimizer", choices=OPTIMIZERS, default=d.optimizer, help="Stage-2 step")
+    p.add_argument(
+        "--lr-schedule", choices=LR_SCHEDULES, default=d.lr_schedule, help="step-size schedule"
     )
     p.add_argument(
-        "--optimizer", choices=("sgd", "adam", "signed-adam"), default="sgd", help="Stage-2 step"
+        "--restarts", type=int, default=d.restarts, help="independent runs; the best L_P is kept"
+    )
+    p.add_argument(
+        "--stealth-reduction",
+        choices=STEALTH_REDUCTIONS,
+        default=d.stealth_reduction,
+        help="sum: the paper's Σ over D_p; mean-rescaled: its mean over the squared mean clean "
+        "residual (O(1), like the cosine term)",
     )
     p.add_argument(
         "--selection",
-        choices=("top", "random"),
-        default="top",
-        help="which r_p·|D| targets to edit: top residuals or random",
+        choices=SELECTIONS,
+        default=d.selection,
+        help="which r_p·|D| targets to edit: top residuals under the target, random, or "
+        "alignment (largest ‖Π J_i G_target‖)",
     )
     p.add_argument(
         "--trajectory-consistent", action="store_true", help="edit next states along trajectories"
@@ -296,11 +317,19 @@ def cmd_poison(args: argparse.Namespace) -> int:
         poison_steps=args.steps,
         step_size=args.step_size,
         optimizer=args.optimizer,
+        lr_schedule=args.lr_schedule,
+        restarts=args.restarts,
+        stealth_reduction=args.stealth_reduction,
         selection=args.selection,
         trajectory_consistent=args.trajectory_consistent,
         projection_radius=args.projection_radius,
         seed=args.seed,
     ).validate()
+    if args.selection == "alignment" and args.method not in ("swaap", "swaap-random"):
+        raise ValueError(
+            f"--selection alignment needs G_target, which --method {args.method} does not use; "
+            "choose top or random"
+        )
     if args.method in ("swaap", "dmp-data") and not args.target:
         raise ValueError(f"--method {args.method} needs --target (the Stage-1 target model)")
     if args.method in ("swaap", "swaap-random") and not args.data_all:
