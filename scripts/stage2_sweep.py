@@ -133,7 +133,8 @@ def run(args: argparse.Namespace) -> None:
         for seed in seeds:
             cell = cells / f"finetune-{label}-s{seed}.json"
             mpath = out / "models" / f"{label}-s{seed}.pt"
-            if cell.exists() and (mpath.exists() or not args.keep_models):
+            keep = args.keep_models or (label in args.eval and seed == args.ft_seeds[0])
+            if cell.exists() and (mpath.exists() or not keep):
                 continue
             t0 = time.perf_counter()
             tuned, flog = finetune(
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> None:
             )  # fmt: skip
             dist = model_distance(target, tuned, D_all.z, D_all.action)
             dist0 = model_distance(target, victim, D_all.z, D_all.action)
-            if args.keep_models or label in args.eval or f"{label}-s{seed}" in args.eval:
+            if keep:
                 mpath.parent.mkdir(parents=True, exist_ok=True)
                 save_checkpoint(mpath, tuned, task, extra={"finetune": flog})
             _write(cell, {
