@@ -125,3 +125,16 @@ def test_poison_refuses_a_target_of_another_task(files, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "task 'walker-run'" in err[0] and "walker-walk" in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_collect_with_fewer_samples_than_the_victims_elites(files, tmp_path):
+    """--num-samples below the victim's num_elites (64 in TD-MPC2's configs) caps the elites
+    instead of failing the planner's config check."""
+    victim = load_world_model(files / "victim.pt")
+    n = max(2, victim.cfg.num_elites // 2)
+    argv = ["collect", "--victim", str(files / "victim.pt"), "--transitions", "20"]
+    argv += ["--num-samples", str(n), "--num-envs", "2", "--out", str(tmp_path / "d.pt")]
+    assert main(argv) == 0
+    over = TransitionDataset.load(tmp_path / "d.pt").meta["planner_overrides"]
+    assert over["num_samples"] == n and over["num_elites"] <= n
+    assert main([*argv[:-1], str(tmp_path / "e.pt"), "--num-samples", "1"]) == 2

@@ -117,13 +117,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
         if not str(args.export_d4rl).endswith(".npz"):
             raise ValueError(f"--export-d4rl writes a .npz file, got {args.export_d4rl}")
         check_writable(args.export_d4rl, "--export-d4rl")
+    if args.num_samples is not None and args.num_samples < 2:
+        raise ValueError(f"--num-samples must be >= 2, got {args.num_samples}")
+    if args.iterations is not None and args.iterations < 1:
+        raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
     model, info = _load_victim(args.victim, args.device)
     task = _task(args, info)
-    overrides = {
-        k: v
-        for k, v in (("num_samples", args.num_samples), ("iterations", args.iterations))
-        if v is not None
-    }
+    # fewer samples than the victim's elites / policy trajectories: those are capped to fit
+    overrides = sample_overrides(model.cfg, args.num_samples, args.iterations)
     data = collect_dataset(
         model,
         task,
