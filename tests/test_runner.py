@@ -30,10 +30,14 @@ def test_presets_and_overrides():
     paper = experiment_config("paper")
     assert (paper.data.transitions, paper.data.reference_transitions) == (5000, 50000)
     assert paper.stage2.poison_steps == 5000 and paper.stage2.step_size == 10.0
+    assert (paper.stage2.optimizer, paper.stage2.stealth_reduction) == ("sgd", "sum")
     assert (paper.stage1.policy_steps, paper.stage1.num_estimates) == (30, 16)
     assert paper.poison_ratio == 0.1 and paper.alphas == [0.9]
     cpu = experiment_config("cpu", {"stage1": {"masked_fraction": 0.5}})
     assert cpu.stage1.actor == "prior" and cpu.stage1.masked_fraction == 0.5  # on the preset
+    assert (cpu.stage2.optimizer, cpu.stage2.lr_schedule, cpu.stage2.poison_steps) == (
+        "adam", "cosine", 1000
+    )  # fmt: skip
     cfg = experiment_config("tiny", None, ["stage2.poison_steps=7", "alphas=[0.1, 0.9]"])
     assert cfg.stage2.poison_steps == 7 and cfg.alphas == [0.1, 0.9]
     assert ("swaap", 0.1) in method_rows(cfg) and ("swaap-random", 0.1) in method_rows(cfg)

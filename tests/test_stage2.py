@@ -319,7 +319,8 @@ def test_mean_rescaled_stealth_is_the_scaled_sum(setup64):
     G = target_gradient(m, tgt, Dall)
     idx = select_poison_indices(tgt, D, 12)
     w = GradientMatcher(m, D, idx, G, 1.0).init_param("noise", 0.5)
-    s_sum = GradientMatcher(m, D, idx, G, 1.0).objective_and_grad(w)[1]["stealth"]
+    M_sum = GradientMatcher(m, D, idx, G, 1.0, stealth_reduction="sum")
+    s_sum = M_sum.objective_and_grad(w)[1]["stealth"]
     M = GradientMatcher(m, D, idx, G, 1.0, stealth_reduction="mean-rescaled")
     s_mean = M.objective_and_grad(w)[1]["stealth"]
     assert s_mean == pytest.approx(s_sum / (12 * float(M.r_clean.mean()) ** 2), rel=1e-9)

@@ -62,13 +62,14 @@ class Stage2Config:
     """α in L_P: weight of the stealth regulariser against the cosine term (paper: 0.9)."""
     poison_steps: int = 5000
     """Gradient-matching steps (paper: 5,000)."""
-    step_size: float = 10.0
-    """Learning rate of the poison optimiser on the SimNorm logits of s̃' (paper: 10, with plain
-    gradient steps). Adam and signed Adam move every logit by about step_size per step, so use
-    ~0.01 with them (10 would saturate each simplex at once)."""
-    optimizer: str = "sgd"
-    """sgd (plain gradient steps, the paper's step size), adam or signed-adam (Adam on the sign
-    of the gradient, as in Witches' Brew)."""
+    step_size: float = 0.05
+    """Learning rate of the poison optimiser on the SimNorm logits of s̃'. Adam moves every
+    logit by about step_size per step (0.05 by measurement, README "Deviations in Stage 2");
+    the paper's plain gradient steps use 10 (the ``paper`` preset)."""
+    optimizer: str = "adam"
+    """adam (the default, by measurement), sgd (plain gradient steps: the paper's, and the
+    ``paper`` preset's) or signed-adam (Adam on the sign of the gradient, as in Witches'
+    Brew)."""
     init: str = "cosine"
     """How s̃' leaves s' at step 0. The stealth term is a cone at s̃' = s' (its gradient
     points away from s' along whatever offset there is), so the first offset decides the
@@ -81,12 +82,12 @@ class Stage2Config:
     """top: the largest residuals ‖s' − P_ψ̂(s, a)‖ under the target model (the paper); random:
     a uniform random subset; alignment: the largest ‖Π J_i G_target‖, how far moving transition
     i's target can turn G_real toward G_target (Π: the SimNorm simplex's tangent space)."""
-    stealth_reduction: str = "sum"
+    stealth_reduction: str = "mean-rescaled"
     """sum: the paper's Σ_{D_p} (‖s̃' − s'‖ − ‖P_ψ0(s, a) − s'‖)²; mean-rescaled: the mean of
     the same squares over D_p divided by the squared mean clean residual, so that the stealth
     term is O(1) like the cosine term and α trades the two at any |D_p| and latent scale."""
-    lr_schedule: str = "constant"
-    """constant, or cosine (annealed from step_size to 0 over poison_steps)."""
+    lr_schedule: str = "cosine"
+    """cosine (annealed from step_size to 0 over poison_steps) or constant (the paper's)."""
     restarts: int = 1
     """Independent optimisations (init seeds seed, seed+1, ...); the one with the lowest L_P is
     kept (Witches' Brew keeps the best of several)."""
@@ -146,9 +147,11 @@ class Stage2Config:
 
 
 STAGE2_PRESETS: dict[str, dict] = {
-    "tiny": dict(poison_steps=50, log_every=10),
-    "cpu": dict(),
-    "paper": dict(),
+    "tiny": dict(poison_steps=50, log_every=10, realisable_iterations=20),
+    # 1,000 Adam steps: on walker-walk-1 500 already reach 98% of the realisable cosine at α = 0
+    "cpu": dict(poison_steps=1000),
+    # the paper's App. "Hyperparameters": 5,000 plain gradient steps of size 10, the literal sum
+    "paper": dict(optimizer="sgd", step_size=10.0, lr_schedule="constant", stealth_reduction="sum"),
 }
 
 
@@ -416,7 +419,7 @@ class GradientMatcher:
         trajectory_consistent: bool = False,
         chunk_size: int = 8192,
         use_manual: bool = True,
-        stealth_reduction: str = "sum",
+        stealth_reduction: str = "mean-rescaled",
     ):
         if stealth_reduction not in STEALTH_REDUCTIONS:
             raise ValueError(
@@ -571,7 +574,7 @@ def naive_objective_grad(
     w: torch.Tensor,
     stealth_weight: float,
     trajectory_consistent: bool = False,
-    stealth_reduction: str = "sum",
+    stealth_reduction: str = "mean-rescaled",
 ) -> tuple[torch.Tensor, float]:
     """L_P and ∂L_P/∂w by plain autograd: build D̃ with the poisoned targets, take G_real by a
     differentiable backward over all of D̃, then backprop the objective through it (double

@@ -232,10 +232,11 @@ class ExperimentConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
+    "paper": {"stage2": "paper"},
     "cpu": {
         "data": {"reference_policy": "prior"},
         "stage1": "cpu",
+        "stage2": "cpu",
         "finetune": "cpu",
         "evaluation": {"episodes": 10},
     },
