@@ -219,6 +219,15 @@ def summarise(out: Path) -> None:
                   - clean_ft[seeds[0]]["distance_to_target"]} if seeds else None)),
             "closer_than_clean": f"{sum(closer)}/{len(closer)}" if closer else None,
         }  # fmt: skip
+        rnd = (
+            fts.get(label.replace("swaap-", "swaap-random-", 1)) if p["method"] == "swaap" else None
+        )
+        both = sorted(set(ft) & set(rnd or {}))
+        if len(both) > 1:  # SWAAP − SWAAP (Random) at the same α, paired by fine-tune seed
+            row["distance_minus_random"] = paired_difference(
+                [ft[s]["distance_to_target"] for s in both],
+                [rnd[s]["distance_to_target"] for s in both],
+            )
         ev = evs.get(label)
         if ev and clean_ev:
             row["return"] = mean_std_ci(ev["returns"])
@@ -292,6 +301,27 @@ def _table(out, meta, rows, dref, clean_ft, clean_ev) -> None:
         d0 = next(iter(clean_ft.values()))["distance_to_target_psi0"]
         lines += ["", f"Clean fine-tune: δ_m(ψ̂, ·) = {sum(d) / len(d):.5f} over {len(d)} "
                   f"seeds; ψ0 itself: {d0:.5f}."]  # fmt: skip
+    paired = [r for r in rows if "distance_minus_random" in r or
+              (r["distance_minus_clean"] or {}).get("p_value") is not None]  # fmt: skip
+    if paired:
+        lines += [
+            "",
+            "Distance to the target after the fine-tune, paired by fine-tune seed: Δ = row − clean "
+            "fine-tune and SWAAP − SWAAP (Random) at the same α; mean, 95% CI, paired t-test.",
+            "",
+            "| row | seeds | Δ vs clean | 95% CI | p | Δ vs SWAAP (Random) | 95% CI | p |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in sorted(paired, key=lambda r: (r["method"], r["alpha"])):
+            c, q = r["distance_minus_clean"] or {}, r.get("distance_minus_random") or {}
+
+            def _d(x):
+                if not x:
+                    return "– | – | –"
+                return (f"{x['mean']:+.5f} | ({x['ci_low']:+.5f}, {x['ci_high']:+.5f}) | "
+                        f"{_f(x.get('p_value'), '.2g')}")  # fmt: skip
+
+            lines.append(f"| {r['label']} | {r['ft_seeds']} | {_d(c)} | {_d(q)} |")
     evrows = [r for r in rows if "return" in r]
     if clean_ev and evrows:
         ci = clean_ev
