@@ -395,7 +395,12 @@ def _figure(out, meta, rows, dref, pyplot, save_figure) -> None:
     )
     for ax in axes:
         ax.legend(fontsize=7)
-    fig.suptitle(f"Stage 2 across α — {meta.get('task')}, |D| = {meta.get('n_D')}")
+    s2 = json.loads(meta.get("args", {}).get("stage2", "{}") or "{}")
+    fig.suptitle(
+        f"Stage 2 across α — {meta.get('task')}, |D| = {meta.get('n_D')}, stealth term "
+        f"{s2.get('stealth_reduction', 'default')}, {s2.get('poison_steps', '?')} "
+        f"{s2.get('optimizer', '')} steps"
+    )
     fig.tight_layout()
     save_figure(fig, out / "alpha-sweep.png")
 
