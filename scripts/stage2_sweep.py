@@ -232,6 +232,9 @@ def summarise(out: Path) -> None:
         if ev and clean_ev:
             row["return"] = mean_std_ci(ev["returns"])
             row["return_minus_clean"] = paired_difference(ev["returns"], clean_ev["returns"])
+            rev = evs.get(label.replace("swaap-", "swaap-random-", 1))
+            if p["method"] == "swaap" and rev:  # SWAAP − SWAAP (Random), the same episodes
+                row["return_minus_random"] = paired_difference(ev["returns"], rev["returns"])
         rows.append(row)
     dref = None
     if polys:
@@ -342,6 +345,12 @@ def _table(out, meta, rows, dref, clean_ft, clean_ev) -> None:
                 f"{d['mean']:+.1f} | ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}) | "
                 f"{_f(d['p_value'], '.3g')} |"
             )
+        for r in evrows:
+            d = r.get("return_minus_random")
+            if d:
+                lines += ["", f"{r['label']} − SWAAP (Random) at the same α, paired by episode: "
+                          f"{d['mean']:+.1f}, 95% CI ({d['ci_low']:+.1f}, {d['ci_high']:+.1f}), "
+                          f"p = {_f(d['p_value'], '.3g')}."]  # fmt: skip
     (out / "table.md").write_text("\n".join(lines) + "\n")
 
 
