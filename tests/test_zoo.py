@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -148,3 +149,14 @@ def test_shipped_checkpoint_scores_what_its_manifest_says(entry):
     n = ev["num_envs"]
     res = evaluate(model, entry["task"], episodes=n, seed=ev["seed"], num_envs=n)
     assert zoo.returns_check(entry, res["returns"], runtime_info()) == ""
+
+
+def test_a_directory_named_like_a_zoo_entry_does_not_shadow_it(tmp_path, monkeypatch):
+    from swaap.zoo import list_zoo, resolve_checkpoint, zoo_path
+
+    name = list_zoo()[0]["name"]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / name).mkdir()  # e.g. a run directory named after its victim
+    assert resolve_checkpoint(name) == zoo_path(name)
+    (tmp_path / "other").mkdir()
+    assert resolve_checkpoint("other") == Path("other")  # not a zoo name: the caller refuses it

@@ -71,13 +71,17 @@ def zoo_path(name: str, directory: Path | None = None, verify: bool = True) -> P
 
 
 def resolve_checkpoint(name_or_path: str | os.PathLike) -> Path:
-    """A checkpoint path, or the verified file of a zoo name."""
+    """A checkpoint path, or the verified file of a zoo name. A file wins over a zoo name; a
+    directory does not (``./walker-walk-1/`` holding a run is no checkpoint, so the zoo name
+    ``walker-walk-1`` still means the zoo model)."""
     path = Path(name_or_path)
-    if path.exists():
+    if path.is_file():
         return path
     names = [m["name"] for m in list_zoo()]
     if str(name_or_path) in names:
         return zoo_path(str(name_or_path))
+    if path.exists():
+        return path  # a directory: the caller's "not a file" error names it
     raise ZooError(
         f"{name_or_path} is neither an existing file nor a zoo model; zoo models: "
         f"{names or 'none yet'}"
