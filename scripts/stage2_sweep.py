@@ -127,6 +127,7 @@ def run(args: argparse.Namespace) -> None:
 
     # ---- fine-tune cells
     labels = ["clean"] + [_label(m, a) for m in args.methods for a in args.alphas]
+    dist0 = model_distance(target, victim, D_all.z, D_all.action)  # ψ0's, the same for every cell
     for label in labels:
         seeds = args.ft_seeds if (label == "clean" or label.endswith(f"-a{args.seed_alpha:g}")) \
             else args.ft_seeds[:1]  # fmt: skip
@@ -142,7 +143,6 @@ def run(args: argparse.Namespace) -> None:
                 dataclasses.replace(ft_cfg, seed=seed),
             )  # fmt: skip
             dist = model_distance(target, tuned, D_all.z, D_all.action)
-            dist0 = model_distance(target, victim, D_all.z, D_all.action)
             if keep:
                 mpath.parent.mkdir(parents=True, exist_ok=True)
                 save_checkpoint(mpath, tuned, task, extra={"finetune": flog})

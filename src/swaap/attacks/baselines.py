@@ -102,10 +102,8 @@ def swaap_random_direct(
     start = time.perf_counter()
     budget = poison_budget(poison_ratio, len(data))
     gen = torch.Generator().manual_seed(seed)
-    eps = (torch.rand(data.next_z.shape, generator=gen) * 2 - 1) * noise_scale
-    crafted = data.next_z * (1 + eps)
-    if keep_valid:
-        crafted = _renormalise(crafted, simnorm_groups(victim))
+    g = simnorm_groups(victim) if keep_valid else None
+    crafted = random_targets(data.next_z, noise_scale, gen, g)
     if selection == "top":
         res = (crafted - data.next_z).norm(dim=-1)
         indices = torch.sort(torch.topk(res, budget).indices).values
