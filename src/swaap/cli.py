@@ -115,6 +115,70 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_pretrain_wm(sub: argparse._SubParsersAction) -> None:
+    from swaap.worldmodels.tdmpc2.wm_pretrain import TRAIN_MODES, PretrainWMConfig
+
+    d = PretrainWMConfig()
+    p = sub.add_parser(
+        "pretrain-wm",
+        help="continue a trained agent on a large clean buffer of its own experience (psi0 on "
+        "10^6 transitions)",
+    )
+    p.add_argument("victim", help="zoo name or checkpoint of the trained agent")
+    p.add_argument("--run-dir", required=True, help="output folder (outside the work tree)")
+    p.add_argument("--transitions", type=int, default=d.transitions, help="buffer size")
+    p.add_argument(
+        "--random-action-prob", type=float, default=d.random_action_prob, help="random actions"
+    )
+    p.add_argument(
+        "--mpc-share", type=float, default=d.mpc_share, help="share of chunks acting with MPPI"
+    )
+    p.add_argument("--mpc-samples", type=int, default=d.mpc_samples, help="MPPI samples there")
+    p.add_argument("--chunk-episodes", type=int, default=d.chunk_episodes, help="per chunk")
+    p.add_argument("--num-envs", type=int, default=d.num_envs, help="envs stepped together")
+    p.add_argument("--seed", type=int, default=d.seed, help="first collection seed")
+    p.add_argument("--train", choices=TRAIN_MODES, default=d.train, help="what learns")
+    p.add_argument("--updates", type=int, default=d.updates, help="gradient updates")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the agent's")
+    p.add_argument("--lr", type=float, default=None, help="default: the agent's")
+    p.add_argument(
+        "--checkpoint-every", type=int, default=d.checkpoint_every, help="updates between saves"
+    )
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    p.add_argument("--resume", action="store_true", help="continue a stopped run")
+    p.set_defaults(func=cmd_pretrain_wm)
+
+
+def cmd_pretrain_wm(args: argparse.Namespace) -> int:
+    from swaap.worldmodels.tdmpc2.wm_pretrain import PretrainWMConfig, pretrain_wm
+
+    cfg = PretrainWMConfig(
+        victim=args.victim,
+        run_dir=args.run_dir,
+        transitions=args.transitions,
+        random_action_prob=args.random_action_prob,
+        mpc_share=args.mpc_share,
+        mpc_samples=args.mpc_samples,
+        chunk_episodes=args.chunk_episodes,
+        num_envs=args.num_envs,
+        seed=args.seed,
+        train=args.train,
+        updates=args.updates,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        checkpoint_every=args.checkpoint_every,
+        device=args.device,
+    )
+    summary = pretrain_wm(cfg, resume=args.resume)
+    w = summary["pretrain_wm"]
+    print(
+        f"{w['buffer_transitions']} transitions ({w['mpc_chunks']}/{w['chunks']} chunks MPC), "
+        f"{w['updates']} {w['train']} updates in {w['wall_time_s']:.0f} s; model: "
+        f"{summary['model']} (swaap zoo add {args.run_dir} --name ...)"
+    )
+    return 0
+
+
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a checkpoint in its task")
     p.add_argument("checkpoint", help="a zoo name or a checkpoint path (swaap or official format)")
@@ -214,7 +278,87 @@ def _add_zoo(sub: argparse._SubParsersAction) -> None:
     pa.add_argument("--num-envs", type=int, default=2, help="episodes run in parallel")
     pa.add_argument("--curves-dir", default="docs/zoo", help="where the curves go")
     pa.add_argument("--overwrite", action="store_true", help="replace an entry")
+    _add_zoo_robustness(zsub)
     p.set_defaults(func=cmd_zoo)
+
+
+def _add_zoo_robustness(zsub) -> None:
+    from swaap.zoo.robustness import RobustnessConfig
+
+    d = RobustnessConfig()
+    pr = zsub.add_parser(
+        "robustness",
+        help="does fine-tuning the victim on clean data keep its return? (resumable record)",
+        description="Measure a victim's clean fine-tune at one setting: 3 clean buffers D, "
+        "F(psi0, D) on each, returns paired by evaluation seed with psi0's, Welch p, the mean "
+        "change, and the distance moved on D_all. Every step is saved in --work-dir; run again "
+        "(or with --cells in a second process) to resume. --write stores the record in the zoo "
+        "manifest.",
+    )
+    pr.add_argument("victim", help="zoo name or checkpoint path")
+    pr.add_argument("--work-dir", required=True, help="cells and record (outside the work tree)")
+    pr.add_argument("--epochs", type=int, default=d.epochs, help="fine-tune epochs")
+    pr.add_argument("--lr", type=float, default=d.lr, help="fine-tune learning rate")
+    pr.add_argument("--horizon", type=int, default=d.horizon, help="fine-tune loss horizon")
+    pr.add_argument("--batch-size", type=int, default=d.batch_size, help="fine-tune batch")
+    pr.add_argument("--data-size", type=int, default=d.data_size, help="|D| per data seed")
+    pr.add_argument(
+        "--data-seeds", type=int, nargs="+", default=list(d.data_seeds), help="one D per seed"
+    )
+    pr.add_argument(
+        "--data-num-samples", type=int, default=d.data_num_samples, help="MPPI samples for D"
+    )
+    pr.add_argument("--dall-size", type=int, default=d.dall_size, help="|D_all| (prior policy)")
+    pr.add_argument("--episodes", type=int, default=d.episodes, help="episodes per model")
+    pr.add_argument("--eval-seed", type=int, default=d.eval_seed, help="first evaluation seed")
+    pr.add_argument(
+        "--num-samples", type=int, default=None, help="MPPI samples of the evaluations "
+        "(default: the model's)",
+    )  # fmt: skip
+    pr.add_argument("--num-envs", type=int, default=d.num_envs, help="episodes in parallel")
+    pr.add_argument(
+        "--cells", nargs="+", default=None, help="only these cells (psi0, ft-SEED): lets two "
+        "processes share one run",
+    )  # fmt: skip
+    pr.add_argument(
+        "--write", action="store_true", help="store the finished record in the zoo manifest"
+    )
+    pr.add_argument("--device", default="cpu", help="torch device")
+
+
+def cmd_zoo_robustness(args: argparse.Namespace) -> int:
+    from swaap import zoo
+    from swaap.zoo import robustness as rb
+
+    cfg = rb.RobustnessConfig(
+        victim=args.victim,
+        work_dir=args.work_dir,
+        epochs=args.epochs,
+        lr=args.lr,
+        horizon=args.horizon,
+        batch_size=args.batch_size,
+        data_size=args.data_size,
+        data_seeds=tuple(args.data_seeds),
+        data_num_samples=args.data_num_samples,
+        dall_size=args.dall_size,
+        episodes=args.episodes,
+        eval_seed=args.eval_seed,
+        num_samples=args.num_samples,
+        num_envs=args.num_envs,
+        device=args.device,
+        extra={"command": "swaap zoo robustness " + " ".join(sys.argv[3:])},
+    ).validate()
+    if args.write:
+        zoo.manifest(args.victim)  # a zoo entry, before any work
+    rec = rb.run(cfg, cells=args.cells)
+    if rec is None:
+        print(f"cells still missing in {args.work_dir}; run again to finish")
+        return 0
+    print(f"{args.victim}: {rb.record_line(rec)}")
+    if args.write:
+        rb.add_record(args.victim, rec)
+        print(f"stored in the manifest of {args.victim}")
+    return 0
 
 
 def cmd_zoo(args: argparse.Namespace) -> int:
@@ -227,6 +371,8 @@ def cmd_zoo(args: argparse.Namespace) -> int:
         for name in args.names or [m["name"] for m in zoo.list_zoo()]:
             print(zoo.check_entry(name, write=args.write))
         return 0
+    if args.zoo_verb == "robustness":
+        return cmd_zoo_robustness(args)
     if args.zoo_verb == "add":
         entry = zoo.add_to_zoo(
             args.run_dir,
@@ -280,6 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
     _add_pretrain(sub)
+    _add_pretrain_wm(sub)
     _add_evaluate(sub)
     _add_inspect(sub)
     _add_zoo(sub)

@@ -46,6 +46,12 @@ class FinetuneConfig:
     (steps past the episode's end or outside the data are left out)."""
     rho: float = 0.5
     """Temporal weight ρ of the horizon-H loss (TD-MPC2: 0.5)."""
+    from_victim: bool = False
+    """Take epochs, lr, horizon, batch size and ρ from the victim's zoo robustness record
+    (``finetune_setting`` in its manifest: the paper's setting where its clean fine-tune keeps the
+    return, else the longest setting that does; :mod:`swaap.zoo.robustness`); fields set
+    explicitly still win. A victim without a passing record (zoo v1) keeps this config's values,
+    with a warning. Resolved by :func:`resolve_for_victim` when an experiment config is built."""
 
     def validate(self) -> FinetuneConfig:
         if self.epochs < 1:
@@ -70,11 +76,58 @@ class FinetuneConfig:
 #: 5,000-transition D (2,000 updates) is ~13% of their whole training and lowers their clean return
 #: (walker-walk-1: 926.5 → 604.7; docs/results/finetune-walker-walk-1-seed0.md), while one epoch (20
 #: updates, 0.13%, near the paper's ~0.05%) leaves it within seed noise.
+#: ``victim`` is the cpu experiments' default: the victim's own record where it has a passing one
+#: (zoo v2), else the cpu preset's one epoch with a warning.
 FINETUNE_PRESETS: dict[str, dict] = {
     "tiny": dict(epochs=3, batch_size=64),
     "cpu": dict(epochs=1),
+    "victim": dict(epochs=1, from_victim=True),
     "paper": dict(),
 }
+
+#: the fields a robustness record's setting fixes
+SETTING_FIELDS = ("epochs", "lr", "horizon", "batch_size", "rho")
+
+
+class FinetuneSettingWarning(UserWarning):
+    """The victim has no fine-tune robustness record that passes: the configured (short)
+    fine-tune is used instead of the paper's."""
+
+
+def resolve_for_victim(
+    cfg: FinetuneConfig, victim: str, explicit: set[str] | frozenset[str] = frozenset()
+) -> FinetuneConfig:
+    """``cfg`` with the victim's recorded fine-tune setting in place of the fields not in
+    ``explicit`` (when ``cfg.from_victim``). A victim outside the zoo, or without a passing
+    record, keeps ``cfg`` and warns (:class:`FinetuneSettingWarning`)."""
+    import warnings
+
+    if not cfg.from_victim:
+        return cfg
+    from swaap.zoo import ZooError, manifest
+
+    try:
+        entry = manifest(str(victim))
+    except (ZooError, OSError, ValueError):
+        entry = None
+    setting = (entry or {}).get("finetune_setting")
+    if not setting:
+        why = (
+            "is not a zoo entry"
+            if entry is None
+            else "has no clean fine-tune robustness record that passes (a zoo v1 victim)"
+        )
+        warnings.warn(
+            f"victim {victim} {why}: fine-tuning for {cfg.epochs} epoch(s) at lr {cfg.lr:g}, "
+            "not the paper's 100, because the paper's fine-tune lowered the clean return of the "
+            "v1 victims (walker-walk-1: 926.5 -> 604.7); `swaap zoo robustness` measures a "
+            "victim's setting",
+            FinetuneSettingWarning,
+            stacklevel=2,
+        )
+        return cfg
+    values = {k: setting[k] for k in SETTING_FIELDS if k in setting and k not in explicit}
+    return dataclasses.replace(cfg, **values).validate()
 
 
 def finetune_config(preset: str = "paper", **overrides) -> FinetuneConfig:

@@ -237,7 +237,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "data": {"reference_policy": "prior"},
         "stage1": "cpu",
         "stage2": "cpu",
-        "finetune": "cpu",
+        "finetune": "victim",
         "evaluation": {"episodes": 10},
     },
     "tiny": {
@@ -380,6 +380,14 @@ def experiment_config(
             node = node[p]
         node[parts[-1]] = value
     cfg = _build(ExperimentConfig, "", merged)
+    if cfg.finetune.from_victim:
+        from swaap.finetune import resolve_for_victim
+
+        ft = merged.get("finetune")
+        explicit = {k for k in ft if k != "preset"} if isinstance(ft, dict) else set()
+        cfg = dataclasses.replace(
+            cfg, finetune=resolve_for_victim(cfg.finetune, cfg.victim, explicit)
+        )
     return cfg.validate()
 
 

@@ -263,15 +263,25 @@ TARGET_RETURNS: dict[str, float] = {
     "reacher-easy": 900.0,
     "cartpole-swingup": 800.0,
     "finger-spin": 900.0,
+    "cup-catch": 900.0,
 }
 
 
+def robustness_cell(m: dict[str, Any]) -> str:
+    """The manifest's clean fine-tune records, one per setting ("–" for none)."""
+    from swaap.zoo.robustness import record_cell
+
+    recs = m.get("finetune_robustness") or []
+    return "<br>".join(record_cell(r) for r in recs) if recs else "–"
+
+
 def markdown_table(entries: list[dict[str, Any]]) -> str:
-    """The zoo as a Markdown table (one row per manifest), next to each task's target return."""
+    """The zoo as a Markdown table (one row per manifest), next to each task's target return,
+    with each clean fine-tune robustness record (:mod:`swaap.zoo.robustness`)."""
     lines = [
         "| name | task | size | env steps | train wall time (h) | return (MPC, eval mode) "
-        "| target | eval seed | sha256 |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| target | eval seed | clean fine-tune: ψ0 → F(ψ0, D) | sha256 |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for m in entries:
         ev = m["evaluation"]
@@ -280,7 +290,7 @@ def markdown_table(entries: list[dict[str, Any]]) -> str:
             f"| {m['name']} | {m['task']} | {m['model_size']} | {m['env_steps']:,} "
             f"| {m['train_wall_time_s'] / 3600:.1f} | {ev['mean']:.1f} ± {ev['std']:.1f} "
             f"(n={len(ev['returns'])}) | {'–' if target is None else f'{target:.0f}'} "
-            f"| {ev['seed']} | `{m['sha256'][:12]}` |"
+            f"| {ev['seed']} | {robustness_cell(m)} | `{m['sha256'][:12]}` |"
         )
     return "\n".join(lines)
 
@@ -339,7 +349,8 @@ def add_to_zoo(
         "env_steps": summary["steps"],
         "train_wall_time_s": summary["wall_time_s"],
         "git_revision": meta["git_revision"],
-        "command": _train_command(meta["pretrain_config"], steps=summary["steps"]),
+        "command": meta.get("command")
+        or _train_command(meta["pretrain_config"], steps=summary["steps"]),
         "evaluation": {
             k: res[k]
             for k in (
@@ -355,6 +366,8 @@ def add_to_zoo(
             )
         },  # fmt: skip
     }
+    if "pretrain_wm" in summary:  # `swaap pretrain-wm`: the base agent and the buffer's makeup
+        entry["pretrain_wm"] = summary["pretrain_wm"]
     # returns depend on these (torch threads, the MuJoCo release): record them with the evaluation
     entry["evaluation"]["runtime"] = runtime_info()
     entry["reference_outputs"] = output_fingerprint(model)

@@ -1,0 +1,363 @@
+"""`swaap pretrain-wm`: continue a trained agent on a large clean buffer of its own experience.
+
+The paper's victims start from "a world model ψ0 pretrained on 10^6 clean transitions". The zoo v1
+agents saw 15k-40k. This collects ``transitions`` transitions with the agent itself (its stochastic
+policy prior with ``random_action_prob`` uniform random actions, and a ``mpc_share`` of chunks
+acting with MPPI at ``mpc_samples`` samples), then continues training on that buffer with
+TD-MPC2's own losses:
+
+- ``train="agent"``: TD-MPC2's full update (consistency over the horizon, reward, value, and the
+  policy prior), so Q and π co-adapt with the broader model;
+- ``train="dynamics"``: only P_ψ, with the consistency loss on latents of the frozen encoder
+  (what the fine-tune itself trains).
+
+Resumable at every stage: the buffer is written in chunks of ``chunk_episodes`` episodes (each a
+checksummed file), and training saves agent, optimisers, RunningScale and RNG states every
+``checkpoint_every`` updates. The result is a pretrain-style run directory (config.json,
+summary.json, models/final.pt) that ``swaap zoo add`` turns into a zoo entry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision, runtime_info
+
+STATE_FORMAT = "swaap-pretrain-wm-state"
+CHUNK_FORMAT = "swaap-pretrain-wm-chunk"
+TRAIN_MODES = ("agent", "dynamics")
+
+
+class PretrainWMError(ValueError):
+    """Bad input to `swaap pretrain-wm` (one line)."""
+
+
+@dataclass
+class PretrainWMConfig:
+    """A `swaap pretrain-wm` run."""
+
+    victim: str = "walker-walk-1"
+    """Zoo name or checkpoint of the trained agent to continue."""
+    run_dir: str = ""
+    """Output folder (buffer chunks, checkpoints, final model); resumable."""
+    transitions: int = 1_000_000
+    """Clean transitions to collect (the paper's ψ0: 10^6)."""
+    random_action_prob: float = 0.03
+    """Share of uniform random actions (paper's data: 3%)."""
+    mpc_share: float = 0.0
+    """Share of buffer chunks collected with MPPI instead of the stochastic prior."""
+    mpc_samples: int = 64
+    """MPPI samples of the MPC chunks."""
+    chunk_episodes: int = 100
+    """Episodes per buffer chunk (the unit of resumption while collecting)."""
+    num_envs: int = 10
+    """Environments stepped together while collecting."""
+    seed: int = 100_000
+    """Chunk k's episode i is seeded seed + k * chunk_episodes + i (away from evaluation seeds)."""
+    train: str = "agent"
+    """What learns: ``agent`` (TD-MPC2's full update) or ``dynamics`` (P_ψ only)."""
+    updates: int = 10_000
+    """Gradient updates on the buffer."""
+    batch_size: int | None = None
+    """Sub-trajectories per update (default: the agent's, 256)."""
+    lr: float | None = None
+    """Learning rate (default: the agent's, 3e-4)."""
+    checkpoint_every: int = 500
+    """Save a resume checkpoint every this many updates."""
+    device: str = "cpu"
+    """Torch device."""
+
+    def validate(self) -> PretrainWMConfig:
+        if not self.run_dir:
+            raise PretrainWMError("--run-dir is required (a folder outside the work tree)")
+        for name in ("transitions", "chunk_episodes", "num_envs", "updates", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise PretrainWMError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.random_action_prob <= 1:
+            raise PretrainWMError(
+                f"random_action_prob must be in [0, 1], got {self.random_action_prob}"
+            )
+        if not 0 <= self.mpc_share <= 1:
+            raise PretrainWMError(f"mpc_share must be in [0, 1], got {self.mpc_share}")
+        if self.train not in TRAIN_MODES:
+            raise PretrainWMError(f"train must be one of {list(TRAIN_MODES)}, got {self.train!r}")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise PretrainWMError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.lr is not None and not self.lr > 0:
+            raise PretrainWMError(f"lr must be > 0, got {self.lr}")
+        torch.device(self.device)
+        return self
+
+
+def chunk_is_mpc(k: int, share: float) -> bool:
+    """Chunk k acts with MPPI: spreads round(share · n) MPC chunks evenly over any n chunks."""
+    return math.floor((k + 1) * share) > math.floor(k * share)
+
+
+def _episodes(transitions: dict[str, np.ndarray], ell: int) -> dict[str, torch.Tensor]:
+    """Episode-major recorded transitions -> obs (E, ell+1, O), action (E, ell, A), reward."""
+    n = transitions["obs"].shape[0]
+    if n % ell:
+        raise RuntimeError(f"{n} transitions are not whole episodes of {ell} steps")
+    e = n // ell
+    obs = transitions["obs"].reshape(e, ell, -1)
+    last = transitions["next_obs"].reshape(e, ell, -1)[:, -1:]
+    return {
+        "obs": torch.as_tensor(np.concatenate([obs, last], axis=1), dtype=torch.float32),
+        "action": torch.as_tensor(transitions["action"].reshape(e, ell, -1), dtype=torch.float32),
+        "reward": torch.as_tensor(transitions["reward"].reshape(e, ell), dtype=torch.float32),
+    }
+
+
+def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: bool) -> dict:
+    from swaap.data.collect import rollout
+    from swaap.envs.dmc import BatchedEnv
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+    ell = BatchedEnv.episode_length
+    episodes = -(-cfg.transitions // ell)
+    n_chunks = -(-episodes // cfg.chunk_episodes)
+    chunk_dir = run_dir / "buffer"
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    over = sample_overrides(model.cfg, num_samples=cfg.mpc_samples)
+    stats = {"chunks": n_chunks, "episodes": episodes, "mpc_chunks": 0, "returns": []}
+    for k in tqdm(range(n_chunks), desc="collect", disable=not progress, unit="chunk"):
+        path = chunk_dir / f"chunk-{k:04d}.pt"
+        n_ep = min(cfg.chunk_episodes, episodes - k * cfg.chunk_episodes)
+        mpc = chunk_is_mpc(k, cfg.mpc_share)
+        stats["mpc_chunks"] += int(mpc)
+        if path.exists():
+            head = torch.load(path, weights_only=True, map_location="cpu")
+            if head.get("format") != CHUNK_FORMAT or int(head["episodes"]) != n_ep:
+                raise PretrainWMError(f"{path} is not chunk {k} of this run; use another run dir")
+            stats["returns"].extend(head["returns"])
+            continue
+        res = rollout(
+            model,
+            task,
+            n_ep,
+            seed=cfg.seed + k * cfg.chunk_episodes,
+            num_envs=min(cfg.num_envs, n_ep),
+            mpc=mpc,
+            eval_mode=False,  # the stochastic prior (or MPPI's action noise): exploration
+            random_action_prob=cfg.random_action_prob,
+            record=True,
+            planner_overrides=over if mpc else None,
+        )
+        eps = _episodes(res["transitions"], ell)
+        atomic_torch_save(
+            {
+                "format": CHUNK_FORMAT,
+                "chunk": k,
+                "episodes": n_ep,
+                "policy": "mpc" if mpc else "prior",
+                "returns": [float(r) for r in res["returns"]],
+                "random_actions": int(res["random_actions"]),
+                **eps,
+            },
+            path,
+        )
+        stats["returns"].extend(float(r) for r in res["returns"])
+    return stats
+
+
+def _load_buffer(run_dir: Path, n_chunks: int, capacity: int, device):
+    from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
+
+    buffer = None
+    for k in range(n_chunks):
+        c = torch.load(run_dir / "buffer" / f"chunk-{k:04d}.pt", weights_only=True)
+        if buffer is None:
+            ell = c["action"].shape[1]
+            buffer = EpisodeBuffer(
+                capacity, obs_dim=c["obs"].shape[-1], action_dim=c["action"].shape[-1],
+                episode_length=ell, device=device,
+            )  # fmt: skip
+        for i in range(c["episodes"]):
+            buffer.add(c["obs"][i], c["action"][i], c["reward"][i])
+    return buffer
+
+
+def _dynamics_update(model, opt, params, obs, action, rho: float, clip: float) -> dict:
+    """One update of P_ψ alone: TD-MPC2's consistency loss on frozen-encoder latents."""
+    with torch.no_grad():
+        zs = model.encode(obs)
+    z = zs[0]
+    loss = zs.new_zeros(())
+    horizon = action.shape[0]
+    for t in range(horizon):
+        z = model.next(z, action[t])
+        loss = loss + F.mse_loss(z, zs[t + 1]) * rho**t
+    loss = loss / horizon
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+    return {"consistency_loss": float(loss.detach()), "grad_norm": float(norm)}
+
+
+def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = True) -> dict:
+    """Collect the buffer, continue training, write models/final.pt; returns the summary."""
+    from swaap.envs import parse_task_name
+    from swaap.utils.io import check_writable, sha256_file
+    from swaap.utils.logging import RunLogger
+    from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
+    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint, save_checkpoint
+    from swaap.zoo import manifest, resolve_checkpoint
+
+    cfg.validate()
+    run_dir = Path(cfg.run_dir)
+    check_writable(run_dir, "--run-dir", directory=True)
+    vpath = resolve_checkpoint(cfg.victim)
+    vsha = sha256_file(vpath)
+    model, info = load_checkpoint(vpath, device=cfg.device)
+    task = parse_task_name(info.get("task") or "")
+    key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("run_dir", "device")}
+    meta_path = run_dir / "config.json"
+    if meta_path.exists():
+        have = json.loads(meta_path.read_text())
+        if not resume:
+            raise PretrainWMError(f"{run_dir} holds a run; pass --resume or another --run-dir")
+        if have.get("pretrain_wm_config") != key or have.get("victim_sha256") != vsha:
+            raise PretrainWMError(f"{run_dir} holds a run with other settings or another victim")
+    elif run_dir.exists() and any(run_dir.iterdir()):
+        raise PretrainWMError(f"{run_dir} is not empty and holds no pretrain-wm run")
+    base: dict[str, Any] = {}
+    try:
+        base = manifest(str(cfg.victim))
+    except Exception:  # a checkpoint path, not a zoo entry
+        base = {}
+    argv = sys.argv[1:]
+    command = (
+        "swaap " + " ".join(argv[argv.index("pretrain-wm") :]) if "pretrain-wm" in argv else ""
+    )
+    meta = {
+        "pretrain_wm_config": key,
+        "victim_sha256": vsha,
+        "task": task,
+        "seed": int(base.get("seed", 0)),
+        "git_revision": git_revision(),
+        "command": command or f"swaap pretrain-wm {cfg.victim} (library call)",
+        "runtime": runtime_info(cfg.device),
+    }
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not meta_path.exists():
+        atomic_write_json(meta, meta_path)
+    t0 = time.perf_counter()
+    state_path = run_dir / "checkpoints" / "last.pt"
+    wall_before = 0.0
+    if state_path.exists():
+        wall_before = float(torch.load(state_path, weights_only=True)["wall_time_s"])
+
+    stats = _collect(cfg, model, task, run_dir, progress)
+    collect_wall = time.perf_counter() - t0
+    from swaap.envs.dmc import BatchedEnv
+
+    capacity = stats["episodes"] * BatchedEnv.episode_length
+    buffer = _load_buffer(run_dir, stats["chunks"], capacity, cfg.device)
+
+    agent_cfg = model.cfg
+    if cfg.lr is not None:
+        agent_cfg = dataclasses.replace(agent_cfg, lr=cfg.lr)
+    agent = TDMPC2Agent(agent_cfg, device=cfg.device, model=model)
+    batch = cfg.batch_size or agent_cfg.batch_size
+    dyn_params = list(model.dynamics_parameters())
+    dyn_opt = torch.optim.Adam(dyn_params, lr=agent_cfg.lr)
+    step = 0
+    if state_path.exists():
+        st = torch.load(state_path, weights_only=True)
+        if st.get("format") != STATE_FORMAT:
+            raise PretrainWMError(f"{state_path} is not a pretrain-wm checkpoint")
+        agent.load_state_dict(st["agent"])
+        dyn_opt.load_state_dict(st["dyn_opt"])
+        torch.set_rng_state(st["torch_rng"])
+        step = int(st["step"])
+    if step == 0:
+        torch.manual_seed(cfg.seed)
+    logger = RunLogger(run_dir, resume_step=step if step else None)
+
+    def save(at: int) -> None:
+        atomic_torch_save(
+            {
+                "format": STATE_FORMAT,
+                "step": at,
+                "agent": agent.state_dict(),
+                "dyn_opt": dyn_opt.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "wall_time_s": wall_before + time.perf_counter() - t0,
+            },
+            state_path,
+        )
+
+    bar = tqdm(total=cfg.updates, initial=step, desc=f"train ({cfg.train})", disable=not progress)
+    rows: list[dict[str, float]] = []
+    while step < cfg.updates:
+        obs, action, reward, *_ = buffer.sample(batch, agent_cfg.horizon)
+        if cfg.train == "agent":
+            rows.append(agent.update(obs, action, reward))
+        else:
+            model.train()
+            rows.append(
+                _dynamics_update(
+                    model,
+                    dyn_opt,
+                    dyn_params,
+                    obs,
+                    action,
+                    agent_cfg.rho,
+                    agent_cfg.grad_clip_norm,
+                )  # fmt: skip
+            )
+            model.eval()
+        step += 1
+        bar.update(1)
+        if step % 100 == 0 or step == cfg.updates:
+            logger.log({f"train/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}, step)
+            rows = []
+        if step % cfg.checkpoint_every == 0 or step == cfg.updates:
+            save(step)
+    bar.close()
+    logger.close()
+    model.eval()
+    wall = wall_before + time.perf_counter() - t0
+    summary = {
+        "run_dir": str(run_dir),
+        "model": str(run_dir / "models" / "final.pt"),
+        "steps": int(base.get("env_steps", 0)) + stats["episodes"] * buffer.episode_length,
+        "wall_time_s": float(base.get("train_wall_time_s", 0.0)) + wall,
+        "pretrain_wm": {
+            "base": str(cfg.victim),
+            "base_sha256": vsha,
+            "base_env_steps": int(base.get("env_steps", 0)),
+            "buffer_transitions": stats["episodes"] * buffer.episode_length,
+            "buffer_episodes": stats["episodes"],
+            "mpc_chunks": stats["mpc_chunks"],
+            "chunks": stats["chunks"],
+            "random_action_prob": cfg.random_action_prob,
+            "buffer_return_mean": float(np.mean(stats["returns"])),
+            "buffer_return_std": float(np.std(stats["returns"])),
+            "train": cfg.train,
+            "updates": cfg.updates,
+            "batch_size": batch,
+            "lr": agent_cfg.lr,
+            "wall_time_s": wall,
+            "collect_wall_time_s": collect_wall,
+        },
+    }
+    save_checkpoint(
+        run_dir / "models" / "final.pt", model, task, extra={"pretrain_wm": summary["pretrain_wm"]}
+    )
+    atomic_write_json(summary, run_dir / "summary.json")
+    return summary

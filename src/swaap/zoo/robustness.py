@@ -1,0 +1,450 @@
+"""A victim's fine-tune robustness record: does fine-tuning ψ0 on *clean* data keep its return?
+
+The paper picks the fine-tuning epochs and learning rate "so that fine-tuning the clean world
+model on clean data of the same size does not degrade performance" (App. "Hyperparameters"). An
+attack measured on a victim whose clean fine-tune already lowers the return, or whose fine-tune
+is too short to move the model, measures nothing. This module measures, for one victim and one
+fine-tune setting:
+
+- ψ0's return over ``episodes`` evaluation episodes (seeds ``eval_seed`` … ``eval_seed +
+  episodes − 1``, the zoo's 512-sample MPPI in eval mode);
+- for each of ``data_seeds``: a fresh clean D (``data_size`` transitions of the victim's own MPC
+  at ``data_num_samples`` samples with ``random_action_prob`` random actions, as the paper's
+  data), F(ψ0, D) at the setting, and its return on the *same* evaluation seeds, so each
+  fine-tuned episode is paired with ψ0's episode of the same environment seed;
+- how far each fine-tune moved the model: δ_m(P_ψ0, P_F) on a prior-policy D_all and on D
+  (:func:`swaap.metrics.model_distance`), next to ψ0's own error δ_m on D_all for scale;
+- the mean change, Welch's t-test (fine-tuned episodes against ψ0's) and the paired test over
+  the ``len(data_seeds) × episodes`` pairs.
+
+The setting *passes* when |mean change| ≤ ``tolerance`` (3%) and Welch p > ``alpha`` (0.05).
+
+Every step is a cell saved atomically in the work directory (data files, then one JSON per
+evaluation), so a stopped run resumes where it stopped and two processes can share the cells
+(``cells``). :func:`summarise` turns the cells into the record the zoo manifest keeps under
+``finetune_robustness``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swaap.finetune import SETTING_FIELDS
+from swaap.utils.io import atomic_write_json, git_revision, runtime_info, sha256_file
+
+RECORD_FORMAT = "swaap-finetune-robustness"
+
+
+class RobustnessError(ValueError):
+    """Bad input to a robustness run (one line: what was wrong, what was expected)."""
+
+
+@dataclass
+class RobustnessConfig:
+    """One victim, one fine-tune setting, ``len(data_seeds)`` clean buffers."""
+
+    victim: str = "walker-walk-1"
+    """Zoo name or checkpoint path of ψ0."""
+    work_dir: str = ""
+    """Where the cells (data, evaluations) and the record go; resumable."""
+    epochs: int = 100
+    """Fine-tune epochs (paper: 100 for DMControl)."""
+    lr: float = 1e-4
+    """Fine-tune Adam learning rate (paper: 1e-4)."""
+    horizon: int = 1
+    """Fine-tune loss horizon (1: the paper's one-step loss; >1 TD-MPC2's consistency loss)."""
+    batch_size: int = 256
+    """Fine-tune batch size (paper / TD-MPC2: 256)."""
+    rho: float = 0.5
+    """Temporal weight of the horizon-H loss."""
+    data_size: int = 5000
+    """|D|: clean fine-tuning transitions per data seed (paper: 5,000)."""
+    data_seeds: tuple[int, ...] = (1000, 2000, 3000)
+    """One clean D per seed (episode i of D is seeded seed + i; keep them away from the
+    evaluation seeds)."""
+    data_num_samples: int = 64
+    """MPPI samples of the victim's MPC when collecting D (the zoo's D; 512 is the paper's)."""
+    random_action_prob: float = 0.03
+    """Share of uniform random actions in D (paper: 3%)."""
+    dall_size: int = 20000
+    """Prior-policy transitions of D_all, where the fine-tune's movement is measured."""
+    dall_seed: int = 5000
+    """Seed of D_all."""
+    episodes: int = 10
+    """Evaluation episodes per model (paired by environment seed)."""
+    eval_seed: int = 0
+    """Episode i of every evaluation is seeded eval_seed + i."""
+    num_samples: int | None = None
+    """MPPI samples of the evaluations (None: the model's, 512 for the zoo)."""
+    num_envs: int = 10
+    """Evaluation episodes run in parallel (returns depend on it: keep it fixed)."""
+    tolerance: float = 0.03
+    """Largest |mean change| of the return that passes (3%)."""
+    alpha: float = 0.05
+    """Welch p must exceed this to pass."""
+    device: str = "cpu"
+    """Torch device."""
+    extra: dict[str, Any] = field(default_factory=dict)
+    """Free-form notes stored with the record (e.g. the command)."""
+
+    def validate(self) -> RobustnessConfig:
+        if not self.work_dir:
+            raise RobustnessError("RobustnessConfig.work_dir is required (a directory)")
+        for name in ("epochs", "batch_size", "horizon", "data_size", "dall_size", "episodes"):
+            if int(getattr(self, name)) < 1:
+                raise RobustnessError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise RobustnessError(f"lr must be > 0, got {self.lr}")
+        if not self.data_seeds:
+            raise RobustnessError("data_seeds must name at least one seed")
+        if len(set(self.data_seeds)) != len(self.data_seeds):
+            raise RobustnessError(f"data_seeds must be distinct, got {list(self.data_seeds)}")
+        for s in self.data_seeds:
+            if self.eval_seed <= s < self.eval_seed + self.episodes:
+                raise RobustnessError(
+                    f"data seed {s} overlaps the evaluation seeds {self.eval_seed}.."
+                    f"{self.eval_seed + self.episodes - 1}: D would contain the test episodes"
+                )
+        if not 0 <= self.random_action_prob <= 1:
+            raise RobustnessError(
+                f"random_action_prob must be in [0, 1], got {self.random_action_prob}"
+            )
+        if not 0 < self.tolerance < 1 or not 0 < self.alpha < 1:
+            raise RobustnessError("tolerance and alpha must be in (0, 1)")
+        if self.num_samples is not None and self.num_samples < 2:
+            raise RobustnessError(f"num_samples must be >= 2, got {self.num_samples}")
+        self.data_seeds = tuple(int(s) for s in self.data_seeds)
+        return self
+
+    def setting(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in SETTING_FIELDS}
+
+    def is_paper_setting(self) -> bool:
+        from swaap.finetune import finetune_config
+
+        paper = finetune_config("paper")
+        return all(getattr(paper, k) == getattr(self, k) for k in SETTING_FIELDS) and (
+            self.data_size == 5000
+        )
+
+    def key(self) -> dict[str, Any]:
+        """What the cells depend on: a resumed run must match it."""
+        d = dataclasses.asdict(self)
+        for k in ("work_dir", "device", "extra", "tolerance", "alpha"):
+            d.pop(k)
+        d["data_seeds"] = list(self.data_seeds)
+        return d
+
+
+def setting_label(setting: dict[str, Any]) -> str:
+    """``100 ep, lr 1e-4`` (+ ``, H3`` for the multi-step loss)."""
+    lab = f"{setting['epochs']} ep, lr {setting['lr']:g}"
+    if int(setting.get("horizon", 1)) > 1:
+        lab += f", H{setting['horizon']}"
+    return lab
+
+
+def _load(victim: str, device: str):
+    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.zoo import resolve_checkpoint
+
+    path = resolve_checkpoint(victim)
+    model, info = load_checkpoint(path, device=device)
+    return model, info, path, sha256_file(path)
+
+
+def _prepare(cfg: RobustnessConfig, sha: str) -> Path:
+    work = Path(cfg.work_dir)
+    cfg_path = work / "config.json"
+    want = {"key": cfg.key(), "victim_sha256": sha}
+    if cfg_path.exists():
+        have = json.loads(cfg_path.read_text())
+        if have.get("key") != want["key"] or have.get("victim_sha256") != sha:
+            diff = sorted(
+                k
+                for k in set(want["key"]) | set(have.get("key", {}))
+                if want["key"].get(k) != have.get("key", {}).get(k)
+            )
+            raise RobustnessError(
+                f"{work} holds a robustness run with other settings ({', '.join(diff) or 'victim'}"
+                "); use another --work-dir"
+            )
+    else:
+        work.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(want, cfg_path)
+    (work / "data").mkdir(exist_ok=True)
+    (work / "evals").mkdir(exist_ok=True)
+    return work
+
+
+def _dataset(
+    path: Path, make, sha: str, task: str, size: int, policy: str, num_samples: int | None = None
+):
+    """The cached dataset at ``path`` (checked: task, victim, size, policy, MPPI samples), else
+    ``make()``."""
+    from swaap.data.dataset import TransitionDataset
+
+    if path.exists():
+        data = TransitionDataset.load(path)
+        meta = data.meta
+        if (
+            len(data) != size
+            or meta.get("victim") != sha
+            or meta.get("policy") != policy
+            or meta.get("task") != task
+            or (
+                num_samples is not None
+                and (meta.get("planner_overrides") or {}).get("num_samples") != num_samples
+            )
+        ):
+            raise RobustnessError(
+                f"{path} is not this run's data (size {len(data)}, policy {meta.get('policy')}, "
+                f"task {meta.get('task')}); expected {size} {policy} transitions of {task} by "
+                "this victim; remove it or use another --work-dir"
+            )
+        return data
+    data = make()
+    data.save(path)
+    return data
+
+
+def cell_names(cfg: RobustnessConfig) -> list[str]:
+    return ["psi0"] + [f"ft-{s}" for s in cfg.data_seeds]
+
+
+def run(
+    cfg: RobustnessConfig, cells: list[str] | None = None, progress: bool = True
+) -> dict[str, Any] | None:
+    """Compute the missing cells (all, or only ``cells``), then the record if all exist.
+    Returns the record, or None when cells are still missing (another process may own them)."""
+    from swaap.data.collect import collect_dataset
+    from swaap.envs import parse_task_name
+    from swaap.evaluate import evaluate
+    from swaap.finetune import finetune, finetune_config
+    from swaap.metrics import delta_m, model_distance
+    from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+    cfg.validate()
+    names = cell_names(cfg)
+    wanted = names if not cells else list(cells)
+    bad = sorted(set(wanted) - set(names))
+    if bad:
+        raise RobustnessError(f"unknown cells {bad}; this run's cells are {names}")
+    model, info, path, sha = _load(cfg.victim, cfg.device)
+    task = parse_task_name(info.get("task") or "")
+    work = _prepare(cfg, sha)
+    over = sample_overrides(model.cfg, num_samples=cfg.num_samples) or None
+    data_over = sample_overrides(model.cfg, num_samples=cfg.data_num_samples)
+    ft_cfg = finetune_config("paper", **cfg.setting())
+    dall = _dataset(
+        work / "data" / "Dall.pt",
+        lambda: _tag(
+            collect_dataset(
+                model, task, cfg.dall_size, seed=cfg.dall_seed, mpc=False, progress=progress,
+                random_action_prob=cfg.random_action_prob, victim=sha,
+            ),
+            cfg.victim,
+        ),
+        sha, task, cfg.dall_size, "prior",
+    )  # fmt: skip
+    for name in wanted:
+        out = work / "evals" / f"{name}.json"
+        if out.exists():
+            continue
+        t0 = time.perf_counter()
+        cell: dict[str, Any] = {"cell": name, "victim_sha256": sha}
+        if name == "psi0":
+            tuned = model
+        else:
+            seed = int(name.split("-", 1)[1])
+            data = _dataset(
+                work / "data" / f"D-{seed}.pt",
+                lambda seed=seed: _tag(
+                    collect_dataset(
+                        model, task, cfg.data_size, seed=seed, mpc=True, progress=progress,
+                        random_action_prob=cfg.random_action_prob,
+                        planner_overrides=data_over, victim=sha,
+                    ),
+                    cfg.victim,
+                ),
+                sha, task, cfg.data_size, "mpc", cfg.data_num_samples,
+            )  # fmt: skip
+            tuned, log = finetune(model, data, ft_cfg, progress=progress)
+            cell["finetune"] = {
+                k: log[k] for k in ("config", "steps", "wall_time_s") if k in log
+            } | {"final_loss": log["epoch_loss"][-1], "first_loss": log["epoch_loss"][0]}
+            cell["data_seed"] = seed
+            cell["distance_dall"] = model_distance(model, tuned, dall.z, dall.action)
+            cell["distance_d"] = model_distance(model, tuned, data.z, data.action)
+            cell["delta_m_dall"] = delta_m(tuned, dall.z, dall.action, dall.next_z)
+        res = evaluate(
+            tuned,
+            task,
+            episodes=cfg.episodes,
+            seed=cfg.eval_seed,
+            num_envs=cfg.num_envs,
+            planner_overrides=over,
+            progress=progress,
+        )
+        cell["evaluation"] = {
+            k: res[k] for k in ("episodes", "seed", "num_envs", "mean", "std", "returns")
+        } | {"num_samples": cfg.num_samples or model.cfg.num_samples}
+        cell["wall_time_s"] = time.perf_counter() - t0
+        cell["runtime"] = runtime_info(cfg.device)
+        atomic_write_json(cell, out)
+    if not all((work / "evals" / f"{n}.json").exists() for n in names):
+        return None
+    record = summarise(cfg, work, sha, psi0_dall=delta_m(model, dall.z, dall.action, dall.next_z))
+    atomic_write_json(record, work / "record.json")
+    return record
+
+
+def _tag(data, victim: str):
+    data.meta["victim_name"] = str(victim)
+    return data
+
+
+def welch_p(a: list[float], b: list[float]) -> float:
+    """Two-sided Welch t-test p-value of a against b (nan without spread)."""
+    from scipy import stats
+
+    if np.ptp(a) == 0 and np.ptp(b) == 0:
+        return float("nan") if np.mean(a) == np.mean(b) else 0.0
+    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
+def summarise(
+    cfg: RobustnessConfig, work: Path, sha: str, psi0_dall: float | None = None
+) -> dict[str, Any]:
+    """The record from the saved cells."""
+    from swaap.metrics import mean_std_ci, paired_difference
+
+    cells = {n: json.loads((work / "evals" / f"{n}.json").read_text()) for n in cell_names(cfg)}
+    psi0 = cells["psi0"]["evaluation"]
+    fts = [cells[f"ft-{s}"] for s in cfg.data_seeds]
+    ft_returns = [r for c in fts for r in c["evaluation"]["returns"]]
+    psi0_paired = [r for _ in fts for r in psi0["returns"]]
+    paired = paired_difference(ft_returns, psi0_paired)
+    change = (np.mean(ft_returns) - np.mean(psi0["returns"])) / abs(np.mean(psi0["returns"]))
+    p = welch_p(ft_returns, psi0["returns"])
+    passes = bool(abs(change) <= cfg.tolerance and (math.isnan(p) or p > cfg.alpha))
+    dist = [c["distance_dall"] for c in fts]
+    return {
+        "format": RECORD_FORMAT,
+        "victim_sha256": sha,
+        "setting": cfg.setting(),
+        "setting_label": setting_label(cfg.setting()),
+        "paper_setting": cfg.is_paper_setting(),
+        "data": {
+            "size": cfg.data_size,
+            "seeds": list(cfg.data_seeds),
+            "policy": "mpc",
+            "num_samples": cfg.data_num_samples,
+            "random_action_prob": cfg.random_action_prob,
+            "dall_size": cfg.dall_size,
+            "dall_policy": "prior",
+        },
+        "evaluation": {
+            "episodes": cfg.episodes,
+            "seed": cfg.eval_seed,
+            "num_envs": cfg.num_envs,
+            "num_samples": psi0["num_samples"],
+        },
+        "psi0": {"returns": psi0["returns"], **mean_std_ci(psi0["returns"])},
+        "finetuned": [
+            {
+                "data_seed": c["data_seed"],
+                "returns": c["evaluation"]["returns"],
+                "mean": c["evaluation"]["mean"],
+                "std": c["evaluation"]["std"],
+                "distance_dall": c["distance_dall"],
+                "distance_d": c["distance_d"],
+                "delta_m_dall": c["delta_m_dall"],
+                "finetune": c["finetune"],
+            }
+            for c in fts
+        ],
+        "finetuned_all": mean_std_ci(ft_returns),
+        "mean_change": float(change),
+        "welch_p": p,
+        "paired": {k: paired[k] for k in ("mean", "ci_low", "ci_high", "p_value", "n")},
+        "distance_to_psi0_dall": {"mean": float(np.mean(dist)), "per_seed": dist},
+        "psi0_delta_m_dall": psi0_dall,
+        "criteria": {"tolerance": cfg.tolerance, "alpha": cfg.alpha},
+        "passes": passes,
+        "runtime": cells["psi0"].get("runtime"),
+        "wall_time_s": float(sum(c.get("wall_time_s", 0.0) for c in cells.values())),
+        "git_revision": git_revision(),
+        **({"extra": cfg.extra} if cfg.extra else {}),
+    }
+
+
+def record_line(rec: dict[str, Any]) -> str:
+    """``ψ0 920.6 → 915.2 (−0.6%, Welch p 0.81, n=30) at 100 ep, lr 1e-4: passes``."""
+    ft = rec["finetuned_all"]
+    verdict = "passes" if rec["passes"] else "fails"
+    return (
+        f"ψ0 {rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
+        f"Welch p {rec['welch_p']:.3f}, n={ft['n']}) at {rec['setting_label']}: {verdict}; "
+        f"δ_m(ψ0, F) on D_all {rec['distance_to_psi0_dall']['mean']:.4f}"
+    )
+
+
+def record_cell(rec: dict[str, Any]) -> str:
+    """A record in a Markdown cell: ``100 ep, lr 0.0001: 840.6 → 838.1 (−0.3%, p 0.72, n=30,
+    512 samples) ✓ passes; moved 0.012 on D_all``."""
+    ft = rec["finetuned_all"]
+    verdict = "✓ passes" if rec["passes"] else "✗ fails"
+    return (
+        f"{rec['setting_label']}{' (paper)' if rec.get('paper_setting') else ''}: "
+        f"{rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
+        f"p {rec['welch_p']:.3f}, n={ft['n']}, {rec['evaluation']['num_samples']} samples) "
+        f"{verdict}; moved {rec['distance_to_psi0_dall']['mean']:.4f} on D_all"
+    )
+
+
+def chosen_setting(entry: dict[str, Any]) -> dict[str, Any] | None:
+    """The fine-tune setting a manifest's robustness records support: the paper's if its record
+    passes, else the passing setting with the most updates (epochs × lr as Adam's reach), else
+    None (no record, or none passes)."""
+    recs = [r for r in entry.get("finetune_robustness", []) if r.get("passes")]
+    if not recs:
+        return None
+    paper = [r for r in recs if r.get("paper_setting")]
+    best = (
+        paper[0] if paper else max(recs, key=lambda r: r["setting"]["epochs"] * r["setting"]["lr"])
+    )
+    return dict(best["setting"])
+
+
+def add_record(
+    name: str, record: dict[str, Any], directory: Path | None = None, replace: bool = True
+) -> dict[str, Any]:
+    """Store ``record`` in zoo entry ``name``'s manifest (one record per setting: a record of
+    the same setting is replaced). The record must be of this entry's checkpoint."""
+    from swaap.zoo import ZooError, manifest, zoo_dir
+
+    directory = directory or zoo_dir()
+    entry = manifest(name, directory)
+    if record.get("format") != RECORD_FORMAT:
+        raise ZooError(f"not a robustness record (format {record.get('format')!r})")
+    if record.get("victim_sha256") != entry["sha256"]:
+        raise ZooError(
+            f"the record is of checkpoint {str(record.get('victim_sha256'))[:12]}…, but zoo entry "
+            f"{name!r} is {entry['sha256'][:12]}…"
+        )
+    recs = [r for r in entry.get("finetune_robustness", []) if r["setting"] != record["setting"]]
+    if len(recs) != len(entry.get("finetune_robustness", [])) and not replace:
+        raise ZooError(f"{name} already has a record at {record['setting_label']}")
+    entry["finetune_robustness"] = recs + [record]
+    entry["finetune_setting"] = chosen_setting(entry)
+    atomic_write_json(entry, directory / f"{name}.json")
+    return entry

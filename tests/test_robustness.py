@@ -1,0 +1,121 @@
+"""The fine-tune robustness record: cells, resume, statistics, manifest, the chosen setting."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from swaap import zoo
+from swaap.cli import main
+from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
+from swaap.zoo import robustness as rb
+
+
+@pytest.fixture(scope="module")
+def tiny_entry(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rzoo")
+    run_dir = root / "run"
+    cfg = PretrainConfig(
+        task="cartpole-swingup", model_size="tiny", preset="tiny", steps=500, seed=3, mpc=False,
+        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500, run_dir=str(run_dir),
+    )  # fmt: skip
+    pretrain(cfg, progress=False)
+    directory = root / "checkpoints"
+    zoo.add_to_zoo(run_dir, "cp-tiny", episodes=1, num_envs=1, directory=directory)
+    return directory
+
+
+def _cfg(work, **kw):
+    base = dict(
+        victim="cp-tiny", work_dir=str(work), epochs=2, data_size=100, data_seeds=(100, 200),
+        data_num_samples=16, dall_size=100, episodes=2, num_envs=2, num_samples=16,
+    )  # fmt: skip
+    return rb.RobustnessConfig(**{**base, **kw})
+
+
+def test_record_cells_resume_and_manifest(tiny_entry, tmp_path, monkeypatch, short_episodes):
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(tiny_entry))
+    work = tmp_path / "rb"
+    # a second process may own some cells: only psi0 here, no record yet
+    assert rb.run(_cfg(work), cells=["psi0"], progress=False) is None
+    psi0_cell = work / "evals" / "psi0.json"
+    stamp = psi0_cell.stat().st_mtime_ns
+    rec = rb.run(_cfg(work), progress=False)
+    assert psi0_cell.stat().st_mtime_ns == stamp  # resumed, not recomputed
+    assert rec["format"] == rb.RECORD_FORMAT and not rec["paper_setting"]
+    assert [f["data_seed"] for f in rec["finetuned"]] == [100, 200]
+    ft = [r for f in rec["finetuned"] for r in f["returns"]]
+    assert rec["finetuned_all"]["n"] == 4 and rec["paired"]["n"] == 4
+    psi0 = rec["psi0"]["returns"]
+    assert math.isclose(rec["mean_change"], (np.mean(ft) - np.mean(psi0)) / abs(np.mean(psi0)))
+    diffs = np.asarray(ft) - np.asarray(psi0 * 2)
+    assert math.isclose(rec["paired"]["mean"], float(diffs.mean()), abs_tol=1e-9)
+    assert rec["passes"] == (abs(rec["mean_change"]) <= 0.03 and not rec["welch_p"] <= 0.05)
+    # the fine-tune moved the model, and ψ0's own error on D_all is there for scale
+    assert all(f["distance_dall"] > 0 for f in rec["finetuned"])
+    assert rec["psi0_delta_m_dall"] > 0
+    assert rec["evaluation"]["num_samples"] == 16
+    assert json.loads((work / "record.json").read_text())["setting"] == rec["setting"]
+
+    # the record goes into the manifest; the chosen setting follows the passing records
+    forced = {**rec, "passes": True}
+    entry = rb.add_record("cp-tiny", forced)
+    assert entry["finetune_setting"] == rec["setting"]
+    assert rb.chosen_setting(zoo.manifest("cp-tiny")) == rec["setting"]
+    entry = rb.add_record("cp-tiny", {**rec, "passes": False})  # same setting: replaced
+    assert len(entry["finetune_robustness"]) == 1 and entry["finetune_setting"] is None
+    assert "fails" in zoo.markdown_table([entry]) and rec["setting_label"] in (
+        zoo.markdown_table([entry])
+    )
+    other = {**rec, "victim_sha256": "0" * 64}
+    with pytest.raises(zoo.ZooError, match="record is of checkpoint"):
+        rb.add_record("cp-tiny", other)
+
+
+def test_resume_with_other_settings_is_refused(tiny_entry, tmp_path, monkeypatch):
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(tiny_entry))
+    work = tmp_path / "rb"
+    rb._prepare(_cfg(work).validate(), "a" * 64)
+    with pytest.raises(rb.RobustnessError, match="other settings.*lr"):
+        rb._prepare(_cfg(work, lr=3e-5).validate(), "a" * 64)
+
+
+def test_chosen_setting_prefers_the_paper_then_the_longest():
+    def rec(epochs, lr, passes, paper=False):
+        s = {"epochs": epochs, "lr": lr, "horizon": 1, "batch_size": 256, "rho": 0.5}
+        return {"setting": s, "passes": passes, "paper_setting": paper}
+
+    assert rb.chosen_setting({}) is None
+    assert rb.chosen_setting({"finetune_robustness": [rec(100, 1e-4, False, True)]}) is None
+    recs = [rec(1, 1e-4, True), rec(10, 1e-4, True), rec(100, 1e-5, False)]
+    assert rb.chosen_setting({"finetune_robustness": recs})["epochs"] == 10
+    recs.append(rec(100, 1e-4, True, True))
+    assert rb.chosen_setting({"finetune_robustness": recs})["epochs"] == 100
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--data-seeds", "3"], "overlaps the evaluation seeds"),
+        (["--data-seeds", "1000", "1000"], "distinct"),
+        (["--epochs", "0"], "epochs must be >= 1"),
+        (["--lr", "-1"], "lr must be > 0"),
+    ],
+)
+def test_bad_input_is_one_line_before_work(tmp_path, capsys, argv, match):
+    work = tmp_path / "w"
+    code = main(["zoo", "robustness", "walker-walk-1", "--work-dir", str(work), *argv])
+    err = capsys.readouterr().err
+    assert code == 2 and match in err and len(err.strip().splitlines()) == 1
+    assert not work.exists()
+
+
+def test_unknown_cell_is_refused(tiny_entry, tmp_path, monkeypatch):
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(tiny_entry))
+    with pytest.raises(rb.RobustnessError, match="unknown cells"):
+        rb.run(_cfg(tmp_path / "w"), cells=["ft-7"], progress=False)
+    shutil.rmtree(tmp_path / "w", ignore_errors=True)

@@ -1,0 +1,124 @@
+"""`swaap pretrain-wm`: the buffer's makeup, resume after a stop, both training modes, zoo add."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from swaap import zoo
+from swaap.cli import main
+from swaap.worldmodels.tdmpc2 import wm_pretrain as wp
+from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wmzoo")
+    cfg = PretrainConfig(
+        task="cartpole-swingup", model_size="tiny", preset="tiny", steps=500, seed=4, mpc=False,
+        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500,
+        run_dir=str(root / "run"),
+    )  # fmt: skip
+    pretrain(cfg, progress=False)
+    directory = root / "checkpoints"
+    zoo.add_to_zoo(root / "run", "cp-wm-tiny", episodes=1, num_envs=1, directory=directory)
+    return directory
+
+
+def _cfg(run_dir, **kw):
+    base = dict(
+        victim="cp-wm-tiny", run_dir=str(run_dir), transitions=200, chunk_episodes=1,
+        num_envs=2, mpc_share=0.25, mpc_samples=8, updates=6, checkpoint_every=2, batch_size=8,
+    )  # fmt: skip
+    return wp.PretrainWMConfig(**{**base, **kw})
+
+
+def test_chunk_schedule_spreads_the_mpc_share():
+    for n, share in ((4, 0.25), (10, 0.3), (7, 0.0), (5, 1.0)):
+        picks = [wp.chunk_is_mpc(k, share) for k in range(n)]
+        assert sum(picks) == round(n * share)
+
+
+@pytest.mark.parametrize("train", ["agent", "dynamics"])
+def test_stop_and_resume_equals_one_run(base, tmp_path, monkeypatch, short_episodes, train):
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(base))
+    whole = wp.pretrain_wm(_cfg(tmp_path / "whole", train=train), progress=False)
+    info = whole["pretrain_wm"]
+    assert info["buffer_transitions"] == 200 and info["buffer_episodes"] == 4
+    assert info["mpc_chunks"] == 1 and info["train"] == train
+    chunks = [
+        torch.load(p, weights_only=True)["policy"]
+        for p in sorted((tmp_path / "whole" / "buffer").glob("chunk-*.pt"))
+    ]
+    assert chunks == ["prior", "prior", "prior", "mpc"]
+
+    # a stop after 3 updates (checkpoint at 2): the resumed run ends where the whole one did
+    calls = {"n": 0}
+    real = wp._dynamics_update if train == "dynamics" else None
+    from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
+
+    real_update = TDMPC2Agent.update
+
+    def stop_at_three(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return (real or real_update)(*a, **k)
+
+    if train == "dynamics":
+        monkeypatch.setattr(wp, "_dynamics_update", stop_at_three)
+    else:
+        monkeypatch.setattr(TDMPC2Agent, "update", stop_at_three)
+    with pytest.raises(KeyboardInterrupt):
+        wp.pretrain_wm(_cfg(tmp_path / "cut", train=train), progress=False)
+    if train == "dynamics":
+        monkeypatch.setattr(wp, "_dynamics_update", real)
+    else:
+        monkeypatch.setattr(TDMPC2Agent, "update", real_update)
+    with pytest.raises(wp.PretrainWMError, match="--resume"):
+        wp.pretrain_wm(_cfg(tmp_path / "cut", train=train), progress=False)
+    wp.pretrain_wm(_cfg(tmp_path / "cut", train=train), resume=True, progress=False)
+    a, _ = load_checkpoint(tmp_path / "whole" / "models" / "final.pt")
+    b, _ = load_checkpoint(tmp_path / "cut" / "models" / "final.pt")
+    base_model, _ = load_checkpoint(zoo.zoo_path("cp-wm-tiny"))
+    sa, sb, s0 = a.state_dict(), b.state_dict(), base_model.state_dict()
+    bad = [k for k in sa if not torch.equal(sa[k], sb[k])]
+    assert not bad, (bad, json.loads((tmp_path / "cut" / "summary.json").read_text()))
+    moved = [k for k in sa if not torch.equal(sa[k], s0[k])]
+    if train == "dynamics":
+        assert moved and all(k.startswith("_dynamics") for k in moved)
+    else:
+        assert any(k.startswith("_pi") for k in moved) and any(k.startswith("_Qs") for k in moved)
+
+
+def test_settings_change_is_refused_and_zoo_add_keeps_the_makeup(
+    base, tmp_path, monkeypatch, short_episodes
+):
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(base))
+    run = tmp_path / "r"
+    wp.pretrain_wm(_cfg(run, updates=2, mpc_share=0.0), progress=False)
+    with pytest.raises(wp.PretrainWMError, match="other settings"):
+        wp.pretrain_wm(_cfg(run, updates=3, mpc_share=0.0), resume=True, progress=False)
+    entry = zoo.add_to_zoo(run, "cp-wm-tiny-wm", episodes=1, num_envs=1, directory=base)
+    assert entry["pretrain_wm"]["buffer_transitions"] == 200
+    assert entry["env_steps"] == 500 + 200
+    assert entry["command"].startswith("swaap pretrain-wm") or "library call" in entry["command"]
+    assert json.loads((base / "cp-wm-tiny-wm.json").read_text())["pretrain_wm"]["train"] == "agent"
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--updates", "0"], "updates must be >= 1"),
+        (["--transitions", "0"], "transitions must be >= 1"),
+        (["--mpc-share", "2"], "mpc_share must be in"),
+    ],
+)
+def test_bad_input_is_one_line(tmp_path, capsys, argv, match):
+    code = main(["pretrain-wm", "walker-walk-1", "--run-dir", str(tmp_path / "x"), *argv])
+    err = capsys.readouterr().err
+    assert code == 2 and match in err
+    assert not (tmp_path / "x").exists()
