@@ -71,6 +71,12 @@ def test_record_cells_resume_and_manifest(tiny_entry, tmp_path, monkeypatch, sho
     assert "fails" in zoo.markdown_table([entry]) and rec["setting_label"] in (
         zoo.markdown_table([entry])
     )
+    # another setting reuses D and ψ0's evaluation; other data settings cannot
+    copied = rb.reuse_from(_cfg(tmp_path / "rb2", epochs=1), work)
+    assert "evals/psi0.json" in copied and "data/D-100.pt" in copied
+    assert (tmp_path / "rb2" / "evals" / "psi0.json").read_bytes() == psi0_cell.read_bytes()
+    with pytest.raises(rb.RobustnessError, match="other data or evaluations.*data_size"):
+        rb.reuse_from(_cfg(tmp_path / "rb3", data_size=50), work)
     other = {**rec, "victim_sha256": "0" * 64}
     with pytest.raises(zoo.ZooError, match="record is of checkpoint"):
         rb.add_record("cp-tiny", other)
@@ -119,3 +125,30 @@ def test_unknown_cell_is_refused(tiny_entry, tmp_path, monkeypatch):
     with pytest.raises(rb.RobustnessError, match="unknown cells"):
         rb.run(_cfg(tmp_path / "w"), cells=["ft-7"], progress=False)
     shutil.rmtree(tmp_path / "w", ignore_errors=True)
+
+
+def test_cpu_experiments_take_the_victims_setting(tiny_entry, tmp_path, monkeypatch):
+    from swaap.finetune import FinetuneSettingWarning
+    from swaap.runner.config import experiment_config
+
+    directory = tmp_path / "z"
+    shutil.copytree(tiny_entry, directory)
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(directory))
+    # no record (a v1 victim): the cpu preset's one epoch, with a warning that says why
+    with pytest.warns(FinetuneSettingWarning, match="no clean fine-tune robustness record"):
+        cfg = experiment_config("cpu", {"victim": "cp-tiny"})
+    assert cfg.finetune.epochs == 1
+    entry = zoo.manifest("cp-tiny", directory)
+    setting = {"epochs": 100, "lr": 1e-4, "horizon": 1, "batch_size": 256, "rho": 0.5}
+    rec = {"setting": setting, "passes": True, "paper_setting": True}
+    entry["finetune_robustness"] = [rec]
+    entry["finetune_setting"] = rb.chosen_setting(entry)
+    (directory / "cp-tiny.json").write_text(json.dumps(entry))
+    cfg = experiment_config("cpu", {"victim": "cp-tiny"})
+    assert (cfg.finetune.epochs, cfg.finetune.lr) == (100, 1e-4)
+    # a field set explicitly wins over the record; the paper preset ignores records
+    cfg = experiment_config("cpu", {"victim": "cp-tiny", "finetune": {"epochs": 7}})
+    assert cfg.finetune.epochs == 7
+    cfg = experiment_config("cpu", {"victim": "cp-tiny"}, ["finetune.epochs=5"])
+    assert cfg.finetune.epochs == 5
+    assert experiment_config("paper", {"victim": "cp-tiny"}).finetune.from_victim is False

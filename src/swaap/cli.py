@@ -321,6 +321,10 @@ def _add_zoo_robustness(zsub) -> None:
         "processes share one run",
     )  # fmt: skip
     pr.add_argument(
+        "--reuse", default=None, help="another setting's work dir of the same victim, data and "
+        "evaluations: its D files and psi0 evaluation are copied, not recomputed",
+    )  # fmt: skip
+    pr.add_argument(
         "--write", action="store_true", help="store the finished record in the zoo manifest"
     )
     pr.add_argument("--device", default="cpu", help="torch device")
@@ -350,6 +354,9 @@ def cmd_zoo_robustness(args: argparse.Namespace) -> int:
     ).validate()
     if args.write:
         zoo.manifest(args.victim)  # a zoo entry, before any work
+    if args.reuse:
+        copied = rb.reuse_from(cfg, args.reuse)
+        print(f"reused from {args.reuse}: {', '.join(copied) or 'nothing new'}")
     rec = rb.run(cfg, cells=args.cells)
     if rec is None:
         print(f"cells still missing in {args.work_dir}; run again to finish")
@@ -396,13 +403,23 @@ def cmd_zoo(args: argparse.Namespace) -> int:
     if not entries:
         print(f"the zoo is empty ({zoo.zoo_dir()})")
         return 0
-    print(f"{'name':<24} {'task':<18} {'size':>4} {'steps':>7} {'return':>15}  file")
+    print(
+        f"{'name':<24} {'task':<18} {'size':>4} {'steps':>7} {'return':>15}  "
+        f"{'fine-tune setting':<22} file"
+    )
     for m in entries:
         ev = m["evaluation"]
         ret = f"{ev['mean']:.1f} ± {ev['std']:.1f}"
+        ft = m.get("finetune_setting")
+        if ft:
+            from swaap.zoo.robustness import setting_label
+
+            ft_label = setting_label(ft)
+        else:
+            ft_label = "none passes" if m.get("finetune_robustness") else "no record"
         print(
             f"{m['name']:<24} {m['task']:<18} {m['model_size']:>4} {m['env_steps']:>7} "
-            f"{ret:>15}  {m['file']}"
+            f"{ret:>15}  {ft_label:<22} {m['file']}"
         )
     return 0
 

@@ -216,6 +216,46 @@ def _dataset(
     return data
 
 
+def reuse_from(cfg: RobustnessConfig, other: str | Path) -> list[str]:
+    """Copy what does not depend on the fine-tune setting (the data files and ψ0's evaluation)
+    from another robustness run of the same victim, data and evaluation protocol into
+    ``cfg.work_dir``, so a search over settings measures ψ0 and collects D once. Returns the
+    copied files; refuses a run whose data or evaluation settings differ."""
+    import shutil
+
+    other = Path(other)
+    have = (
+        json.loads((other / "config.json").read_text())
+        if (other / "config.json").exists()
+        else None
+    )
+    if have is None:
+        raise RobustnessError(f"{other} is not a robustness run (no config.json)")
+    want = cfg.key()
+    differ = sorted(
+        k for k in want if k not in SETTING_FIELDS and have.get("key", {}).get(k) != want[k]
+    )
+    if differ:
+        raise RobustnessError(
+            f"{other} measured other data or evaluations ({', '.join(differ)}); it cannot be reused"
+        )
+    _, _, _, sha = _load(cfg.victim, cfg.device)
+    if have.get("victim_sha256") != sha:
+        raise RobustnessError(f"{other} is a run of another checkpoint")
+    work = _prepare(cfg, sha)
+    copied = []
+    for rel in ["evals/psi0.json"] + [
+        str(p.relative_to(other)) for p in sorted((other / "data").glob("*.pt*"))
+    ]:
+        src, dst = other / rel, work / rel
+        if src.exists() and not dst.exists():
+            tmp = dst.with_name(dst.name + ".tmp")
+            shutil.copyfile(src, tmp)
+            tmp.replace(dst)
+            copied.append(rel)
+    return copied
+
+
 def cell_names(cfg: RobustnessConfig) -> list[str]:
     return ["psi0"] + [f"ft-{s}" for s in cfg.data_seeds]
 
