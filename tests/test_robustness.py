@@ -75,6 +75,9 @@ def test_record_cells_resume_and_manifest(tiny_entry, tmp_path, monkeypatch, sho
     copied = rb.reuse_from(_cfg(tmp_path / "rb2", epochs=1), work)
     assert "evals/psi0.json" in copied and "data/D-100.pt" in copied
     assert (tmp_path / "rb2" / "evals" / "psi0.json").read_bytes() == psi0_cell.read_bytes()
+    # the same setting on more data seeds: the finished fine-tune cells come along
+    copied = rb.reuse_from(_cfg(tmp_path / "rb4", data_seeds=(100, 200, 300)), work)
+    assert {"evals/ft-100.json", "evals/ft-200.json"} <= set(copied)
     with pytest.raises(rb.RobustnessError, match="other data or evaluations.*data_size"):
         rb.reuse_from(_cfg(tmp_path / "rb3", data_size=50), work)
     other = {**rec, "victim_sha256": "0" * 64}

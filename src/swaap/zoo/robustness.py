@@ -219,8 +219,9 @@ def _dataset(
 def reuse_from(cfg: RobustnessConfig, other: str | Path) -> list[str]:
     """Copy what does not depend on the fine-tune setting (the data files and ψ0's evaluation)
     from another robustness run of the same victim, data and evaluation protocol into
-    ``cfg.work_dir``, so a search over settings measures ψ0 and collects D once. Returns the
-    copied files; refuses a run whose data or evaluation settings differ."""
+    ``cfg.work_dir``, so a search over settings measures ψ0 and collects D once; at the same
+    setting (a screen on fewer data seeds) its fine-tune cells too. Returns the copied files;
+    refuses a run whose data or evaluation settings differ."""
     import shutil
 
     other = Path(other)
@@ -233,7 +234,9 @@ def reuse_from(cfg: RobustnessConfig, other: str | Path) -> list[str]:
         raise RobustnessError(f"{other} is not a robustness run (no config.json)")
     want = cfg.key()
     differ = sorted(
-        k for k in want if k not in SETTING_FIELDS and have.get("key", {}).get(k) != want[k]
+        k
+        for k in want
+        if k not in (*SETTING_FIELDS, "data_seeds") and have.get("key", {}).get(k) != want[k]
     )
     if differ:
         raise RobustnessError(
@@ -244,9 +247,13 @@ def reuse_from(cfg: RobustnessConfig, other: str | Path) -> list[str]:
         raise RobustnessError(f"{other} is a run of another checkpoint")
     work = _prepare(cfg, sha)
     copied = []
-    for rel in ["evals/psi0.json"] + [
+    rels = ["evals/psi0.json"] + [
         str(p.relative_to(other)) for p in sorted((other / "data").glob("*.pt*"))
-    ]:
+    ]
+    if all(have["key"].get(k) == want[k] for k in SETTING_FIELDS):
+        # the same setting (e.g. a 1-seed screen grown to 3 seeds): its fine-tune cells too
+        rels += [f"evals/ft-{s}.json" for s in cfg.data_seeds]
+    for rel in rels:
         src, dst = other / rel, work / rel
         if src.exists() and not dst.exists():
             tmp = dst.with_name(dst.name + ".tmp")
