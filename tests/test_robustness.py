@@ -5,6 +5,9 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +16,8 @@ from swaap import zoo
 from swaap.cli import main
 from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
 from swaap.zoo import robustness as rb
+
+TABLE = Path(__file__).resolve().parents[1] / "scripts" / "robustness_table.py"
 
 
 @pytest.fixture(scope="module")
@@ -60,6 +65,12 @@ def test_record_cells_resume_and_manifest(tiny_entry, tmp_path, monkeypatch, sho
     assert rec["psi0_delta_m_dall"] > 0
     assert rec["evaluation"]["num_samples"] == 16
     assert json.loads((work / "record.json").read_text())["setting"] == rec["setting"]
+    table = subprocess.run(
+        [sys.executable, str(TABLE), str(work / "record.json")],
+        check=True, capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    row = table.strip().splitlines()[-1]
+    assert row.startswith("| rb | 2 ep, lr 0.0001 | 16 |") and f"{rec['mean_change']:+.1%}" in row
 
     # the record goes into the manifest; the chosen setting follows the passing records
     forced = {**rec, "passes": True}

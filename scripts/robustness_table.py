@@ -1,0 +1,63 @@
+"""A Markdown table of fine-tune robustness records (``swaap zoo robustness`` record.json files).
+
+    python scripts/robustness_table.py docs/results/finetune-robustness/*/record.json \
+        --out docs/results/finetune-robustness/table.md
+
+One row per record: the victim, the setting, ψ0's and the fine-tuned return (mean ± std over the
+episodes), the mean change, Welch's p, the paired difference with its 95% CI, how far the
+fine-tune moved the model on D_all next to ψ0's own error there, and the verdict.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from swaap.utils.io import atomic_write_text
+from swaap.zoo.robustness import RECORD_FORMAT
+
+
+def row(name: str, rec: dict) -> str:
+    ft, psi0, pd = rec["finetuned_all"], rec["psi0"], rec["paired"]
+    per_seed = ", ".join(f"{f['mean']:.1f}" for f in rec["finetuned"])
+    dist = rec["distance_to_psi0_dall"]["mean"]
+    scale = rec.get("psi0_delta_m_dall")
+    rt = rec.get("runtime") or {}
+    cpu_name = f"{rt.get('cpu_model', '?')} ({rt.get('cpu_id', '?')}), {rt.get('threads', '?')} thr"
+    return (
+        f"| {name} | {rec['setting_label']}{' (paper)' if rec['paper_setting'] else ''} "
+        f"| {rec['evaluation']['num_samples']} | {psi0['mean']:.1f} ± {psi0['std']:.1f} "
+        f"(n={psi0['n']}) | {ft['mean']:.1f} ± {ft['std']:.1f} (n={ft['n']}; per D: {per_seed}) "
+        f"| {rec['mean_change']:+.1%} | {rec['welch_p']:.3f} "
+        f"| {pd['mean']:+.1f} [{pd['ci_low']:+.1f}, {pd['ci_high']:+.1f}] "
+        f"| {dist:.4f} ({'' if scale is None else f'{dist / scale:.0%} of ψ0 δ_m {scale:.4f}'}) "
+        f"| {'✓' if rec['passes'] else '✗'} | {cpu_name} |"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("records", nargs="+", help="record.json files")
+    ap.add_argument("--out", default=None, help="write the table here (else print)")
+    args = ap.parse_args(argv)
+    lines = [
+        "| victim (run) | setting | plan samples | ψ0 return | F(ψ0, D) return | change "
+        "| Welch p | paired F − ψ0 [95% CI] | δ_m(ψ0, F) on D_all | passes (±3%, p > 0.05) "
+        "| CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for path in args.records:
+        rec = json.loads(Path(path).read_text())
+        if rec.get("format") != RECORD_FORMAT:
+            raise SystemExit(f"error: {path} is not a robustness record")
+        lines.append(row(Path(path).parent.name, rec))
+    text = "\n".join(lines) + "\n"
+    if args.out:
+        atomic_write_text(text, args.out)
+    print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
