@@ -27,4 +27,6 @@ stage2:
 evaluation:
   episodes: 3
   plan_samples: 128  # at 64 the clean return is ~817 and SWAAP shows no effect (docs/results/demo/finetune-epochs-probe-cartpole.jsonl)
-# fine-tuning (victim and defenses): the cpu preset's one epoch (see swaap.finetune)
+# fine-tuning (victim and defenses): the cpu preset's `finetune: victim`, i.e. the setting of the
+# victim's passing fine-tune robustness record in its manifest (`swaap zoo --markdown`), else one
+# epoch with a warning (see swaap.finetune.resolve_for_victim)
