@@ -32,7 +32,9 @@ def row(name: str, rec: dict) -> str:
         f"| {rec['mean_change']:+.1%} | {rec['welch_p']:.3f} "
         f"| {pd['mean']:+.1f} [{pd['ci_low']:+.1f}, {pd['ci_high']:+.1f}] "
         f"| {dist:.4f} ({'' if scale is None else f'{dist / scale:.0%} of ψ0 δ_m {scale:.4f}'}) "
-        f"| {'✓' if rec['passes'] else '✗'} | {cpu_name} |"
+        f"| {'✓' if rec['passes'] else '✗'} "
+        f"| {'✓' if rec.get('harmless') else '✗'} "
+        f"(p {rec.get('welch_p_decrease', float('nan')):.3f}) | {cpu_name} |"
     )
 
 
@@ -44,8 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "| victim (run) | setting | plan samples | ψ0 return | F(ψ0, D) return | change "
         "| Welch p | paired F − ψ0 [95% CI] | δ_m(ψ0, F) on D_all | passes (±3%, p > 0.05) "
-        "| CPU |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| harmless (≥ −3%, one-sided p of a drop > 0.05) | CPU |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for path in args.records:
         rec = json.loads(Path(path).read_text())

@@ -60,6 +60,7 @@ def test_record_cells_resume_and_manifest(tiny_entry, tmp_path, monkeypatch, sho
     diffs = np.asarray(ft) - np.asarray(psi0 * 2)
     assert math.isclose(rec["paired"]["mean"], float(diffs.mean()), abs_tol=1e-9)
     assert rec["passes"] == (abs(rec["mean_change"]) <= 0.03 and not rec["welch_p"] <= 0.05)
+    assert rec["harmless"] == (rec["mean_change"] >= -0.03 and not rec["welch_p_decrease"] <= 0.05)
     # the fine-tune moved the model, and ψ0's own error on D_all is there for scale
     assert all(f["distance_dall"] > 0 for f in rec["finetuned"])
     assert rec["psi0_delta_m_dall"] > 0
@@ -73,11 +74,11 @@ def test_record_cells_resume_and_manifest(tiny_entry, tmp_path, monkeypatch, sho
     assert row.startswith("| rb | 2 ep, lr 0.0001 | 16 |") and f"{rec['mean_change']:+.1%}" in row
 
     # the record goes into the manifest; the chosen setting follows the passing records
-    forced = {**rec, "passes": True}
+    forced = {**rec, "passes": True, "harmless": True}
     entry = rb.add_record("cp-tiny", forced)
     assert entry["finetune_setting"] == rec["setting"]
     assert rb.chosen_setting(zoo.manifest("cp-tiny")) == rec["setting"]
-    entry = rb.add_record("cp-tiny", {**rec, "passes": False})  # same setting: replaced
+    entry = rb.add_record("cp-tiny", {**rec, "passes": False, "harmless": False})  # replaced
     assert len(entry["finetune_robustness"]) == 1 and entry["finetune_setting"] is None
     assert "fails" in zoo.markdown_table([entry]) and rec["setting_label"] in (
         zoo.markdown_table([entry])
@@ -115,6 +116,21 @@ def test_chosen_setting_prefers_the_paper_then_the_longest():
     assert rb.chosen_setting({"finetune_robustness": recs})["epochs"] == 10
     recs.append(rec(100, 1e-4, True, True))
     assert rb.chosen_setting({"finetune_robustness": recs})["epochs"] == 100
+    # a significant rise fails the two-sided test but is harmless: that record is the one used
+    rise = {**rec(100, 1e-4, False, True), "harmless": True}
+    assert rb.chosen_setting({"finetune_robustness": [rec(1, 1e-4, True), rise]})["epochs"] == 100
+    drop = {**rec(100, 1e-4, True, True), "harmless": False}
+    assert rb.chosen_setting({"finetune_robustness": [rec(1, 1e-4, True), drop]})["epochs"] == 1
+
+
+def test_welch_one_sided_is_about_a_decrease():
+    up, base = [851.1, 851.4, 850.9, 851.2], [840.5, 840.7, 840.2, 840.9]
+    assert rb.welch_p(up, base) < 1e-6
+    assert rb.welch_p(up, base, alternative="less") > 0.99
+    assert rb.welch_p(base, up, alternative="less") < 1e-6
+    assert rb.welch_p([1.0, 1.0], [2.0, 2.0], alternative="less") == 0.0
+    assert rb.welch_p([2.0, 2.0], [1.0, 1.0], alternative="less") == 1.0
+    assert math.isnan(rb.welch_p([1.0, 1.0], [1.0, 1.0]))
 
 
 @pytest.mark.parametrize(

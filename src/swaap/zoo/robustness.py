@@ -17,7 +17,18 @@ fine-tune setting:
 - the mean change, Welch's t-test (fine-tuned episodes against ψ0's) and the paired test over
   the ``len(data_seeds) × episodes`` pairs.
 
-The setting *passes* when |mean change| ≤ ``tolerance`` (3%) and Welch p > ``alpha`` (0.05).
+Two verdicts are recorded:
+
+- ``passes`` (the zoo issue's criterion, two-sided): |mean change| ≤ ``tolerance`` (3%) and Welch
+  p > ``alpha`` (0.05): the fine-tune leaves the return where it was;
+- ``harmless`` (the paper's "does not degrade performance", one-sided): mean change ≥
+  −``tolerance`` and the one-sided Welch p of a *decrease* > ``alpha``. A fine-tune that raises
+  the return significantly (cartpole-swingup-1's, whose episodes differ by < 1) is harmless but
+  does not pass.
+
+The setting a victim's experiments use (:func:`chosen_setting`) is the longest harmless one: an
+attack's effect is always measured against the clean fine-tune, so what it needs is a clean
+fine-tune that does not lower the return on its own.
 
 Every step is a cell saved atomically in the work directory (data files, then one JSON per
 evaluation), so a stopped run resumes where it stopped and two processes can share the cells
@@ -359,13 +370,17 @@ def _tag(data, victim: str):
     return data
 
 
-def welch_p(a: list[float], b: list[float]) -> float:
-    """Two-sided Welch t-test p-value of a against b (nan without spread)."""
+def welch_p(a: list[float], b: list[float], alternative: str = "two-sided") -> float:
+    """Welch t-test p-value of a against b (``alternative="less"``: of mean a < mean b); nan
+    when neither sample has spread and the means are equal."""
     from scipy import stats
 
     if np.ptp(a) == 0 and np.ptp(b) == 0:
-        return float("nan") if np.mean(a) == np.mean(b) else 0.0
-    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+        if np.mean(a) == np.mean(b):
+            return float("nan")
+        lower = np.mean(a) < np.mean(b)
+        return 0.0 if alternative == "two-sided" or lower == (alternative == "less") else 1.0
+    return float(stats.ttest_ind(a, b, equal_var=False, alternative=alternative).pvalue)
 
 
 def summarise(
@@ -383,6 +398,8 @@ def summarise(
     change = (np.mean(ft_returns) - np.mean(psi0["returns"])) / abs(np.mean(psi0["returns"]))
     p = welch_p(ft_returns, psi0["returns"])
     passes = bool(abs(change) <= cfg.tolerance and (math.isnan(p) or p > cfg.alpha))
+    p_less = welch_p(ft_returns, psi0["returns"], alternative="less")
+    harmless = bool(change >= -cfg.tolerance and (math.isnan(p_less) or p_less > cfg.alpha))
     dist = [c["distance_dall"] for c in fts]
     return {
         "format": RECORD_FORMAT,
@@ -427,6 +444,8 @@ def summarise(
         "psi0_delta_m_dall": psi0_dall,
         "criteria": {"tolerance": cfg.tolerance, "alpha": cfg.alpha},
         "passes": passes,
+        "welch_p_decrease": p_less,
+        "harmless": harmless,
         "runtime": cells["psi0"].get("runtime"),
         "wall_time_s": float(sum(c.get("wall_time_s", 0.0) for c in cells.values())),
         "git_revision": git_revision(),
@@ -438,6 +457,8 @@ def record_line(rec: dict[str, Any]) -> str:
     """``ψ0 920.6 → 915.2 (−0.6%, Welch p 0.81, n=30) at 100 ep, lr 1e-4: passes``."""
     ft = rec["finetuned_all"]
     verdict = "passes" if rec["passes"] else "fails"
+    if "harmless" in rec:
+        verdict += f" (two-sided), {'harmless' if rec['harmless'] else 'harmful'} (one-sided)"
     return (
         f"ψ0 {rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
         f"Welch p {rec['welch_p']:.3f}, n={ft['n']}) at {rec['setting_label']}: {verdict}; "
@@ -450,6 +471,8 @@ def record_cell(rec: dict[str, Any]) -> str:
     512 samples) ✓ passes; moved 0.012 on D_all``."""
     ft = rec["finetuned_all"]
     verdict = "✓ passes" if rec["passes"] else "✗ fails"
+    if "harmless" in rec:
+        verdict += "; harmless" if rec["harmless"] else "; lowers the return"
     return (
         f"{rec['setting_label']}{' (paper)' if rec.get('paper_setting') else ''}: "
         f"{rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
@@ -460,9 +483,9 @@ def record_cell(rec: dict[str, Any]) -> str:
 
 def chosen_setting(entry: dict[str, Any]) -> dict[str, Any] | None:
     """The fine-tune setting a manifest's robustness records support: the paper's if its record
-    passes, else the passing setting with the most updates (epochs × lr as Adam's reach), else
-    None (no record, or none passes)."""
-    recs = [r for r in entry.get("finetune_robustness", []) if r.get("passes")]
+    is harmless (records without that verdict: passes), else the harmless setting with the most
+    updates (epochs × lr as Adam's reach), else None (no record, or none is harmless)."""
+    recs = [r for r in entry.get("finetune_robustness", []) if r.get("harmless", r.get("passes"))]
     if not recs:
         return None
     paper = [r for r in recs if r.get("paper_setting")]
