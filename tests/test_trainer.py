@@ -39,14 +39,47 @@ def full_run(tmp_path_factory):
     return run_dir, summary
 
 
+@torch.no_grad()
+def _losses_on_buffer(run_dir, model):
+    from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
+    from swaap.worldmodels.tdmpc2.config import TDMPC2Config
+    from swaap.worldmodels.tdmpc2.model import TDMPC2Model
+
+    state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
+    cfg = TDMPC2Config.from_dict(state["agent_config"])
+    buf = state["buffer"]
+    buffer = EpisodeBuffer(
+        10**6, cfg.obs_dim, cfg.action_dim, episode_length=buf["obs"].shape[1] - 1
+    )
+    buffer.load_state_dict(buf)
+    obs, action, reward, _ = buffer.sample(512, cfg.horizon, torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    out = []
+    for m in (model, TDMPC2Model(cfg)):
+        m.eval()
+        zs = m.encode(obs)
+        z, cons, rew = zs[0], 0.0, 0.0
+        for t in range(cfg.horizon):
+            rew += float(m.two_hot.soft_ce(m.reward_logits(z, action[t]), reward[t]).mean())
+            z = m.next(z, action[t])
+            cons += float(torch.nn.functional.mse_loss(z, zs[t + 1]))
+        out.append({"consistency": cons, "reward": rew})
+    return out
+
+
 def test_pretrain_lowers_consistency_loss_and_logs(full_run):
     run_dir, summary = full_run
     rows = _rows(run_dir / "train.csv")
     assert [int(r["step"]) for r in rows] == list(range(500, 2501, 500))
     assert rows[0]["consistency_loss"] == ""  # seed episode: no updates yet
     for key in ("consistency_loss", "reward_loss"):
-        first, last = float(rows[1][key]), float(rows[-1][key])
-        assert last < 0.75 * first, (key, first, last)
+        assert float(rows[-1][key]) > 0
+    # it learned: on the run's own replay data the trained model's consistency and reward losses
+    # are far below those of the same architecture freshly initialised (the logged per-episode
+    # means follow a moving buffer, so their trend differs from CPU to CPU)
+    trained, fresh = _losses_on_buffer(run_dir, load_world_model(summary["model"]))
+    for key in ("consistency", "reward"):
+        assert trained[key] < 0.5 * fresh[key], (key, trained, fresh)
     for key in ("value_loss", "pi_loss", "episode_return", "grad_norm"):
         assert rows[-1][key] != ""
     assert (run_dir / "config.json").exists()
