@@ -25,3 +25,20 @@ def tiny_model(obs_dim: int, action_dim: int, seed: int = 0, randomize: bool = T
     torch.manual_seed(seed)
     model = TDMPC2Model(make_config(obs_dim, action_dim, preset="tiny", **kw))
     return randomize_(model) if randomize else model
+
+
+def tiny_zoo_entry(root, name: str, task: str, seed: int, steps: int = 500):
+    """A zoo directory under ``root`` holding one entry ``name``: a tiny agent of ``task`` trained
+    for ``steps`` prior-acting steps (the first 500 are random). Returns the directory."""
+    from swaap import zoo
+    from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
+
+    cfg = PretrainConfig(
+        task=task, model_size="tiny", preset="tiny", steps=steps, seed=seed, mpc=False,
+        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500,
+        run_dir=str(root / "run"),
+    )  # fmt: skip
+    pretrain(cfg, progress=False)
+    directory = root / "checkpoints"
+    zoo.add_to_zoo(root / "run", name, episodes=1, num_envs=1, directory=directory)
+    return directory

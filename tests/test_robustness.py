@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import tiny_zoo_entry
 from swaap import zoo
 from swaap.cli import main
-from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
 from swaap.zoo import robustness as rb
 
 TABLE = Path(__file__).resolve().parents[1] / "scripts" / "robustness_table.py"
@@ -22,16 +22,7 @@ TABLE = Path(__file__).resolve().parents[1] / "scripts" / "robustness_table.py"
 
 @pytest.fixture(scope="module")
 def tiny_entry(tmp_path_factory):
-    root = tmp_path_factory.mktemp("rzoo")
-    run_dir = root / "run"
-    cfg = PretrainConfig(
-        task="cartpole-swingup", model_size="tiny", preset="tiny", steps=500, seed=3, mpc=False,
-        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500, run_dir=str(run_dir),
-    )  # fmt: skip
-    pretrain(cfg, progress=False)
-    directory = root / "checkpoints"
-    zoo.add_to_zoo(run_dir, "cp-tiny", episodes=1, num_envs=1, directory=directory)
-    return directory
+    return tiny_zoo_entry(tmp_path_factory.mktemp("rzoo"), "cp-tiny", "cartpole-swingup", seed=3)
 
 
 def _cfg(work, **kw):

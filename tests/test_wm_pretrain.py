@@ -7,25 +7,18 @@ import json
 import pytest
 import torch
 
+from helpers import tiny_zoo_entry
 from swaap import zoo
 from swaap.cli import main
 from swaap.worldmodels.tdmpc2 import wm_pretrain as wp
 from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
-from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
 
 
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
-    root = tmp_path_factory.mktemp("wmzoo")
-    cfg = PretrainConfig(
-        task="cartpole-swingup", model_size="tiny", preset="tiny", steps=500, seed=4, mpc=False,
-        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500,
-        run_dir=str(root / "run"),
-    )  # fmt: skip
-    pretrain(cfg, progress=False)
-    directory = root / "checkpoints"
-    zoo.add_to_zoo(root / "run", "cp-wm-tiny", episodes=1, num_envs=1, directory=directory)
-    return directory
+    return tiny_zoo_entry(
+        tmp_path_factory.mktemp("wmzoo"), "cp-wm-tiny", "cartpole-swingup", seed=4
+    )
 
 
 def _cfg(run_dir, **kw):
