@@ -104,11 +104,11 @@ def resolve_for_victim(
 
     if not cfg.from_victim:
         return cfg
-    from swaap.zoo import ZooError, manifest
+    from swaap.zoo import manifest
 
     try:
         entry = manifest(str(victim))
-    except (ZooError, OSError, ValueError):
+    except (OSError, ValueError):  # ZooError is a ValueError: not a zoo entry
         entry = None
     setting = (entry or {}).get("finetune_setting")
     if not setting:

@@ -336,9 +336,10 @@ def run(
                 sha, task, cfg.data_size, "mpc", cfg.data_num_samples,
             )  # fmt: skip
             tuned, log = finetune(model, data, ft_cfg, progress=progress)
-            cell["finetune"] = {
-                k: log[k] for k in ("config", "steps", "wall_time_s") if k in log
-            } | {"final_loss": log["epoch_loss"][-1], "first_loss": log["epoch_loss"][0]}
+            cell["finetune"] = {k: log[k] for k in ("config", "steps", "wall_time_s")} | {
+                "final_loss": log["epoch_loss"][-1],
+                "first_loss": log["epoch_loss"][0],
+            }
             cell["data_seed"] = seed
             cell["distance_dall"] = model_distance(model, tuned, dall.z, dall.action)
             cell["distance_d"] = model_distance(model, tuned, data.z, data.action)

@@ -121,9 +121,13 @@ def _episodes(transitions: dict[str, np.ndarray], ell: int) -> dict[str, torch.T
     }
 
 
-def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: bool) -> dict:
+def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: bool):
+    """The buffer: each chunk loaded from ``run_dir/buffer`` when a stopped run wrote it, else
+    collected and written, and its episodes added as they come (each chunk is read or made once).
+    Returns (buffer, stats)."""
     from swaap.data.collect import rollout
     from swaap.envs.dmc import BatchedEnv
+    from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
     from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
     ell = BatchedEnv.episode_length
@@ -131,6 +135,10 @@ def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: b
     n_chunks = -(-episodes // cfg.chunk_episodes)
     chunk_dir = run_dir / "buffer"
     chunk_dir.mkdir(parents=True, exist_ok=True)
+    buffer = EpisodeBuffer(
+        episodes * ell, model.cfg.obs_dim, model.cfg.action_dim, episode_length=ell,
+        device=cfg.device,
+    )  # fmt: skip
     over = sample_overrides(model.cfg, num_samples=cfg.mpc_samples)
     stats = {"chunks": n_chunks, "episodes": episodes, "mpc_chunks": 0, "returns": []}
     for k in tqdm(range(n_chunks), desc="collect", disable=not progress, unit="chunk"):
@@ -139,55 +147,36 @@ def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: b
         mpc = chunk_is_mpc(k, cfg.mpc_share)
         stats["mpc_chunks"] += int(mpc)
         if path.exists():
-            head = torch.load(path, weights_only=True, map_location="cpu")
-            if head.get("format") != CHUNK_FORMAT or int(head["episodes"]) != n_ep:
+            chunk = torch.load(path, weights_only=True, map_location="cpu")
+            if chunk.get("format") != CHUNK_FORMAT or int(chunk["episodes"]) != n_ep:
                 raise PretrainWMError(f"{path} is not chunk {k} of this run; use another run dir")
-            stats["returns"].extend(head["returns"])
-            continue
-        res = rollout(
-            model,
-            task,
-            n_ep,
-            seed=cfg.seed + k * cfg.chunk_episodes,
-            num_envs=min(cfg.num_envs, n_ep),
-            mpc=mpc,
-            eval_mode=False,  # the stochastic prior (or MPPI's action noise): exploration
-            random_action_prob=cfg.random_action_prob,
-            record=True,
-            planner_overrides=over if mpc else None,
-        )
-        eps = _episodes(res["transitions"], ell)
-        atomic_torch_save(
-            {
+        else:
+            res = rollout(
+                model,
+                task,
+                n_ep,
+                seed=cfg.seed + k * cfg.chunk_episodes,
+                num_envs=min(cfg.num_envs, n_ep),
+                mpc=mpc,
+                eval_mode=False,  # the stochastic prior (or MPPI's action noise): exploration
+                random_action_prob=cfg.random_action_prob,
+                record=True,
+                planner_overrides=over if mpc else None,
+            )
+            chunk = {
                 "format": CHUNK_FORMAT,
                 "chunk": k,
                 "episodes": n_ep,
                 "policy": "mpc" if mpc else "prior",
                 "returns": [float(r) for r in res["returns"]],
                 "random_actions": int(res["random_actions"]),
-                **eps,
-            },
-            path,
-        )
-        stats["returns"].extend(float(r) for r in res["returns"])
-    return stats
-
-
-def _load_buffer(run_dir: Path, n_chunks: int, capacity: int, device):
-    from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
-
-    buffer = None
-    for k in range(n_chunks):
-        c = torch.load(run_dir / "buffer" / f"chunk-{k:04d}.pt", weights_only=True)
-        if buffer is None:
-            ell = c["action"].shape[1]
-            buffer = EpisodeBuffer(
-                capacity, obs_dim=c["obs"].shape[-1], action_dim=c["action"].shape[-1],
-                episode_length=ell, device=device,
-            )  # fmt: skip
-        for i in range(c["episodes"]):
-            buffer.add(c["obs"][i], c["action"][i], c["reward"][i])
-    return buffer
+                **_episodes(res["transitions"], ell),
+            }
+            atomic_torch_save(chunk, path)
+        stats["returns"].extend(chunk["returns"])
+        for i in range(n_ep):
+            buffer.add(chunk["obs"][i], chunk["action"][i], chunk["reward"][i])
+    return buffer, stats
 
 
 def _dynamics_update(model, opt, params, obs, action, rho: float, clip: float) -> dict:
@@ -257,16 +246,13 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
         atomic_write_json(meta, meta_path)
     t0 = time.perf_counter()
     state_path = run_dir / "checkpoints" / "last.pt"
-    wall_before = 0.0
-    if state_path.exists():
-        wall_before = float(torch.load(state_path, weights_only=True)["wall_time_s"])
+    st = torch.load(state_path, weights_only=True) if state_path.exists() else None
+    if st is not None and st.get("format") != STATE_FORMAT:
+        raise PretrainWMError(f"{state_path} is not a pretrain-wm checkpoint")
+    wall_before = 0.0 if st is None else float(st["wall_time_s"])
 
-    stats = _collect(cfg, model, task, run_dir, progress)
+    buffer, stats = _collect(cfg, model, task, run_dir, progress)
     collect_wall = time.perf_counter() - t0
-    from swaap.envs.dmc import BatchedEnv
-
-    capacity = stats["episodes"] * BatchedEnv.episode_length
-    buffer = _load_buffer(run_dir, stats["chunks"], capacity, cfg.device)
 
     agent_cfg = model.cfg
     if cfg.lr is not None:
@@ -276,14 +262,12 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     dyn_params = list(model.dynamics_parameters())
     dyn_opt = torch.optim.Adam(dyn_params, lr=agent_cfg.lr)
     step = 0
-    if state_path.exists():
-        st = torch.load(state_path, weights_only=True)
-        if st.get("format") != STATE_FORMAT:
-            raise PretrainWMError(f"{state_path} is not a pretrain-wm checkpoint")
+    if st is not None:
         agent.load_state_dict(st["agent"])
         dyn_opt.load_state_dict(st["dyn_opt"])
         torch.set_rng_state(st["torch_rng"])
         step = int(st["step"])
+        del st
     if step == 0:
         torch.manual_seed(cfg.seed)
     logger = RunLogger(run_dir, resume_step=step if step else None)
