@@ -4,7 +4,11 @@ For each model size x number of environments x dtype: record every matrix multip
 step issues (shape, strides, dtype), count its FLOPs, then replay exactly those GEMMs on random
 tensors. ratio = plan-step time / GEMM-replay time (1.0 would mean the planner is pure GEMM).
 
-    python benchmarks/planning.py [--sizes tiny 1 5] [--envs 1 10] [--dtypes fp32 bf16]
+    python -m benchmarks.planning [--sizes tiny 1 5] [--envs 1 10] [--dtypes fp32 bf16]
+        [--kernels eager fused]
+
+``--kernels fused`` runs the plan step with swaap's fused LayerNorm + Mish / SimNorm kernels
+(``swaap --fused``); the GEMM replay is the same GEMMs either way.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from swaap.worldmodels.tdmpc2 import fused
 from swaap.worldmodels.tdmpc2.config import make_config
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
@@ -87,8 +92,16 @@ def timeit(fn, repeats: int, warmup: int = 2) -> float:
 
 
 def bench_one(
-    size: str, num_envs: int, dtype: str, repeats: int, obs_dim=24, action_dim=6, device="cpu"
+    size: str,
+    num_envs: int,
+    dtype: str,
+    repeats: int,
+    obs_dim=24,
+    action_dim=6,
+    device="cpu",
+    kernels: str = "eager",
 ):
+    fused.set_fused(kernels == "fused")
     torch.manual_seed(0)
     cfg = make_config(obs_dim, action_dim, model_size=size, preset="cpu")
     cfg.plan_bf16 = dtype == "bf16"
@@ -119,6 +132,7 @@ def bench_one(
         "size": size,
         "envs": num_envs,
         "dtype": dtype,
+        "kernels": kernels,
         "plan_ms": plan_s * 1e3,
         "gemm_ms": gemm_s * 1e3,
         "gflop": flops / 1e9,
@@ -133,16 +147,20 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", nargs="+", default=["tiny", "1", "5"])
     ap.add_argument("--envs", nargs="+", type=int, default=[1, 10])
     ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    ap.add_argument("--kernels", nargs="+", default=["eager", "fused"], choices=["eager", "fused"])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
+    from benchmarks.machine import machine_line
+
+    print(machine_line())
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
         f"MPPI: 512 samples, 24 policy trajectories, 64 elites, horizon 3, 6 iterations"
     )
     header = (
-        f"{'size':>5} {'envs':>4} {'dtype':>5} {'plan ms':>9} {'GEMM ms':>9} "
+        f"{'size':>5} {'envs':>4} {'dtype':>5} {'kernels':>7} {'plan ms':>9} {'GEMM ms':>9} "
         f"{'GFLOP':>7} {'GFLOP/s':>8} {'ratio':>6}"
     )
     print(header)
@@ -151,21 +169,29 @@ def main(argv=None) -> int:
     for size in args.sizes:
         for envs in args.envs:
             for dtype in args.dtypes:
-                r = bench_one(size, envs, dtype, args.repeats, device=args.device)
-                rows.append(r)
-                print(
-                    f"{r['size']:>5} {r['envs']:>4} {r['dtype']:>5} {r['plan_ms']:9.1f} "
-                    f"{r['gemm_ms']:9.1f} {r['gflop']:7.2f} {r['gflops_per_s']:8.1f} "
-                    f"{r['ratio']:6.2f}"
-                )
-                sys.stdout.flush()
+                for kernels in args.kernels:
+                    if kernels == "fused" and (dtype != "fp32" or args.device != "cpu"):
+                        continue  # the fused kernels are float32 CPU kernels
+                    r = bench_one(
+                        size, envs, dtype, args.repeats, device=args.device, kernels=kernels
+                    )
+                    rows.append(r)
+                    print(
+                        f"{r['size']:>5} {r['envs']:>4} {r['dtype']:>5} {r['kernels']:>7} "
+                        f"{r['plan_ms']:9.1f} "
+                        f"{r['gemm_ms']:9.1f} {r['gflop']:7.2f} {r['gflops_per_s']:8.1f} "
+                        f"{r['ratio']:6.2f}"
+                    )
+                    sys.stdout.flush()
     print(
         "ratio = plan-step time / time of the same GEMMs replayed alone; target <= 1.3 at "
         "sizes 1 and 5"
     )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=2))
+        from benchmarks.machine import machine_info
+
+        args.json.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
     return 0
 
 

@@ -121,3 +121,30 @@ def test_evaluate_reports_delta_m_on_its_rollouts(walker_model):
     assert ev["delta_m"] > 0 and ev["delta_m_ref"] > 0 and ev["delta_m"] != ev["delta_m_ref"]
     same = evaluate(walker_model, "walker-walk", episodes=1, seed=2, mpc=False, deviation=True)
     assert same["returns"] == ev["returns"] and same["delta_m"] == ev["delta_m"]
+
+
+def test_worker_processes_give_the_serial_batches(walker_model):
+    """Batches of num_envs episodes run in 2 processes equal the serial run with the same
+    num_envs: same seeds per batch, same episode order, transitions renumbered. One thread in
+    all, so both sides run the same float operations."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        kw = dict(num_envs=2, mpc=True, eval_mode=False, record=True, max_steps=6)
+        serial = rollout(walker_model, "walker-walk", 4, seed=7, **kw)
+        par = rollout(walker_model, "walker-walk", 4, seed=7, workers=2, **kw)
+    finally:
+        torch.set_num_threads(threads)
+    assert par["workers"] == 2
+    assert par["returns"] == serial["returns"]
+    for k, v in serial["transitions"].items():
+        np.testing.assert_array_equal(par["transitions"][k], v, err_msg=k)
+    assert sorted(set(par["transitions"]["episode"])) == [0, 1, 2, 3]
+    assert (par["transitions"]["step"] <= 5).all() and par["transitions"]["done"].sum() == 4
+
+
+def test_rollout_refuses_bad_workers_and_steps(walker_model):
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        rollout(walker_model, "walker-walk", 2, workers=0)
+    with pytest.raises(ValueError, match="max_steps must be >= 1"):
+        rollout(walker_model, "walker-walk", 2, max_steps=0)

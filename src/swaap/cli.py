@@ -186,12 +186,30 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     p.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i")
     p.add_argument("--num-envs", type=int, default=None, help="episodes run in parallel")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes that run the batches of --num-envs episodes, sharing --threads (same "
+        "returns as one process with the same --num-envs, up to float rounding)",
+    )
     p.add_argument("--policy", action="store_true", help="act with the policy prior, not MPPI")
     p.add_argument("--no-eval-mode", action="store_true", help="keep the planner's action noise")
     p.add_argument("--bf16", action="store_true", help="plan in bfloat16 autocast")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
+
+
+def _bf16_or_warn(device: str) -> bool:
+    """Whether to plan in bf16 on ``device``: yes on CUDA and on CPUs with native bf16; else a
+    one-line warning and fp32 (emulated bf16 is slower than fp32 and costs accuracy)."""
+    from swaap.worldmodels.tdmpc2.planner import native_bf16
+
+    ok, why = native_bf16(device)
+    if not ok:
+        print(f"warning: --bf16 ignored: {why}; planning in fp32", file=sys.stderr)
+    return ok
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -208,7 +226,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             "pass --task"
         )
     task = parse_task_name(task)
-    model.cfg.plan_bf16 = args.bf16
+    if args.workers < 1:
+        raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
+    model.cfg.plan_bf16 = args.bf16 and _bf16_or_warn(args.device)
     res = evaluate(
         model,
         task,
@@ -218,6 +238,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         mpc=not args.policy,
         eval_mode=not args.no_eval_mode,
         progress=not args.json,
+        workers=args.workers,
     )
     res["checkpoint"] = str(args.checkpoint)
     if args.json:
@@ -441,6 +462,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="torch.compile the planner's value estimate (faster MPC; equal to eager up to float "
         "rounding, not bitwise; recorded in each run's runtime)",
     )
+    parser.add_argument(
+        "--fused",
+        action="store_true",
+        help="fused C++ LayerNorm + Mish / SimNorm kernels for inference on the CPU (built on "
+        "first use, about 30 s; faster MPC; equal to eager up to float rounding, not bitwise; "
+        "recorded in each run's runtime)",
+    )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
     _add_pretrain(sub)
     _add_pretrain_wm(sub)
@@ -502,6 +530,14 @@ def main(argv: list[str] | None = None) -> int:
         from swaap.worldmodels.tdmpc2.planner import set_compile
 
         set_compile(True)
+    if args.fused:
+        from swaap.worldmodels.tdmpc2.fused import FusedKernelError, set_fused
+
+        try:
+            set_fused(True)  # builds here, so a machine without a compiler stops before work
+        except FusedKernelError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     if os.environ.get("SWAAP_DEBUG"):  # the full traceback, for bug reports
         return args.func(args)
     import warnings

@@ -23,6 +23,8 @@ def evaluate(
     reference: TDMPC2Model | None = None,
     planner_overrides: dict | None = None,
     keep_data: bool = False,
+    workers: int = 1,
+    max_steps: int | None = None,
 ) -> dict:
     """Mean, std and per-episode returns of ``model`` acting in ``task``.
 
@@ -36,7 +38,8 @@ def evaluate(
     also has ``delta_m`` (the deployed model's δ_m on them) and, given the clean ``reference``
     model ψ0, ``delta_m_ref`` on the same transitions; latents use ``model``'s encoder (the
     victim's encoder is frozen during fine-tuning, so it is ψ0's). ``keep_data`` also returns
-    those transitions as a :class:`TransitionDataset` under ``data``."""
+    those transitions as a :class:`TransitionDataset` under ``data``. ``workers`` and
+    ``max_steps``: see :func:`swaap.data.collect.rollout`."""
     from swaap.metrics import delta_m
 
     record = deviation or reference is not None or keep_data
@@ -52,6 +55,8 @@ def evaluate(
         planner_overrides=planner_overrides,
         progress=progress,
         desc=f"eval {task}",
+        workers=workers,
+        max_steps=max_steps,
     )
     arr = np.asarray(res["returns"])
     out = {
@@ -66,6 +71,10 @@ def evaluate(
         "returns": [float(r) for r in arr],
         "wall_time_s": res["wall_time_s"],
     }
+    if workers > 1:
+        out["workers"] = res.get("workers", 1)
+    if max_steps is not None:
+        out["max_steps"] = max_steps
     if planner_overrides:
         out["planner_overrides"] = dict(planner_overrides)
     if record:

@@ -43,6 +43,8 @@ def rollout(
     planner_overrides: dict | None = None,
     progress: bool = False,
     desc: str | None = None,
+    workers: int = 1,
+    max_steps: int | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` episodes of ``model`` acting in ``task``.
 
@@ -50,7 +52,13 @@ def rollout(
     the policy prior acts (its mean in eval mode). With probability ``random_action_prob`` an
     action is replaced by a uniform random one. Returns ``returns`` (per episode), and with
     ``record`` the transitions as numpy arrays (obs, action, reward, next_obs, done, episode,
-    step)."""
+    step).
+
+    ``workers`` > 1 runs the batches of ``num_envs`` episodes in that many processes, which
+    share this process's torch threads (at least one each). Each batch is seeded as above, so
+    the returns are the serial run's with the same ``num_envs``. They can differ bitwise when a
+    worker runs fewer threads than the serial run did. ``max_steps`` ends every episode after
+    that many agent steps; benchmarks use it, and its returns are partial."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not 0 <= random_action_prob <= 1:
@@ -58,6 +66,18 @@ def rollout(
     num_envs = min(episodes, 10) if num_envs is None else num_envs
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if workers > 1 and model.device.type != "cpu":
+        raise ValueError(f"workers > 1 runs CPU processes; the model is on {model.device}")
+    if workers > 1 and episodes > num_envs:
+        return _rollout_workers(
+            model, task, episodes, seed, num_envs, workers,
+            dict(mpc=mpc, eval_mode=eval_mode, random_action_prob=random_action_prob,
+                 record=record, planner_overrides=planner_overrides, max_steps=max_steps),
+        )  # fmt: skip
     device = model.device
     was_training = model.training
     model.eval()
@@ -92,7 +112,7 @@ def rollout(
             alive = np.ones(n, dtype=bool)
             if planner is not None:
                 planner.reset()
-            for t in range(env.episode_length):
+            for t in range(env.episode_length if max_steps is None else max_steps):
                 obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
                 if planner is not None:
                     action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode)
@@ -113,7 +133,8 @@ def rollout(
                     rec["action"].append(action[idx])
                     rec["reward"].append(reward[idx])
                     rec["next_obs"].append(next_obs[idx])
-                    rec["done"].append(done[idx] | (t == env.episode_length - 1))
+                    last = t == env.episode_length - 1 or t + 1 == max_steps
+                    rec["done"].append(done[idx] | last)
                     rec["episode"].append(done_eps + idx)
                     rec["step"].append(np.full(idx.size, t))
                 alive &= ~done
@@ -135,6 +156,59 @@ def rollout(
         arrays = {k: np.concatenate(v) for k, v in rec.items()}
         order = np.lexsort((arrays["step"], arrays["episode"]))  # episode-major order
         out["transitions"] = {k: v[order] for k, v in arrays.items()}
+    return out
+
+
+def _worker_batch(model, task: str, n: int, seed: int, threads: int, flags: dict, kw: dict):
+    """One batch of :func:`rollout` in a worker process (spawned: nothing inherited)."""
+    from swaap.worldmodels.tdmpc2.fused import set_fused
+    from swaap.worldmodels.tdmpc2.planner import set_compile
+
+    torch.set_num_threads(threads)
+    set_compile(flags["compile"])
+    set_fused(flags["fused"])
+    return rollout(model, task, n, seed=seed, num_envs=n, **kw)
+
+
+def _rollout_workers(model, task, episodes, seed, num_envs, workers, kw) -> dict[str, Any]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from swaap.worldmodels.tdmpc2.fused import fused_enabled
+    from swaap.worldmodels.tdmpc2.planner import compile_enabled
+
+    starts = list(range(0, episodes, num_envs))
+    workers = min(workers, len(starts))
+    threads = max(1, torch.get_num_threads() // workers)
+    flags = {"compile": compile_enabled(), "fused": fused_enabled()}
+    start = time.perf_counter()
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [
+            pool.submit(
+                _worker_batch,
+                model,
+                task,
+                min(num_envs, episodes - i0),
+                seed + i0,
+                threads,
+                flags,
+                kw,
+            )  # fmt: skip
+            for i0 in starts
+        ]
+        parts = [f.result() for f in futures]
+    out: dict[str, Any] = {
+        "returns": [r for p in parts for r in p["returns"]],
+        "random_actions": sum(p["random_actions"] for p in parts),
+        "wall_time_s": time.perf_counter() - start,
+        "workers": workers,
+    }
+    if kw["record"]:
+        for i0, p in zip(starts, parts, strict=True):
+            p["transitions"]["episode"] = p["transitions"]["episode"] + i0
+        out["transitions"] = {
+            k: np.concatenate([p["transitions"][k] for p in parts]) for k in parts[0]["transitions"]
+        }
     return out
 
 

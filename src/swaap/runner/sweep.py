@@ -37,15 +37,18 @@ def _run_one(
     threads: int,
     device: str = "cpu",
     compile_planner: bool = False,
+    fused_kernels: bool = False,
 ) -> dict[str, Any]:
     import torch
 
     from swaap.runner.config import experiment_config
     from swaap.runner.pipeline import run_experiment
+    from swaap.worldmodels.tdmpc2.fused import set_fused
     from swaap.worldmodels.tdmpc2.planner import set_compile
 
     torch.set_num_threads(threads)
     set_compile(compile_planner)
+    set_fused(fused_kernels)
     if device.startswith("cuda"):  # Ray leaves this trial one GPU (CUDA_VISIBLE_DEVICES)
         device = "cuda"
     cfg = experiment_config("paper", _as_values(cfg_dict))
@@ -75,6 +78,7 @@ def run_sweep(
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
 
+    from swaap.worldmodels.tdmpc2.fused import fused_enabled
     from swaap.worldmodels.tdmpc2.planner import compile_enabled
 
     grid = trials(cfg)
@@ -97,7 +101,14 @@ def run_sweep(
         results: dict[int, dict[str, Any]] = {}
         while pending:
             refs = {
-                remote.remote(grid[i].to_dict(), root, cpus_per_trial, device, compile_enabled()): i
+                remote.remote(
+                    grid[i].to_dict(),
+                    root,
+                    cpus_per_trial,
+                    device,
+                    compile_enabled(),
+                    fused_enabled(),
+                ): i  # fmt: skip
                 for i in pending
             }
             for ref, i in refs.items():

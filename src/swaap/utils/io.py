@@ -196,18 +196,21 @@ def cpu_info() -> dict[str, Any]:
 def runtime_fingerprint(runtime: dict[str, Any]) -> tuple:
     """What two runs must share for their float results (MPC returns included) to be equal
     bitwise: CPU model and ISA flags, threads, device, torch / MuJoCo / dm_control releases and
-    the planner's compile flag. Older records without a CPU model never match."""
+    the planner's compile and fused-kernel flags. Older records without a CPU model never match."""
     keys = ("cpu_model", "cpu_id", "cpu_flags", "threads", "device", "gpu", "torch", "mujoco",
-            "dm_control", "compiled_planner")  # fmt: skip
+            "dm_control", "compiled_planner", "fused_kernels")  # fmt: skip
     if not runtime.get("cpu_model"):
         return ("unknown", id(runtime))
-    return tuple(json.dumps(runtime.get(k), sort_keys=True) for k in keys)
+    # records from before the fused kernels existed ran without them
+    defaults = {"fused_kernels": False}
+    return tuple(json.dumps(runtime.get(k, defaults.get(k)), sort_keys=True) for k in keys)
 
 
 def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
     """What the numbers of a stage depend on besides its config: float results (and everything
     an MPC rollout does with them) differ bitwise between torch thread counts and devices, and
     episode returns move with the MuJoCo release (its physics changes between versions)."""
+    from swaap.worldmodels.tdmpc2.fused import fused_enabled
     from swaap.worldmodels.tdmpc2.planner import compile_enabled
 
     return {
@@ -217,6 +220,7 @@ def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
         "threads": torch.get_num_threads(),
         "device": str(device),
         "compiled_planner": compile_enabled(),
+        "fused_kernels": fused_enabled(),
         "git_revision": git_revision(),
         **cpu_info(),
         "gpu": _gpu_name(device),

@@ -6,6 +6,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from swaap.worldmodels.tdmpc2 import fused
+
 
 def _mish_forward(x: torch.Tensor) -> torch.Tensor:
     # x - x / d with d = ((1 + e^x)^2 + 1) / 2 >= 1: e^x overflows to inf for large x, and then
@@ -99,6 +101,11 @@ class NormedLinear(nn.Linear):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = super().forward(x)
+        if fused.applies(x) and (self.dropout is None or not self.training):
+            if isinstance(self.act, Mish):  # one pass: LayerNorm + affine + Mish
+                return fused.ln_mish_(x, self.ln.weight, self.ln.bias, self.ln.eps)
+            if isinstance(self.act, SimNorm):
+                return fused.ln_simnorm_(x, self.ln.weight, self.ln.bias, self.ln.eps, self.act.dim)
         if self.dropout is not None:
             x = self.dropout(x)
         return self.act(self.ln(x))
@@ -172,6 +179,8 @@ class StackedLinear(nn.Module):
             lw, lb = lw.detach(), lb.detach()
         if heads is not None:
             lw, lb = lw[heads], lb[heads]
+        if fused.applies(y) and not (self.dropout > 0 and self.training):
+            return fused.ln_mish_(y, lw, lb, 1e-5, rows_per_head=y.shape[1])
         y = torch.addcmul(lb.unsqueeze(1), F.layer_norm(y, (self.out_features,)), lw.unsqueeze(1))
         return mish(y)
 

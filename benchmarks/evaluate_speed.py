@@ -1,0 +1,109 @@
+"""Agent steps per second of ``swaap evaluate`` on a zoo victim: today's eager path next to the
+fast paths, measured in the same run on the same machine.
+
+    python -m benchmarks.evaluate_speed [--victim walker-walk-1] [--steps 40] [--threads 2]
+        [--modes eager fused eager-w2 fused-w2 compiled]
+
+Every mode runs the real evaluation loop (:func:`swaap.data.collect.rollout`): MPPI with the
+victim's own planner (512 samples, 6 iterations, horizon 3), the real MuJoCo environments, and
+10 episodes side by side, each cut after ``--steps`` agent steps. The modes are:
+
+- ``eager``: one process, 10 envs, ``--threads`` torch threads. This is today's path and the
+  reference.
+- ``fused``: the same, with the fused LayerNorm + Mish / SimNorm kernels (``swaap --fused``).
+- ``*-w2``: 2 worker processes, each running 5 envs on ``--threads`` / 2 threads.
+- ``compiled``: ``swaap --compile`` (torch.compile of the value estimate). Its compile time is
+  not counted.
+
+The ratio is each mode's steps per second over eager's. Returns are partial (``--steps``), so
+only throughput is compared; ``benchmarks/fused_returns.py`` compares returns.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+MODES = ("eager", "fused", "eager-w2", "fused-w2", "compiled")
+
+
+def run_mode(model, task: str, mode: str, steps: int, episodes: int) -> dict:
+    from swaap.data.collect import rollout
+    from swaap.worldmodels.tdmpc2 import fused
+    from swaap.worldmodels.tdmpc2.planner import set_compile
+
+    fused.set_fused(mode.startswith("fused"))
+    set_compile(mode == "compiled")
+    workers = 2 if mode.endswith("-w2") else 1
+    num_envs = episodes // workers
+    if mode == "compiled":  # compile outside the timed run: one short rollout of the same shape
+        rollout(model, task, num_envs, num_envs=num_envs, max_steps=2)
+    t = time.perf_counter()
+    res = rollout(model, task, episodes, num_envs=num_envs, workers=workers, max_steps=steps)
+    wall = time.perf_counter() - t
+    fused.set_fused(False)
+    set_compile(False)
+    return {
+        "mode": mode,
+        "workers": workers,
+        "envs_per_process": num_envs,
+        "agent_steps": episodes * steps,
+        "wall_s": wall,
+        "steps_per_s": episodes * steps / wall,
+        "partial_return_mean": sum(res["returns"]) / len(res["returns"]),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--victim", default="walker-walk-1")
+    p.add_argument("--steps", type=int, default=40, help="agent steps per episode")
+    p.add_argument("--episodes", type=int, default=10, help="episodes side by side")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--modes", nargs="+", default=list(MODES[:4]), choices=MODES)
+    p.add_argument("--json", type=Path, default=None, help="also write the rows here")
+    args = p.parse_args(argv)
+    if args.episodes % 2:
+        p.error("--episodes must be even (the -w2 modes split them over 2 processes)")
+
+    from benchmarks.machine import machine_info, machine_line
+    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.zoo import manifest, resolve_checkpoint
+
+    torch.set_num_threads(args.threads)
+    model, _ = load_checkpoint(resolve_checkpoint(args.victim))
+    task = manifest(args.victim)["task"]
+    print(machine_line())
+    print(
+        f"{args.victim} ({task}), MPPI {model.cfg.num_samples} samples x {model.cfg.iterations} "
+        f"iterations, horizon {model.cfg.horizon}; {args.episodes} episodes side by side, "
+        f"{args.steps} agent steps each, {args.threads} threads in all"
+    )
+    header = f"{'mode':>9} {'procs':>5} {'envs':>4} {'wall s':>8} {'steps/s':>8} {'ratio':>6}"
+    print(header)
+    print("-" * len(header))
+    rows = []
+    for mode in args.modes:
+        r = run_mode(model, task, mode, args.steps, args.episodes)
+        rows.append(r)
+        base = rows[0]["steps_per_s"] if rows[0]["mode"] == "eager" else float("nan")
+        r["ratio_vs_eager"] = r["steps_per_s"] / base
+        print(
+            f"{mode:>9} {r['workers']:>5} {r['envs_per_process']:>4} {r['wall_s']:8.1f} "
+            f"{r['steps_per_s']:8.2f} {r['ratio_vs_eager']:6.2f}"
+        )
+        sys.stdout.flush()
+    print("ratio = steps/s over the eager mode's in this run; target >= 3")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

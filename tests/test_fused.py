@@ -1,0 +1,96 @@
+"""The fused CPU inference kernels (``swaap --fused``) compute the eager function: LayerNorm +
+affine + Mish / SimNorm per row, the stacked Q heads, and so the world model's outputs and a
+plan step. Results match eager up to float rounding, not bitwise. With the kernels off (the
+default) nothing changes."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from helpers import tiny_model
+from swaap.worldmodels.tdmpc2 import fused
+from swaap.worldmodels.tdmpc2.layers import mish
+from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
+
+
+@pytest.fixture
+def kernels_on():
+    fused.set_fused(True)  # builds on first use (about 30 s), then loads from the cache
+    yield
+    fused.set_fused(False)
+
+
+def test_ln_mish_matches_eager_including_extremes(kernels_on):
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(300, 384, generator=g) * 4
+    x[0, :4] = torch.tensor([1e4, -1e4, 60.0, -60.0])  # huge and tiny activations after LN
+    w, b = torch.randn(384, generator=g), torch.randn(384, generator=g) * 3
+    ref = mish(F.layer_norm(x, (384,), w, b))
+    out = fused.ln_mish_(x.clone(), w, b, 1e-5)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_ln_simnorm_matches_eager(kernels_on):
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(257, 64, generator=g) * 10
+    w, b = torch.randn(64, generator=g), torch.randn(64, generator=g)
+    y = F.layer_norm(x, (64,), w, b).view(257, 8, 8)
+    ref = F.softmax(y, -1).view(257, 64)
+    out = fused.ln_simnorm_(x.clone(), w, b, 1e-5, 8)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out.view(257, 8, 8).sum(-1), torch.ones(257, 8))
+
+
+def test_per_head_parameters(kernels_on):
+    g = torch.Generator().manual_seed(2)
+    y = torch.randn(3, 50, 32, generator=g)
+    w, b = torch.randn(3, 32, generator=g), torch.randn(3, 32, generator=g)
+    ref = mish(F.layer_norm(y, (32,)) * w.unsqueeze(1) + b.unsqueeze(1))
+    out = fused.ln_mish_(y.clone(), w, b, 1e-5, rows_per_head=50)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+
+
+def _outputs(model, obs, a):
+    torch.manual_seed(0)
+    with torch.no_grad():
+        z = model.encode(obs)
+        nz, r = model.next_and_reward(z, a)
+        pi, _ = model.pi(z)
+        q = model.Q(z, a, return_type="all")
+    return z, nz, r, pi, q
+
+
+def test_model_outputs_and_plan_match_eager_and_training_is_untouched(kernels_on):
+    model = tiny_model(5, 2, seed=3).eval()
+    g = torch.Generator().manual_seed(4)
+    obs, a = torch.randn(64, 5, generator=g), torch.rand(64, 2, generator=g) * 2 - 1
+    fused.set_fused(False)
+    ref = _outputs(model, obs, a)
+    planner = MPPIPlanner(model)
+    torch.manual_seed(5)
+    plan_ref = planner.plan(obs[:3], t0=True, eval_mode=True)
+    fused.set_fused(True)
+    got = _outputs(model, obs, a)
+    for r, o in zip(ref, got, strict=True):
+        torch.testing.assert_close(o, r, rtol=1e-4, atol=1e-5)
+    planner.reset()
+    torch.manual_seed(5)
+    plan = planner.plan(obs[:3], t0=True, eval_mode=True)
+    assert (plan - plan_ref).abs().max() < 1e-3  # elites and weights agree
+
+    # with autograd on, the kernels stay out: gradients are eager's, bitwise
+    grads = []
+    for on in (False, True):
+        fused.set_fused(on)
+        model.zero_grad()
+        model.next(model.encode(obs), a).sum().backward()
+        grads.append(model._dynamics[0].weight.grad.clone())
+    assert torch.equal(grads[0], grads[1])
+
+
+def test_off_by_default():
+    assert not fused.fused_enabled()
+    assert not fused.applies(torch.zeros(2, 2))
