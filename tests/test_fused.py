@@ -63,7 +63,7 @@ def _outputs(model, obs, a):
     return z, nz, r, pi, q
 
 
-def test_model_outputs_and_plan_match_eager_and_training_is_untouched(kernels_on):
+def test_model_outputs_plan_and_double_backward_match_eager(kernels_on):
     model = tiny_model(5, 2, seed=3).eval()
     g = torch.Generator().manual_seed(4)
     obs, a = torch.randn(64, 5, generator=g), torch.rand(64, 2, generator=g) * 2 - 1
@@ -81,16 +81,67 @@ def test_model_outputs_and_plan_match_eager_and_training_is_untouched(kernels_on
     plan = planner.plan(obs[:3], t0=True, eval_mode=True)
     assert (plan - plan_ref).abs().max() < 1e-3  # elites and weights agree
 
-    # with autograd on, the kernels stay out: gradients are eager's, bitwise
+    # with autograd on (outside first_order) the gradients are eager's up to rounding, and a
+    # double backward (Stage 2 differentiates the fine-tune's gradient) still works
     grads = []
     for on in (False, True):
         fused.set_fused(on)
         model.zero_grad()
-        model.next(model.encode(obs), a).sum().backward()
-        grads.append(model._dynamics[0].weight.grad.clone())
-    assert torch.equal(grads[0], grads[1])
+        loss = model.next(model.encode(obs), a).square().sum()
+        (g1,) = torch.autograd.grad(loss, model._dynamics[0].weight, create_graph=True)
+        g1.square().sum().backward()
+        grads.append((g1.detach(), model._dynamics[0].bias.grad.clone()))
+    for got, want in zip(grads[1], grads[0], strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-3, atol=1e-3 * float(want.abs().max()))
 
 
 def test_off_by_default():
     assert not fused.fused_enabled()
     assert not fused.applies(torch.zeros(2, 2))
+
+
+def test_training_ln_mish_forward_and_backward_match_eager(kernels_on):
+    g = torch.Generator().manual_seed(6)
+    y = (torch.randn(2, 100, 48, generator=g) * 3).requires_grad_()
+    w = torch.randn(2, 48, generator=g).requires_grad_()
+    b = torch.randn(2, 48, generator=g).requires_grad_()
+    go = torch.randn(2, 100, 48, generator=g)
+    ref = mish(F.layer_norm(y, (48,)) * w.unsqueeze(1) + b.unsqueeze(1))
+    ref_grads = torch.autograd.grad(ref, (y, w, b), go)
+    assert not fused.applies_train(y)  # outside first_order(): eager
+    with fused.first_order():
+        assert fused.applies_train(y)
+        out = fused.ln_mish(y, w, b, 1e-5, rows_per_head=100)
+    grads = torch.autograd.grad(out, (y, w, b), go)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    for got, want in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_agent_update_with_kernels_matches_eager(kernels_on):
+    """One TD-MPC2 update from the same state and batch: the losses and the updated parameters
+    agree with eager's (up to rounding), so the fused training path is the same update."""
+    from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
+    from swaap.worldmodels.tdmpc2.config import make_config
+
+    cfg = make_config(5, 2, model_size="tiny", preset="tiny")
+    g = torch.Generator().manual_seed(7)
+    H, B = cfg.horizon, 32
+    batch = (
+        torch.randn(H + 1, B, 5, generator=g),
+        torch.rand(H, B, 2, generator=g) * 2 - 1,
+        torch.rand(H, B, 1, generator=g),
+    )
+    results = []
+    for on in (False, True):
+        fused.set_fused(on)
+        torch.manual_seed(8)
+        agent = TDMPC2Agent(cfg)
+        torch.manual_seed(9)  # the same dropout masks and Q heads
+        info = agent.update(*batch)
+        results.append((info, [p.detach().clone() for p in agent.model.parameters()]))
+    (i0, p0), (i1, p1) = results
+    for k in ("consistency_loss", "reward_loss", "value_loss", "pi_loss"):
+        assert abs(i0[k] - i1[k]) <= 1e-4 * max(1.0, abs(i0[k])), k
+    for a, b in zip(p0, p1, strict=True):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)

@@ -6,6 +6,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from swaap.worldmodels.tdmpc2 import fused
 from swaap.worldmodels.tdmpc2.config import TDMPC2Config
 from swaap.worldmodels.tdmpc2.math import RunningScale
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
@@ -87,7 +88,13 @@ class TDMPC2Agent:
         task=None,
     ) -> dict[str, float]:
         """One update on a batch of sub-trajectories: obs (H+1, B, O), action (H, B, A),
-        reward (H, B, 1), terminated (H, B, 1). Returns the losses (namespaced by the caller)."""
+        reward (H, B, 1), terminated (H, B, 1). Returns the losses (namespaced by the caller).
+        Its gradients are taken once, so the fused training kernels may run (``swaap
+        --fused``)."""
+        with fused.first_order():
+            return self._update(obs, action, reward, terminated, task)
+
+    def _update(self, obs, action, reward, terminated, task) -> dict[str, float]:
         cfg, model = self.cfg, self.model
         H = action.shape[0]
         if terminated is None:

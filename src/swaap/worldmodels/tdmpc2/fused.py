@@ -8,8 +8,10 @@ takes about 30 s and is cached under ``$TORCH_EXTENSIONS_DIR`` (default
 ``~/.cache/torch_extensions``), keyed by the source, the torch version and the CPU's flags, so a
 new CPU gets its own build.
 
-The kernels are used only where they give the same function: no autograd (``torch.no_grad``),
-float32 tensors on the CPU, and no dropout in training mode. Values equal eager's up to float
+The kernels are used only where they give the same function. LayerNorm + affine + Mish /
+SimNorm runs only without autograd (``torch.no_grad``) and without dropout in training mode.
+Training uses the pointwise Mish forward and backward kernels (a double-backward graph stays
+eager). All of them need float32 tensors on the CPU. Values equal eager's up to float
 rounding (a few ulp), not bitwise, so the zoo's recorded returns and every test that compares
 bitwise run with the kernels off, which is the default. ``benchmarks/evaluate_speed.py`` measures
 the gain, and ``benchmarks/fused_returns.py`` measures the returns against eager over paired
@@ -18,13 +20,16 @@ episodes.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import importlib.resources
 import threading
 
 import torch
+from torch.autograd.function import once_differentiable
 
 _ENABLED = False
+_FIRST_ORDER = threading.local()  # inside first_order(): gradients are taken once
 _EXT = None
 _LOCK = threading.Lock()
 
@@ -104,6 +109,81 @@ def applies(y: torch.Tensor) -> bool:
         and y.dtype == torch.float32
         and y.device.type == "cpu"
     )
+
+
+@contextlib.contextmanager
+def first_order():
+    """Declares that the graphs built inside are differentiated once, with no double backward.
+    Inside it, training uses the fused LayerNorm + affine + Mish forward and backward as well.
+    ``TDMPC2Agent.update`` is such a graph. Stage 2 differentiates the fine-tune's gradient, so
+    it is not."""
+    before = getattr(_FIRST_ORDER, "on", False)
+    _FIRST_ORDER.on = True
+    try:
+        yield
+    finally:
+        _FIRST_ORDER.on = before
+
+
+def applies_train(y: torch.Tensor) -> bool:
+    """Whether the training LayerNorm + Mish kernels may run on ``y``: the kernels on, inside
+    :func:`first_order`, autograd on, a float32 CPU tensor."""
+    return (
+        _ENABLED
+        and getattr(_FIRST_ORDER, "on", False)
+        and torch.is_grad_enabled()
+        and y.dtype == torch.float32
+        and y.device.type == "cpu"
+    )
+
+
+class _LNMish(torch.autograd.Function):
+    """mish(LayerNorm(y) * w + b) with a fused forward and a fused backward (once only)."""
+
+    @staticmethod
+    def forward(ctx, y, weight, bias, eps: float, rows_per_head: int):
+        w, b = weight.contiguous(), bias.contiguous()
+        out, xhat, rstd = build().ln_mish_fwd(y.contiguous(), w, b, eps, rows_per_head)
+        ctx.save_for_backward(xhat, rstd, w, b)
+        ctx.rows_per_head = rows_per_head
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        xhat, rstd, w, b = ctx.saved_tensors
+        dy, dw, db = build().ln_mish_bwd(grad.contiguous(), xhat, rstd, w, b, ctx.rows_per_head)
+        return dy, dw, db, None, None
+
+
+def ln_mish(
+    y: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    eps: float,
+    rows_per_head: int | None = None,
+) -> torch.Tensor:
+    """mish(LayerNorm(y) * weight + bias) for training (autograd, first order only); shapes as
+    :func:`ln_mish_`."""
+    rows = y.numel() // y.shape[-1]
+    return _LNMish.apply(y, weight, bias, float(eps), int(rows_per_head or rows))
+
+
+def pointwise(x: torch.Tensor) -> bool:
+    """Whether the pointwise Mish kernels may run on ``x`` (autograd's forward and backward of
+    :class:`swaap.worldmodels.tdmpc2.layers._FastMish`): the kernels on, a float32 CPU tensor.
+    The backward of a double-backward graph stays eager (it must itself be differentiable)."""
+    return _ENABLED and x.dtype == torch.float32 and x.device.type == "cpu"
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """mish(x), one pass (out of place)."""
+    return build().mish(x.contiguous())
+
+
+def mish_backward(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """grad * mish'(x), one pass with one exp (PyTorch's kernel takes exp, log1p and tanh)."""
+    return build().mish_backward(grad.contiguous(), x.contiguous())
 
 
 def ln_mish_(

@@ -29,6 +29,8 @@ class _FastMish(torch.autograd.Function):
 
     @staticmethod
     def forward(x: torch.Tensor) -> torch.Tensor:
+        if fused.pointwise(x):
+            return fused.mish(x)
         return _mish_forward(x)
 
     @staticmethod
@@ -42,6 +44,8 @@ class _FastMish(torch.autograd.Function):
         (x,) = ctx.saved_tensors
         if torch.is_grad_enabled():  # create_graph: a differentiable form for double backward
             return _mish_grad(grad, x)
+        if fused.pointwise(grad):
+            return fused.mish_backward(grad, x)
         return torch.ops.aten.mish_backward(grad, x)
 
     @staticmethod
@@ -108,6 +112,8 @@ class NormedLinear(nn.Linear):
                 return fused.ln_simnorm_(x, self.ln.weight, self.ln.bias, self.ln.eps, self.act.dim)
         if self.dropout is not None:
             x = self.dropout(x)
+        if isinstance(self.act, Mish) and fused.applies_train(x):
+            return fused.ln_mish(x, self.ln.weight, self.ln.bias, self.ln.eps)
         return self.act(self.ln(x))
 
 
@@ -181,6 +187,8 @@ class StackedLinear(nn.Module):
             lw, lb = lw[heads], lb[heads]
         if fused.applies(y) and not (self.dropout > 0 and self.training):
             return fused.ln_mish_(y, lw, lb, 1e-5, rows_per_head=y.shape[1])
+        if fused.applies_train(y):
+            return fused.ln_mish(y, lw, lb, 1e-5, rows_per_head=y.shape[1])
         y = torch.addcmul(lb.unsqueeze(1), F.layer_norm(y, (self.out_features,)), lw.unsqueeze(1))
         return mish(y)
 

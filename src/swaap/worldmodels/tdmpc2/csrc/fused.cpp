@@ -13,6 +13,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <vector>
 
 namespace {
 
@@ -118,9 +119,164 @@ torch::Tensor ln_simnorm_(torch::Tensor y, torch::Tensor w, torch::Tensor b, dou
   return y;
 }
 
+void check_pointwise(const torch::Tensor& t) {
+  TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == torch::kFloat32 && t.is_contiguous(),
+              "fused kernels need a contiguous float32 CPU tensor");
+}
+
+// mish(x), out of place (the forward of training, where x is kept for the backward).
+torch::Tensor mish(torch::Tensor x) {
+  check_pointwise(x);
+  auto y = torch::empty_like(x);
+  const float* xp = x.data_ptr<float>();
+  float* yp = y.data_ptr<float>();
+  at::parallel_for(0, x.numel(), 4096, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      const float v = xp[i];
+      const float e = std::exp(std::min(v, kExpMax));
+      const float p = 1.0f + e;
+      yp[i] = v - v / ((p * p + 1.0f) * 0.5f);
+    }
+  });
+  return y;
+}
+
+// grad * mish'(x), mish' = tanh(sp) + x sigmoid(x) (1 - tanh(sp)^2), sp = softplus(x). With
+// n = e^x: tanh(sp) = n (n + 2) / (n (n + 2) + 2) and sigmoid(x) = n / (1 + n), one exp.
+torch::Tensor mish_backward(torch::Tensor grad, torch::Tensor x) {
+  check_pointwise(grad);
+  check_pointwise(x);
+  TORCH_CHECK(grad.numel() == x.numel(), "grad and x must have the same size");
+  auto out = torch::empty_like(x);
+  const float* gp = grad.data_ptr<float>();
+  const float* xp = x.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  at::parallel_for(0, x.numel(), 4096, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      const float v = xp[i];
+      const float n = std::exp(std::min(v, kExpMax));
+      const float m = n * (n + 2.0f);
+      const float tsp = m / (m + 2.0f);
+      const float sig = n / (1.0f + n);
+      op[i] = gp[i] * (tsp + v * sig * (1.0f - tsp * tsp));
+    }
+  });
+  return out;
+}
+
+// Training forward: out = mish(xhat * w[h] + b[h]) with xhat = LayerNorm(y) (no affine), and
+// xhat and rstd = 1 / sqrt(var + eps) per row, which the backward needs.
+std::vector<torch::Tensor> ln_mish_fwd(torch::Tensor y, torch::Tensor w, torch::Tensor b,
+                                       double eps, int64_t rows_per_head) {
+  check(y, w, b, rows_per_head);
+  const int64_t n = y.size(-1);
+  const int64_t rows = y.numel() / std::max<int64_t>(n, 1);
+  auto out = torch::empty_like(y);
+  auto xhat = torch::empty_like(y);
+  auto rstd = torch::empty({rows}, y.options());
+  const float* yp = y.data_ptr<float>();
+  const float* wp = w.data_ptr<float>();
+  const float* bp = b.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  float* xp = xhat.data_ptr<float>();
+  float* rp = rstd.data_ptr<float>();
+  const float e = static_cast<float>(eps);
+  at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r) {
+      const float* __restrict yr = yp + r * n;
+      float* __restrict xr = xp + r * n;
+      float* __restrict orow = op + r * n;
+      const float* __restrict wr = wp + (r / rows_per_head) * n;
+      const float* __restrict br = bp + (r / rows_per_head) * n;
+      float s = 0.0f;
+      for (int64_t j = 0; j < n; ++j) s += yr[j];
+      const float mean = s / static_cast<float>(n);
+      float v = 0.0f;
+      for (int64_t j = 0; j < n; ++j) {
+        const float d = yr[j] - mean;
+        v += d * d;
+      }
+      const float rs = 1.0f / std::sqrt(v / static_cast<float>(n) + e);
+      rp[r] = rs;
+      for (int64_t j = 0; j < n; ++j) {
+        const float xh = (yr[j] - mean) * rs;
+        xr[j] = xh;
+        const float x = xh * wr[j] + br[j];
+        const float ex = std::exp(std::min(x, kExpMax));
+        const float p = 1.0f + ex;
+        orow[j] = x - x / ((p * p + 1.0f) * 0.5f);
+      }
+    }
+  });
+  return {out, xhat, rstd};
+}
+
+// Training backward of ln_mish_fwd: (dy, dw, db) from the output gradient g. With
+// v = xhat * w + b and dv = g * mish'(v): dw = sum_rows dv * xhat, db = sum_rows dv, and
+// dy = rstd * (dxh - mean(dxh) - xhat * mean(dxh * xhat)) with dxh = dv * w. The sums over rows
+// are made per thread and added at the end.
+std::vector<torch::Tensor> ln_mish_bwd(torch::Tensor g, torch::Tensor xhat, torch::Tensor rstd,
+                                       torch::Tensor w, torch::Tensor b, int64_t rows_per_head) {
+  check_pointwise(g);
+  check_pointwise(xhat);
+  check(xhat, w, b, rows_per_head);
+  const int64_t n = xhat.size(-1);
+  const int64_t rows = xhat.numel() / std::max<int64_t>(n, 1);
+  const int64_t heads = rows / rows_per_head;
+  const int64_t threads = at::get_num_threads();
+  auto dy = torch::empty_like(xhat);
+  auto dw_part = torch::zeros({threads, heads, n}, xhat.options());
+  auto db_part = torch::zeros({threads, heads, n}, xhat.options());
+  const float* gp = g.data_ptr<float>();
+  const float* xp = xhat.data_ptr<float>();
+  const float* rp = rstd.data_ptr<float>();
+  const float* wp = w.data_ptr<float>();
+  const float* bp = b.data_ptr<float>();
+  float* dp = dy.data_ptr<float>();
+  float* dwp = dw_part.data_ptr<float>();
+  float* dbp = db_part.data_ptr<float>();
+  at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+    const int64_t tid = std::min<int64_t>(at::get_thread_num(), threads - 1);
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t h = r / rows_per_head;
+      const float* __restrict gr = gp + r * n;
+      const float* __restrict xr = xp + r * n;
+      const float* __restrict wr = wp + h * n;
+      const float* __restrict br = bp + h * n;
+      float* __restrict dr = dp + r * n;
+      float* __restrict dwr = dwp + (tid * heads + h) * n;
+      float* __restrict dbr = dbp + (tid * heads + h) * n;
+      float s1 = 0.0f, s2 = 0.0f;
+      for (int64_t j = 0; j < n; ++j) {
+        const float x = xr[j] * wr[j] + br[j];
+        const float ex = std::exp(std::min(x, kExpMax));
+        const float m = ex * (ex + 2.0f);
+        const float tsp = m / (m + 2.0f);
+        const float sig = ex / (1.0f + ex);
+        const float dv = gr[j] * (tsp + x * sig * (1.0f - tsp * tsp));
+        dwr[j] += dv * xr[j];
+        dbr[j] += dv;
+        const float dxh = dv * wr[j];
+        dr[j] = dxh;
+        s1 += dxh;
+        s2 += dxh * xr[j];
+      }
+      const float m1 = s1 / static_cast<float>(n);
+      const float m2 = s2 / static_cast<float>(n);
+      const float rs = rp[r];
+      for (int64_t j = 0; j < n; ++j) dr[j] = rs * (dr[j] - m1 - xr[j] * m2);
+    }
+  });
+  return {dy, dw_part.sum(0).view_as(w), db_part.sum(0).view_as(b)};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("ln_mish_", &ln_mish_, "in place: mish(LayerNorm(y) * w + b), per-head parameters");
   m.def("ln_simnorm_", &ln_simnorm_, "in place: SimNorm(LayerNorm(y) * w + b)");
+  m.def("mish", &mish, "mish(x)");
+  m.def("ln_mish_fwd", &ln_mish_fwd, "training forward: (mish(LN(y) * w + b), xhat, rstd)");
+  m.def("ln_mish_bwd", &ln_mish_bwd, "training backward of ln_mish_fwd: (dy, dw, db)");
+  m.def("mish_backward", &mish_backward, "grad * mish'(x)");
 }
