@@ -28,9 +28,16 @@ format: $(STAMP)
 demo: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m swaap.demo --config configs/demo.yaml
 
+# the speed tables (issue 18), each with its machine line; BENCH_OUT=dir also keeps .txt + .json
+BENCH_OUT ?=
+bench_save = $(if $(BENCH_OUT),--json $(BENCH_OUT)/$(1).json | tee $(BENCH_OUT)/$(1).txt,)
 bench: $(STAMP)
-	$(BIN)/python -m benchmarks.planning
-	$(BIN)/python -m benchmarks.update
+	$(if $(BENCH_OUT),mkdir -p $(BENCH_OUT))
+	$(BIN)/python -m benchmarks.planning --sizes 1 5 --envs 1 10 --dtypes fp32 --repeats 3 $(call bench_save,planning)
+	$(BIN)/python -m benchmarks.update --sizes 1 5 --threads 1 $(call bench_save,update)
+	MUJOCO_GL=egl $(BIN)/python -m benchmarks.evaluate_speed --steps 100 $(call bench_save,evaluate_speed)
+	MUJOCO_GL=egl $(BIN)/python -m benchmarks.train_speed --steps 30 $(call bench_save,train_speed)
+	MUJOCO_GL=egl $(BIN)/python -m benchmarks.stage1_iteration $(call bench_save,stage1_iteration)
 	$(BIN)/python -m benchmarks.stage2
 
 clean:

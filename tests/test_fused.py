@@ -145,3 +145,23 @@ def test_agent_update_with_kernels_matches_eager(kernels_on):
         assert abs(i0[k] - i1[k]) <= 1e-4 * max(1.0, abs(i0[k])), k
     for a, b in zip(p0, p1, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5)
+
+
+def test_cli_fused_flag_reports_a_failed_build_in_one_line(monkeypatch, capsys):
+    from swaap.cli import main
+
+    def broken(verbose=False):
+        raise fused.FusedKernelError("the fused kernels could not be built here (no g++)")
+
+    monkeypatch.setattr(fused, "build", broken)
+    rc = main(["--fused", "zoo"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error: the fused kernels could not")
+    assert not fused.fused_enabled()
+
+
+def test_evaluate_refuses_zero_workers():
+    from swaap.cli import main
+
+    with pytest.raises(SystemExit, match="--workers must be >= 1"):
+        main(["evaluate", "walker-walk-1", "--workers", "0"])
