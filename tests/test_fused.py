@@ -5,6 +5,7 @@ default) nothing changes."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -165,3 +166,23 @@ def test_evaluate_refuses_zero_workers():
 
     with pytest.raises(SystemExit, match="--workers must be >= 1"):
         main(["evaluate", "walker-walk-1", "--workers", "0"])
+
+
+def test_fast_path_off_is_bitwise_eager():
+    """Turning the kernels on and off again leaves nothing behind: an MPC rollout with them off
+    equals, bitwise, the same rollout before they were ever turned on (same process)."""
+    from swaap.data.collect import rollout
+    from swaap.envs import make_env
+
+    env = make_env("walker-walk")
+    model = tiny_model(env.obs_dim, env.action_dim, seed=11)
+    kw = dict(num_envs=2, mpc=True, eval_mode=True, record=True, max_steps=8)
+    before = rollout(model, "walker-walk", 2, seed=3, **kw)
+    fused.set_fused(True)
+    try:
+        rollout(model, "walker-walk", 2, seed=3, **kw)
+    finally:
+        fused.set_fused(False)
+    after = rollout(model, "walker-walk", 2, seed=3, **kw)
+    assert after["returns"] == before["returns"]
+    np.testing.assert_array_equal(after["transitions"]["action"], before["transitions"]["action"])
