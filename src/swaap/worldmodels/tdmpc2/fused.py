@@ -186,27 +186,40 @@ def mish_backward(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return build().mish_backward(grad.contiguous(), x.contiguous())
 
 
+_NONE = torch.empty(0)
+
+
 def ln_mish_(
     y: torch.Tensor,
     weight: torch.Tensor,
     bias: torch.Tensor,
     eps: float,
     rows_per_head: int | None = None,
+    pre_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """In place: y <- mish(LayerNorm(y) * weight + bias) over the last dim. ``weight`` and
-    ``bias`` are (features,) or (heads, features), and then ``y`` is (heads, B, features) with
-    ``rows_per_head`` = B."""
+    """In place: y <- mish(LayerNorm(y + pre_bias) * weight + bias) over the last dim.
+    ``weight``, ``bias`` and ``pre_bias`` are (features,) or (heads, features), and then ``y`` is
+    (heads, B, features) with ``rows_per_head`` = B. ``pre_bias`` is the Linear layer's bias:
+    the GEMM runs without it, and it is added here."""
     y = y.contiguous()
     rows = y.numel() // y.shape[-1]
-    ext = build()
-    return ext.ln_mish_(
-        y, weight.contiguous(), bias.contiguous(), float(eps), rows_per_head or rows
+    pre = _NONE if pre_bias is None else pre_bias.contiguous()
+    return build().ln_mish_(
+        y, pre, weight.contiguous(), bias.contiguous(), float(eps), rows_per_head or rows
     )
 
 
 def ln_simnorm_(
-    y: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float, group: int
+    y: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    eps: float,
+    group: int,
+    pre_bias: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """In place: y <- SimNorm_group(LayerNorm(y) * weight + bias) over the last dim."""
+    """In place: y <- SimNorm_group(LayerNorm(y + pre_bias) * weight + bias) over the last dim."""
     y = y.contiguous()
-    return build().ln_simnorm_(y, weight.contiguous(), bias.contiguous(), float(eps), int(group))
+    pre = _NONE if pre_bias is None else pre_bias.contiguous()
+    return build().ln_simnorm_(
+        y, pre, weight.contiguous(), bias.contiguous(), float(eps), int(group)
+    )

@@ -104,12 +104,15 @@ class NormedLinear(nn.Linear):
         self.dropout = nn.Dropout(dropout) if dropout > 0 else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        fast = isinstance(self.act, (Mish, SimNorm)) and (self.dropout is None or not self.training)
+        if fast and fused.applies(x):
+            # one GEMM without the bias, then bias + LayerNorm + affine + Mish / SimNorm in one pass
+            y = F.linear(x, self.weight)
+            ln = self.ln
+            if isinstance(self.act, Mish):
+                return fused.ln_mish_(y, ln.weight, ln.bias, ln.eps, pre_bias=self.bias)
+            return fused.ln_simnorm_(y, ln.weight, ln.bias, ln.eps, self.act.dim, self.bias)
         x = super().forward(x)
-        if fused.applies(x) and (self.dropout is None or not self.training):
-            if isinstance(self.act, Mish):  # one pass: LayerNorm + affine + Mish
-                return fused.ln_mish_(x, self.ln.weight, self.ln.bias, self.ln.eps)
-            if isinstance(self.act, SimNorm):
-                return fused.ln_simnorm_(x, self.ln.weight, self.ln.bias, self.ln.eps, self.act.dim)
         if self.dropout is not None:
             x = self.dropout(x)
         if isinstance(self.act, Mish) and fused.applies_train(x):
@@ -171,6 +174,8 @@ class StackedLinear(nn.Module):
         w, b = self.weight, self.bias
         if detach:
             w, b = w.detach(), b.detach()
+        if fused.applies(x) and not (self.dropout > 0 and self.training):
+            return self._fused_forward(x, heads, shared_input)
         if heads is not None:
             w, b = w[heads], b[heads]
         if shared_input:  # the same (B, in) input for every head: a stride-0 batch, no copy
@@ -185,12 +190,33 @@ class StackedLinear(nn.Module):
             lw, lb = lw.detach(), lb.detach()
         if heads is not None:
             lw, lb = lw[heads], lb[heads]
-        if fused.applies(y) and not (self.dropout > 0 and self.training):
-            return fused.ln_mish_(y, lw, lb, 1e-5, rows_per_head=y.shape[1])
         if fused.applies_train(y):
             return fused.ln_mish(y, lw, lb, 1e-5, rows_per_head=y.shape[1])
         y = torch.addcmul(lb.unsqueeze(1), F.layer_norm(y, (self.out_features,)), lw.unsqueeze(1))
         return mish(y)
+
+    def _fused_forward(
+        self, x: torch.Tensor, heads: torch.Tensor | None, shared_input: bool
+    ) -> torch.Tensor:
+        """Inference with the fused kernels: one GEMM per selected head on views of the stacked
+        weights (no gathered copy of them), then, for a normed layer, bias + LayerNorm + affine +
+        Mish of all heads in one pass (the GEMM skips the bias broadcast)."""
+        idx = range(self.weight.shape[0]) if heads is None else heads.tolist()
+        rows = x.shape[-2]
+        y = torch.empty(len(idx), rows, self.out_features, dtype=x.dtype, device=x.device)
+        for k, h in enumerate(idx):
+            xk = x if shared_input else x[k]
+            if self.ln is None:  # the output layer: bias in the GEMM, no LayerNorm
+                torch.addmm(self.bias[h], xk, self.weight[h].t(), out=y[k])
+            else:
+                torch.mm(xk, self.weight[h].t(), out=y[k])
+        if self.ln is None:
+            return y
+        sel = slice(None) if heads is None else heads
+        return fused.ln_mish_(
+            y, self.ln.weight[sel], self.ln.bias[sel], 1e-5, rows_per_head=rows,
+            pre_bias=self.bias[sel],
+        )  # fmt: skip
 
 
 class QEnsemble(nn.Module):

@@ -22,8 +22,14 @@ namespace {
 constexpr float kExpMax = 20.0f;
 
 // LayerNorm of one row (biased variance, as torch) followed by the affine w, b; written to y.
+// pre (may be null) is the Linear's bias, added to the row first: the GEMM then runs without
+// its bias, and no pass is spent copying the bias into the output.
 inline void layer_norm_affine(float* __restrict y, int64_t n, const float* __restrict w,
-                              const float* __restrict b, float eps) {
+                              const float* __restrict b, float eps,
+                              const float* __restrict pre = nullptr) {
+  if (pre != nullptr) {
+    for (int64_t j = 0; j < n; ++j) y[j] += pre[j];
+  }
   float s = 0.0f;
   for (int64_t j = 0; j < n; ++j) s += y[j];
   const float mean = s / static_cast<float>(n);
@@ -77,13 +83,24 @@ void check(const torch::Tensor& y, const torch::Tensor& w, const torch::Tensor& 
               "LayerNorm parameters must be (heads, features)");
 }
 
-// y (rows, n) <- mish(LayerNorm(y) * w[h] + b[h]), h = row / rows_per_head (one head: w (n,)).
-torch::Tensor ln_mish_(torch::Tensor y, torch::Tensor w, torch::Tensor b, double eps,
-                       int64_t rows_per_head) {
+// The Linear bias to add before LayerNorm: null for an empty tensor, else (heads, n) like w.
+const float* pre_bias_ptr(const torch::Tensor& pre, const torch::Tensor& w) {
+  if (pre.numel() == 0) return nullptr;
+  TORCH_CHECK(pre.is_contiguous() && pre.scalar_type() == torch::kFloat32 &&
+                  pre.numel() == w.numel(),
+              "the pre-LayerNorm bias must be a contiguous float32 (heads, features) tensor");
+  return pre.data_ptr<float>();
+}
+
+// y (rows, n) <- mish(LayerNorm(y + pre[h]) * w[h] + b[h]), h = row / rows_per_head (one head:
+// w (n,)); pre may be empty (no bias to add).
+torch::Tensor ln_mish_(torch::Tensor y, torch::Tensor pre, torch::Tensor w, torch::Tensor b,
+                       double eps, int64_t rows_per_head) {
   check(y, w, b, rows_per_head);
   const int64_t n = y.size(-1);
   const int64_t rows = y.numel() / std::max<int64_t>(n, 1);
   float* yp = y.data_ptr<float>();
+  const float* pp = pre_bias_ptr(pre, w);
   const float* wp = w.data_ptr<float>();
   const float* bp = b.data_ptr<float>();
   const float e = static_cast<float>(eps);
@@ -91,28 +108,29 @@ torch::Tensor ln_mish_(torch::Tensor y, torch::Tensor w, torch::Tensor b, double
     for (int64_t r = begin; r < end; ++r) {
       const int64_t h = r / rows_per_head;
       float* row = yp + r * n;
-      layer_norm_affine(row, n, wp + h * n, bp + h * n, e);
+      layer_norm_affine(row, n, wp + h * n, bp + h * n, e, pp ? pp + h * n : nullptr);
       mish_row(row, n);
     }
   });
   return y;
 }
 
-// y (rows, n) <- SimNorm_g(LayerNorm(y) * w + b).
-torch::Tensor ln_simnorm_(torch::Tensor y, torch::Tensor w, torch::Tensor b, double eps,
-                          int64_t group) {
+// y (rows, n) <- SimNorm_g(LayerNorm(y + pre) * w + b); pre may be empty.
+torch::Tensor ln_simnorm_(torch::Tensor y, torch::Tensor pre, torch::Tensor w, torch::Tensor b,
+                          double eps, int64_t group) {
   const int64_t n = y.size(-1);
   const int64_t rows = y.numel() / std::max<int64_t>(n, 1);
   check(y, w, b, rows);
   TORCH_CHECK(group >= 1 && n % group == 0, "SimNorm group must divide the features");
   float* yp = y.data_ptr<float>();
+  const float* pp = pre_bias_ptr(pre, w);
   const float* wp = w.data_ptr<float>();
   const float* bp = b.data_ptr<float>();
   const float e = static_cast<float>(eps);
   at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
     for (int64_t r = begin; r < end; ++r) {
       float* row = yp + r * n;
-      layer_norm_affine(row, n, wp, bp, e);
+      layer_norm_affine(row, n, wp, bp, e, pp);
       simnorm_row(row, n, group);
     }
   });
