@@ -22,7 +22,13 @@ from tqdm import tqdm
 
 from swaap.envs import make_env, parse_task_name
 from swaap.evaluate import evaluate
-from swaap.utils.io import atomic_torch_save, atomic_write_json, check_writable, git_revision
+from swaap.utils.io import (
+    atomic_torch_save,
+    atomic_write_json,
+    check_writable,
+    git_revision,
+    runtime_info,
+)
 from swaap.utils.logging import RunLogger
 from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
 from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
@@ -182,6 +188,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
         "git_revision": git_revision(),
         "seed_steps": seed_steps,
         "checkpoint_every": checkpoint_every,
+        "runtime": runtime_info(cfg.device),  # of this attempt (a resume rewrites it)
     }
 
     step, wall_before, resume_step = 0, 0.0, -1
