@@ -186,3 +186,12 @@ def test_fast_path_off_is_bitwise_eager():
     after = rollout(model, "walker-walk", 2, seed=3, **kw)
     assert after["returns"] == before["returns"]
     np.testing.assert_array_equal(after["transitions"]["action"], before["transitions"]["action"])
+
+
+def test_bf16_planning_keeps_eager_layers(kernels_on):
+    """Under CPU autocast (plan_bf16) the GEMMs return bf16, so the fp32 kernels stay out."""
+    model = tiny_model(5, 2, seed=12).eval()
+    model.cfg.plan_bf16 = True
+    planner = MPPIPlanner(model)
+    a = planner.plan(torch.randn(2, 5), t0=True, eval_mode=True)
+    assert a.shape == (2, 2) and torch.isfinite(a).all()

@@ -102,12 +102,13 @@ def fused_enabled() -> bool:
 
 def applies(y: torch.Tensor) -> bool:
     """Whether the kernels may replace eager on activations ``y``: no autograd, a float32 CPU
-    tensor, and the kernels on."""
+    tensor, no CPU autocast (bf16 planning), and the kernels on."""
     return (
         _ENABLED
         and not torch.is_grad_enabled()
         and y.dtype == torch.float32
         and y.device.type == "cpu"
+        and not torch.is_autocast_enabled("cpu")  # bf16 planning: the GEMMs return bf16
     )
 
 
@@ -134,6 +135,7 @@ def applies_train(y: torch.Tensor) -> bool:
         and torch.is_grad_enabled()
         and y.dtype == torch.float32
         and y.device.type == "cpu"
+        and not torch.is_autocast_enabled("cpu")
     )
 
 
