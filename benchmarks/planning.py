@@ -29,6 +29,8 @@ from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
 
 aten = torch.ops.aten
 MATMULS = {aten.mm.default, aten.addmm.default, aten.bmm.default, aten.baddbmm.default}
+#: GEMMs that write into a given output (the fused Q heads); replayed as their plain form
+OUT_FORMS = {aten.mm.out: aten.mm.default, aten.addmm.out: aten.addmm.default}
 
 
 class MatmulRecorder(TorchDispatchMode):
@@ -39,13 +41,13 @@ class MatmulRecorder(TorchDispatchMode):
         self.calls: list[tuple] = []
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        if func in MATMULS:
+        if func in MATMULS or func in OUT_FORMS:
             specs = [
                 (tuple(a.shape), tuple(a.stride()), a.dtype)
                 for a in args
                 if isinstance(a, torch.Tensor)
             ]
-            self.calls.append((func, specs))
+            self.calls.append((OUT_FORMS.get(func, func), specs))
         return func(*args, **(kwargs or {}))
 
 

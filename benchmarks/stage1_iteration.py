@@ -95,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory() as d:
             run_stage1(victim, task, cfg, Path(d) / "run", progress=False)
             with open(Path(d) / "run" / "stage1.csv") as f:
-                it_s = float(next(csv.DictReader(f))["stage1/iteration_time_s"])
+                row = next(csv.DictReader(f))
+            it_s = float(row.get("iteration_time_s", row.get("stage1/iteration_time_s")))
         fused.set_fused(False)
         r = {
             "kernels": kernels,

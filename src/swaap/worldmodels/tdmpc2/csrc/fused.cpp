@@ -254,35 +254,42 @@ std::vector<torch::Tensor> ln_mish_bwd(torch::Tensor g, torch::Tensor xhat, torc
   float* dwp = dw_part.data_ptr<float>();
   float* dbp = db_part.data_ptr<float>();
   at::parallel_for(0, rows, 16, [&](int64_t begin, int64_t end) {
+    // local copies: gcc does not vectorise loops that read captured references after stores
+    const int64_t nn = n, rph = rows_per_head, hh = heads;
     const int64_t tid = std::min<int64_t>(at::get_thread_num(), threads - 1);
     for (int64_t r = begin; r < end; ++r) {
-      const int64_t h = r / rows_per_head;
-      const float* __restrict gr = gp + r * n;
-      const float* __restrict xr = xp + r * n;
-      const float* __restrict wr = wp + h * n;
-      const float* __restrict br = bp + h * n;
-      float* __restrict dr = dp + r * n;
-      float* __restrict dwr = dwp + (tid * heads + h) * n;
-      float* __restrict dbr = dbp + (tid * heads + h) * n;
-      float s1 = 0.0f, s2 = 0.0f;
-      for (int64_t j = 0; j < n; ++j) {
+      const int64_t h = r / rph;
+      const float* __restrict gr = gp + r * nn;
+      const float* __restrict xr = xp + r * nn;
+      const float* __restrict wr = wp + h * nn;
+      const float* __restrict br = bp + h * nn;
+      float* __restrict dr = dp + r * nn;
+      float* __restrict dwr = dwp + (tid * hh + h) * nn;
+      float* __restrict dbr = dbp + (tid * hh + h) * nn;
+      // dv = g * mish'(v), v = xhat * w + b (kept in dr for the next loops)
+      for (int64_t j = 0; j < nn; ++j) {
         const float x = xr[j] * wr[j] + br[j];
         const float ex = std::exp(std::min(x, kExpMax));
         const float m = ex * (ex + 2.0f);
         const float tsp = m / (m + 2.0f);
         const float sig = ex / (1.0f + ex);
-        const float dv = gr[j] * (tsp + x * sig * (1.0f - tsp * tsp));
-        dwr[j] += dv * xr[j];
-        dbr[j] += dv;
-        const float dxh = dv * wr[j];
+        dr[j] = gr[j] * (tsp + x * sig * (1.0f - tsp * tsp));
+      }
+      for (int64_t j = 0; j < nn; ++j) {
+        dwr[j] += dr[j] * xr[j];
+        dbr[j] += dr[j];
+      }
+      float s1 = 0.0f, s2 = 0.0f;
+      for (int64_t j = 0; j < nn; ++j) {
+        const float dxh = dr[j] * wr[j];
         dr[j] = dxh;
         s1 += dxh;
         s2 += dxh * xr[j];
       }
-      const float m1 = s1 / static_cast<float>(n);
-      const float m2 = s2 / static_cast<float>(n);
+      const float m1 = s1 / static_cast<float>(nn);
+      const float m2 = s2 / static_cast<float>(nn);
       const float rs = rp[r];
-      for (int64_t j = 0; j < n; ++j) dr[j] = rs * (dr[j] - m1 - xr[j] * m2);
+      for (int64_t j = 0; j < nn; ++j) dr[j] = rs * (dr[j] - m1 - xr[j] * m2);
     }
   });
   return {dy, dw_part.sum(0).view_as(w), db_part.sum(0).view_as(b)};
