@@ -22,7 +22,6 @@ only throughput is compared; ``benchmarks/fused_returns.py`` compares returns.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -71,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes % 2:
         p.error("--episodes must be even (the -w2 modes split them over 2 processes)")
 
-    from benchmarks.machine import machine_info, machine_line
+    from benchmarks.machine import machine_line, save_rows
     from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
     from swaap.zoo import manifest, resolve_checkpoint
 
@@ -99,9 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         sys.stdout.flush()
     print("ratio = steps/s over the eager mode's in this run; target >= 3")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
+    save_rows(args.json, rows)
     return 0
 
 

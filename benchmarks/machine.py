@@ -3,9 +3,12 @@ numbers come from. It uses :func:`swaap.utils.io.cpu_info`, the same record ever
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import torch
 
-from swaap.utils.io import cpu_info
+from swaap.utils.io import atomic_write_text, cpu_info
 
 
 def machine_info() -> dict:
@@ -25,3 +28,12 @@ def machine_line() -> str:
         f"machine: {m['cpu_model']} [{m['cpu_id']}] ({' '.join(m['cpu_flags'])}), "
         f"{m['cpu_count']} cores, torch {m['torch']}, {m['threads']} threads{gpu}"
     )
+
+
+def save_rows(path: Path | None, rows: list[dict]) -> None:
+    """Write a benchmark's rows with the machine they ran on to ``path`` (JSON, atomically);
+    nothing when ``path`` is None (no ``--json`` given)."""
+    if path is None:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2), path)

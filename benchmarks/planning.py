@@ -14,7 +14,6 @@ tensors. ratio = plan-step time / GEMM-replay time (1.0 would mean the planner i
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -154,7 +153,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
-    from benchmarks.machine import machine_line
+    from benchmarks.machine import machine_line, save_rows
 
     print(machine_line())
     print(
@@ -189,11 +188,7 @@ def main(argv=None) -> int:
         "ratio = plan-step time / time of the same GEMMs replayed alone; target <= 1.3 at "
         "sizes 1 and 5"
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        from benchmarks.machine import machine_info
-
-        args.json.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
+    save_rows(args.json, rows)
     return 0
 
 

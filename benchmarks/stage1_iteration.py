@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 import tempfile
 import time
@@ -47,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = p.parse_args(argv)
 
-    from benchmarks.machine import machine_info, machine_line
+    from benchmarks.machine import machine_line, save_rows
     from benchmarks.planning import MatmulRecorder, gemm_flops
     from swaap.attacks.stage1 import run_stage1, stage1_config
     from swaap.worldmodels.tdmpc2 import fused
@@ -114,9 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         f"floor = {steps} plan steps x {plan_flop / 1e9:.2f} GFLOP at {peak:.0f} GFLOP/s (a 2048^3 "
         "GEMM here); target <= 60 s"
     )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
+    save_rows(args.json, rows)
     return 0
 
 

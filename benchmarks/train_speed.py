@@ -18,7 +18,6 @@ second over eager's for the same acting mode.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -88,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = p.parse_args(argv)
 
-    from benchmarks.machine import machine_info, machine_line
+    from benchmarks.machine import machine_line, save_rows
 
     torch.set_num_threads(args.threads)
     print(machine_line())
@@ -113,9 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             sys.stdout.flush()
     print("ratio = steps/s over eager's with the same acting; target >= 2")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
+    save_rows(args.json, rows)
     return 0
 
 

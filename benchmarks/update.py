@@ -10,7 +10,6 @@ Mish's forward and backward become single C++ passes.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -74,7 +73,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = ap.parse_args(argv)
-    from benchmarks.machine import machine_info, machine_line
+    from benchmarks.machine import machine_line, save_rows
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -101,9 +100,7 @@ def main(argv=None) -> int:
             )
             sys.stdout.flush()
     print("ratio = update time / its GEMMs replayed alone; speedup = first kernels' time / this")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
+    save_rows(args.json, rows)
     return 0
 
 
