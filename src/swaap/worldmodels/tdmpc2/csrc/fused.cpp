@@ -21,7 +21,21 @@ namespace {
 // in float32. The clamp keeps the exp finite, because -ffast-math assumes there are no infs.
 constexpr float kExpMax = 20.0f;
 
-// LayerNorm of one row (biased variance, as torch) followed by the affine w, b; written to y.
+// mean and 1 / sqrt(var + eps) of one row (biased variance, as torch's LayerNorm).
+inline void row_stats(const float* __restrict y, int64_t n, float eps, float& mean, float& rstd) {
+  float s = 0.0f;
+  for (int64_t j = 0; j < n; ++j) s += y[j];
+  const float m = s / static_cast<float>(n);
+  float v = 0.0f;
+  for (int64_t j = 0; j < n; ++j) {
+    const float d = y[j] - m;
+    v += d * d;
+  }
+  mean = m;
+  rstd = 1.0f / std::sqrt(v / static_cast<float>(n) + eps);
+}
+
+// LayerNorm of one row followed by the affine w, b; written to y.
 // pre (may be null) is the Linear's bias, added to the row first: the GEMM then runs without
 // its bias, and no pass is spent copying the bias into the output.
 inline void layer_norm_affine(float* __restrict y, int64_t n, const float* __restrict w,
@@ -30,15 +44,8 @@ inline void layer_norm_affine(float* __restrict y, int64_t n, const float* __res
   if (pre != nullptr) {
     for (int64_t j = 0; j < n; ++j) y[j] += pre[j];
   }
-  float s = 0.0f;
-  for (int64_t j = 0; j < n; ++j) s += y[j];
-  const float mean = s / static_cast<float>(n);
-  float v = 0.0f;
-  for (int64_t j = 0; j < n; ++j) {
-    const float d = y[j] - mean;
-    v += d * d;
-  }
-  const float rstd = 1.0f / std::sqrt(v / static_cast<float>(n) + eps);
+  float mean, rstd;
+  row_stats(y, n, eps, mean, rstd);
   for (int64_t j = 0; j < n; ++j) y[j] = (y[j] - mean) * rstd * w[j] + b[j];
 }
 
@@ -206,15 +213,8 @@ std::vector<torch::Tensor> ln_mish_fwd(torch::Tensor y, torch::Tensor w, torch::
       float* __restrict orow = op + r * n;
       const float* __restrict wr = wp + (r / rows_per_head) * n;
       const float* __restrict br = bp + (r / rows_per_head) * n;
-      float s = 0.0f;
-      for (int64_t j = 0; j < n; ++j) s += yr[j];
-      const float mean = s / static_cast<float>(n);
-      float v = 0.0f;
-      for (int64_t j = 0; j < n; ++j) {
-        const float d = yr[j] - mean;
-        v += d * d;
-      }
-      const float rs = 1.0f / std::sqrt(v / static_cast<float>(n) + e);
+      float mean, rs;
+      row_stats(yr, n, e, mean, rs);
       rp[r] = rs;
       for (int64_t j = 0; j < n; ++j) {
         const float xh = (yr[j] - mean) * rs;
