@@ -38,19 +38,6 @@ class FusedKernelError(RuntimeError):
     """The fused kernels could not be built on this machine."""
 
 
-def _cpu_flags() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
-
-
 def _source() -> str:
     return (
         importlib.resources.files("swaap.worldmodels.tdmpc2").joinpath("csrc/fused.cpp").read_text()
@@ -63,10 +50,12 @@ def build(verbose: bool = False):
     with _LOCK:
         if _EXT is not None:
             return _EXT
+        from swaap.utils.io import cpu_info
+
         src = _source()
-        key = hashlib.sha256(
-            "\n".join((src, torch.__version__, _cpu_flags())).encode()
-        ).hexdigest()[:12]
+        cpu = cpu_info()  # -march=native: model, family/model ids and ISA flags name the build
+        ident = [cpu["cpu_model"], str(cpu["cpu_id"]), " ".join(cpu["cpu_flags"])]
+        key = hashlib.sha256("\n".join([src, torch.__version__, *ident]).encode()).hexdigest()[:12]
         try:
             from torch.utils.cpp_extension import load_inline
 
@@ -100,16 +89,17 @@ def fused_enabled() -> bool:
     return _ENABLED
 
 
+def _fp32_cpu(y: torch.Tensor) -> bool:
+    # under CPU autocast (bf16 planning) the GEMMs return bf16
+    return (
+        y.dtype == torch.float32 and y.device.type == "cpu" and not torch.is_autocast_enabled("cpu")
+    )
+
+
 def applies(y: torch.Tensor) -> bool:
     """Whether the kernels may replace eager on activations ``y``: no autograd, a float32 CPU
     tensor, no CPU autocast (bf16 planning), and the kernels on."""
-    return (
-        _ENABLED
-        and not torch.is_grad_enabled()
-        and y.dtype == torch.float32
-        and y.device.type == "cpu"
-        and not torch.is_autocast_enabled("cpu")  # bf16 planning: the GEMMs return bf16
-    )
+    return _ENABLED and not torch.is_grad_enabled() and _fp32_cpu(y)
 
 
 @contextlib.contextmanager
@@ -129,14 +119,8 @@ def first_order():
 def applies_train(y: torch.Tensor) -> bool:
     """Whether the training LayerNorm + Mish kernels may run on ``y``: the kernels on, inside
     :func:`first_order`, autograd on, a float32 CPU tensor."""
-    return (
-        _ENABLED
-        and getattr(_FIRST_ORDER, "on", False)
-        and torch.is_grad_enabled()
-        and y.dtype == torch.float32
-        and y.device.type == "cpu"
-        and not torch.is_autocast_enabled("cpu")
-    )
+    on = _ENABLED and getattr(_FIRST_ORDER, "on", False)
+    return on and torch.is_grad_enabled() and _fp32_cpu(y)
 
 
 class _LNMish(torch.autograd.Function):

@@ -104,8 +104,11 @@ class NormedLinear(nn.Linear):
         self.dropout = nn.Dropout(dropout) if dropout > 0 else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        fast = isinstance(self.act, (Mish, SimNorm)) and (self.dropout is None or not self.training)
-        if fast and fused.applies(x):
+        if (
+            fused.applies(x)
+            and isinstance(self.act, (Mish, SimNorm))
+            and (self.dropout is None or not self.training)
+        ):
             # one GEMM without the bias, then bias + LayerNorm + affine + Mish / SimNorm in one pass
             y = F.linear(x, self.weight)
             ln = self.ln
@@ -171,11 +174,11 @@ class StackedLinear(nn.Module):
         """x: (h, B, in) per head, or (B, in) shared by all heads if ``shared_input``.
         ``heads`` selects a subset of the stacked heads (default: all); ``detach`` blocks gradients
         into the parameters. Returns (h, B, out)."""
+        if fused.applies(x) and not (self.dropout > 0 and self.training):
+            return self._fused_forward(x, heads, shared_input)  # no autograd: detach is moot
         w, b = self.weight, self.bias
         if detach:
             w, b = w.detach(), b.detach()
-        if fused.applies(x) and not (self.dropout > 0 and self.training):
-            return self._fused_forward(x, heads, shared_input)
         if heads is not None:
             w, b = w[heads], b[heads]
         if shared_input:  # the same (B, in) input for every head: a stride-0 batch, no copy

@@ -52,11 +52,10 @@ def native_bf16(device: str | torch.device = "cpu") -> tuple[bool, str]:
         return False, f"no bf16 path for {device.type}"
     from swaap.utils.io import cpu_info
 
-    flags = set(cpu_info()["cpu_flags"])
-    have = sorted(flags & {"avx512_bf16", "amx_bf16"})
-    if have:
+    cpu = cpu_info()
+    if {"avx512_bf16", "amx_bf16"} & set(cpu["cpu_flags"]):
         return True, ""
-    return False, f"this CPU ({cpu_info()['cpu_model']}) has neither AVX512-BF16 nor AMX-BF16"
+    return False, f"this CPU ({cpu['cpu_model']}) has neither AVX512-BF16 nor AMX-BF16"
 
 
 def sample_overrides(

@@ -21,6 +21,21 @@ namespace {
 // in float32. The clamp keeps the exp finite, because -ffast-math assumes there are no infs.
 constexpr float kExpMax = 20.0f;
 
+// mish(x) = x tanh(softplus(x)) = x - x / d, d = ((1 + e^x)^2 + 1) / 2 (swaap's eager form).
+inline float mish1(float x) {
+  const float p = 1.0f + std::exp(std::min(x, kExpMax));
+  return x - x / ((p * p + 1.0f) * 0.5f);
+}
+
+// mish'(x) = tanh(sp) + x sigmoid(x) (1 - tanh(sp)^2), sp = softplus(x). With n = e^x:
+// tanh(sp) = n (n + 2) / (n (n + 2) + 2) and sigmoid(x) = n / (1 + n), one exp.
+inline float mish_grad1(float x) {
+  const float n = std::exp(std::min(x, kExpMax));
+  const float m = n * (n + 2.0f);
+  const float tsp = m / (m + 2.0f);
+  return tsp + x * (n / (1.0f + n)) * (1.0f - tsp * tsp);
+}
+
 // mean and 1 / sqrt(var + eps) of one row (biased variance, as torch's LayerNorm).
 inline void row_stats(const float* __restrict y, int64_t n, float eps, float& mean, float& rstd) {
   float s = 0.0f;
@@ -49,15 +64,8 @@ inline void layer_norm_affine(float* __restrict y, int64_t n, const float* __res
   for (int64_t j = 0; j < n; ++j) y[j] = (y[j] - mean) * rstd * w[j] + b[j];
 }
 
-// mish(x) = x tanh(softplus(x)) = x - x / d, d = ((1 + e^x)^2 + 1) / 2 (swaap's eager form).
 inline void mish_row(float* __restrict y, int64_t n) {
-  for (int64_t j = 0; j < n; ++j) {
-    const float x = y[j];
-    const float e = std::exp(std::min(x, kExpMax));
-    const float p = 1.0f + e;
-    const float d = (p * p + 1.0f) * 0.5f;
-    y[j] = x - x / d;
-  }
+  for (int64_t j = 0; j < n; ++j) y[j] = mish1(y[j]);
 }
 
 // softmax over consecutive groups of g features (SimNorm).
@@ -156,18 +164,12 @@ torch::Tensor mish(torch::Tensor x) {
   const float* xp = x.data_ptr<float>();
   float* yp = y.data_ptr<float>();
   at::parallel_for(0, x.numel(), 4096, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const float v = xp[i];
-      const float e = std::exp(std::min(v, kExpMax));
-      const float p = 1.0f + e;
-      yp[i] = v - v / ((p * p + 1.0f) * 0.5f);
-    }
+    for (int64_t i = begin; i < end; ++i) yp[i] = mish1(xp[i]);
   });
   return y;
 }
 
-// grad * mish'(x), mish' = tanh(sp) + x sigmoid(x) (1 - tanh(sp)^2), sp = softplus(x). With
-// n = e^x: tanh(sp) = n (n + 2) / (n (n + 2) + 2) and sigmoid(x) = n / (1 + n), one exp.
+// grad * mish'(x).
 torch::Tensor mish_backward(torch::Tensor grad, torch::Tensor x) {
   check_pointwise(grad);
   check_pointwise(x);
@@ -177,14 +179,7 @@ torch::Tensor mish_backward(torch::Tensor grad, torch::Tensor x) {
   const float* xp = x.data_ptr<float>();
   float* op = out.data_ptr<float>();
   at::parallel_for(0, x.numel(), 4096, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const float v = xp[i];
-      const float n = std::exp(std::min(v, kExpMax));
-      const float m = n * (n + 2.0f);
-      const float tsp = m / (m + 2.0f);
-      const float sig = n / (1.0f + n);
-      op[i] = gp[i] * (tsp + v * sig * (1.0f - tsp * tsp));
-    }
+    for (int64_t i = begin; i < end; ++i) op[i] = gp[i] * mish_grad1(xp[i]);
   });
   return out;
 }
@@ -219,10 +214,7 @@ std::vector<torch::Tensor> ln_mish_fwd(torch::Tensor y, torch::Tensor w, torch::
       for (int64_t j = 0; j < n; ++j) {
         const float xh = (yr[j] - mean) * rs;
         xr[j] = xh;
-        const float x = xh * wr[j] + br[j];
-        const float ex = std::exp(std::min(x, kExpMax));
-        const float p = 1.0f + ex;
-        orow[j] = x - x / ((p * p + 1.0f) * 0.5f);
+        orow[j] = mish1(xh * wr[j] + br[j]);
       }
     }
   });
@@ -267,14 +259,7 @@ std::vector<torch::Tensor> ln_mish_bwd(torch::Tensor g, torch::Tensor xhat, torc
       float* __restrict dwr = dwp + (tid * hh + h) * nn;
       float* __restrict dbr = dbp + (tid * hh + h) * nn;
       // dv = g * mish'(v), v = xhat * w + b (kept in dr for the next loops)
-      for (int64_t j = 0; j < nn; ++j) {
-        const float x = xr[j] * wr[j] + br[j];
-        const float ex = std::exp(std::min(x, kExpMax));
-        const float m = ex * (ex + 2.0f);
-        const float tsp = m / (m + 2.0f);
-        const float sig = ex / (1.0f + ex);
-        dr[j] = gr[j] * (tsp + x * sig * (1.0f - tsp * tsp));
-      }
+      for (int64_t j = 0; j < nn; ++j) dr[j] = gr[j] * mish_grad1(xr[j] * wr[j] + br[j]);
       for (int64_t j = 0; j < nn; ++j) {
         dwr[j] += dr[j] * xr[j];
         dbr[j] += dr[j];
