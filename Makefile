@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint format demo bench clean
+.PHONY: install test lint format demo bench docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -40,5 +40,10 @@ bench: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m benchmarks.stage1_iteration $(call bench_save,stage1_iteration)
 	$(BIN)/python -m benchmarks.stage2
 
+# the docs site into site/; warnings fail it. The CLI page is generated from the parser on every
+# build (scripts/cli_reference.py, an mkdocs hook), so it is regenerated here each time.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
+
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache site

@@ -1,6 +1,6 @@
 """DeepMind Control Suite environments with TD-MPC2 semantics (state observations only).
 
-Semantics follow ``tdmpc2/envs/dmcontrol.py`` (see ``shared/specs/tdmpc2-facts.md`` §5):
+Semantics follow ``tdmpc2/envs/dmcontrol.py`` (see ``docs/fidelity.md``, TD-MPC2 facts §5):
 
 * action repeat 2, rewards of the repeated control steps summed;
 * 500 agent steps per episode (= 1000 control steps); ``done=True`` at step 500 is a time-limit

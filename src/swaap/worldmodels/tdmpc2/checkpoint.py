@@ -5,7 +5,7 @@ Own format (``save_checkpoint``)
     "obs_dim": ..., "action_dim": ..., "model": state_dict, **extra}``, plain Python types and CPU
     tensors only, so ``torch.load(path, weights_only=True)`` reads it. Written atomically.
 
-Official files (``shared/specs/tdmpc2-facts.md`` §6)
+Official files (``docs/fidelity.md``, TD-MPC2 facts §6)
     ``{"model": state_dict}`` or a bare state dict, in one of three key layouts: ``v2`` (current),
     ``v1`` (original release, flat Q ``ParameterList``) or ``pre-release`` (flat ``nn.Sequential``
     networks). Every file is read with ``torch.load(weights_only=True)``; v2's ``torch.Size`` and

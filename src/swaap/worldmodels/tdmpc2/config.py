@@ -1,6 +1,6 @@
 """TD-MPC2 configuration: one dataclass, the model-size table and named presets.
 
-Values are TD-MPC2's ``config.yaml`` defaults (``shared/specs/tdmpc2-facts.md`` §1, §3, §4).
+Values are TD-MPC2's ``config.yaml`` defaults (``docs/fidelity.md``, TD-MPC2 facts §1, §3, §4).
 """
 
 from __future__ import annotations

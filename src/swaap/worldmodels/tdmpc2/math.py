@@ -1,6 +1,6 @@
 """TD-MPC2 maths: symlog, two-hot discrete regression, the squashed Gaussian policy, RunningScale.
 
-Facts follow ``shared/specs/tdmpc2-facts.md`` §2 and §3 (policy prior, RunningScale).
+Facts follow ``docs/fidelity.md``, TD-MPC2 facts §2 and §3 (policy prior, RunningScale).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Export a :class:`TDMPC2Model` to the state-dict layouts of official TD-MPC2 checkpoints.
 
-This produces the "official files" that the checkpoint tests load (``shared/specs/tdmpc2-facts.md``
-§6). Three layouts:
+This produces the "official files" that the checkpoint tests load (``docs/fidelity.md``,
+TD-MPC2 facts §6). Three layouts:
 
 ``v2`` (current, §6.1)
     Our own keys plus ``_detach_Qs_params.*`` (a copy of the online Qs), the target Qs renamed to
