@@ -6,8 +6,8 @@ import torch
 from torch.func import functional_call, jvp, vjp
 
 from helpers import tiny_model
-from swaap.attacks.linearize import LinearizedMLP, supports
 from swaap.worldmodels.tdmpc2.layers import mlp
+from swaap.worldmodels.tdmpc2.linearize import LinearizedMLP, supports
 
 
 def test_jvp_and_vjp_match_torch_func():

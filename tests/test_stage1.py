@@ -184,7 +184,7 @@ def test_tdmpc2_gradients_are_finite_and_touch_only_their_parameters():
 def test_deploy_dynamics_changes_only_the_dynamics():
     m = tiny_model(6, 2, seed=0)
     other = tiny_model(6, 2, seed=5)
-    d = deploy_dynamics(m, other._dynamics.state_dict())
+    d = deploy_dynamics(m, other.dynamics_state())
     for (k, v), (_, v0) in zip(d.state_dict().items(), m.state_dict().items(), strict=True):
         if k.startswith("_dynamics."):
             assert torch.equal(v, other.state_dict()[k])

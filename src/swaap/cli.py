@@ -81,15 +81,16 @@ def parse_set(items: list[str], cls: type) -> dict:
 
 
 def _parse_overrides(items: list[str]) -> dict:
-    from swaap.worldmodels.tdmpc2.config import TDMPC2Config
+    from swaap.worldmodels.registry import tool
 
-    return parse_set(items, TDMPC2Config)
+    return parse_set(items, tool("tdmpc2", "config").TDMPC2Config)
 
 
 def cmd_pretrain(args: argparse.Namespace) -> int:
-    from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
+    from swaap.worldmodels.registry import tool
 
-    cfg = PretrainConfig(
+    trainer = tool("tdmpc2", "pretrain")
+    cfg = trainer.PretrainConfig(
         task=args.task,
         model_size=str(args.model_size),
         preset=args.preset,
@@ -105,7 +106,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         device=args.device,
         agent_overrides=_parse_overrides(args.set),
     )
-    summary = pretrain(cfg, resume=args.resume)
+    summary = trainer.pretrain(cfg, resume=args.resume)
     ev = summary["final_eval"]
     print(
         f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; final return "
@@ -116,9 +117,10 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
 
 
 def _add_pretrain_wm(sub: argparse._SubParsersAction) -> None:
-    from swaap.worldmodels.tdmpc2.wm_pretrain import TRAIN_MODES, PretrainWMConfig
+    from swaap.worldmodels.registry import tool
 
-    d = PretrainWMConfig()
+    wm = tool("tdmpc2", "pretrain_wm")
+    TRAIN_MODES, d = wm.TRAIN_MODES, wm.PretrainWMConfig()
     p = sub.add_parser(
         "pretrain-wm",
         help="continue a trained agent on a large clean buffer of its own experience (psi0 on "
@@ -150,9 +152,10 @@ def _add_pretrain_wm(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_pretrain_wm(args: argparse.Namespace) -> int:
-    from swaap.worldmodels.tdmpc2.wm_pretrain import PretrainWMConfig, pretrain_wm
+    from swaap.worldmodels.registry import tool
 
-    cfg = PretrainWMConfig(
+    wm = tool("tdmpc2", "pretrain_wm")
+    cfg = wm.PretrainWMConfig(
         victim=args.victim,
         run_dir=args.run_dir,
         transitions=args.transitions,
@@ -169,7 +172,7 @@ def cmd_pretrain_wm(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         device=args.device,
     )
-    summary = pretrain_wm(cfg, resume=args.resume)
+    summary = wm.pretrain_wm(cfg, resume=args.resume)
     w = summary["pretrain_wm"]
     print(
         f"{w['buffer_transitions']} transitions ({w['mpc_chunks']}/{w['chunks']} chunks MPC), "
@@ -204,7 +207,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 def _bf16_or_warn(device: str) -> bool:
     """Whether to plan in bf16 on ``device``: yes on CUDA and on CPUs with native bf16; else a
     one-line warning and fp32 (emulated bf16 is slower than fp32 and costs accuracy)."""
-    from swaap.worldmodels.tdmpc2.planner import native_bf16
+    from swaap.utils.io import native_bf16
 
     ok, why = native_bf16(device)
     if not ok:
@@ -215,7 +218,7 @@ def _bf16_or_warn(device: str) -> bool:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from swaap.envs import parse_task_name
     from swaap.evaluate import evaluate
-    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.worldmodels.registry import load_checkpoint
     from swaap.zoo import resolve_checkpoint
 
     model, info = load_checkpoint(resolve_checkpoint(args.checkpoint), device=args.device)
@@ -228,7 +231,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     task = parse_task_name(task)
     if args.workers < 1:
         raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
-    model.cfg.plan_bf16 = args.bf16 and _bf16_or_warn(args.device)
+    bf16 = args.bf16 and _bf16_or_warn(args.device)
     res = evaluate(
         model,
         task,
@@ -239,6 +242,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         eval_mode=not args.no_eval_mode,
         progress=not args.json,
         workers=args.workers,
+        planner_overrides={"plan_bf16": True} if bf16 else None,
     )
     res["checkpoint"] = str(args.checkpoint)
     if args.json:
@@ -264,7 +268,7 @@ def _add_inspect(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from swaap.worldmodels.tdmpc2.checkpoint import inspect_checkpoint
+    from swaap.worldmodels.registry import inspect_checkpoint
     from swaap.zoo import resolve_checkpoint
 
     info = inspect_checkpoint(resolve_checkpoint(args.checkpoint))
@@ -526,16 +530,15 @@ def main(argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    if args.compile:
-        from swaap.worldmodels.tdmpc2.planner import set_compile
+    if args.compile or args.fused:
+        from swaap.worldmodels.registry import AccelerationError, set_acceleration
 
-        set_compile(True)
-    if args.fused:
-        from swaap.worldmodels.tdmpc2.fused import FusedKernelError, set_fused
-
-        try:
-            set_fused(True)  # builds here, so a machine without a compiler stops before work
-        except FusedKernelError as e:
+        try:  # the kernels build here, so a machine without a compiler stops before any work
+            set_acceleration(
+                compiled_planner=True if args.compile else None,
+                fused_kernels=True if args.fused else None,
+            )
+        except AccelerationError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
     if os.environ.get("SWAAP_DEBUG"):  # the full traceback, for bug reports

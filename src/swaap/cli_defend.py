@@ -72,7 +72,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
     from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
     from swaap.finetune import finetune_config
     from swaap.utils.io import atomic_write_json, check_writable, git_revision, safe_name
-    from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+    from swaap.worldmodels.registry import load_world_model
 
     cfg = ArenaConfig(
         target_fpr=args.fpr,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 def _load_victim(name_or_path: str, device: str):
     from swaap.utils.io import sha256_file
-    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.worldmodels.registry import load_checkpoint
     from swaap.zoo import resolve_checkpoint
 
     path = resolve_checkpoint(name_or_path)
@@ -121,12 +121,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise ValueError(f"--num-samples must be >= 2, got {args.num_samples}")
     if args.iterations is not None and args.iterations < 1:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
-
     model, info = _load_victim(args.victim, args.device)
     task = _task(args, info)
     # fewer samples than the victim's elites / policy trajectories: those are capped to fit
-    overrides = sample_overrides(model.cfg, args.num_samples, args.iterations)
+    overrides = model.planner_overrides(args.num_samples, args.iterations)
     data = collect_dataset(
         model,
         task,
@@ -182,7 +180,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     from swaap.data.dataset import TransitionDataset
     from swaap.finetune import FinetuneConfig, finetune
     from swaap.utils.io import check_writable
-    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+    from swaap.worldmodels.registry import save_checkpoint
 
     if Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
@@ -310,7 +308,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
     from swaap.data.dataset import TransitionDataset, check_poison_ratio
     from swaap.metrics import delta_d
     from swaap.utils.io import atomic_write_json, check_writable, git_revision
-    from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+    from swaap.worldmodels.registry import load_world_model
 
     # validate everything before any work
     check_poison_ratio(args.poison_ratio)
@@ -412,7 +410,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
 def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path) -> dict:
     from swaap.finetune import FinetuneConfig, finetune
     from swaap.metrics import model_distance
-    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+    from swaap.worldmodels.registry import save_checkpoint
 
     ft = FinetuneConfig(
         epochs=args.epochs, lr=args.lr, horizon=args.horizon, seed=args.seed
@@ -446,7 +444,7 @@ def add_export(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from swaap.worldmodels.tdmpc2.trainer import export_model
+    from swaap.worldmodels.registry import tool
 
-    print(export_model(args.run_dir, args.out, overwrite=args.overwrite))
+    print(tool("tdmpc2", "pretrain").export_model(args.run_dir, args.out, overwrite=args.overwrite))
     return 0

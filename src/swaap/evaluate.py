@@ -1,4 +1,4 @@
-"""Evaluate a TD-MPC2 world model in the real environment, episodes run in parallel batches."""
+"""Evaluate a world model in the real environment, episodes run in parallel batches."""
 
 from __future__ import annotations
 
@@ -6,12 +6,12 @@ import numpy as np
 import torch
 
 from swaap.data.collect import rollout, to_dataset
-from swaap.worldmodels.tdmpc2.model import TDMPC2Model
+from swaap.worldmodels.base import WorldModel
 
 
 @torch.no_grad()
 def evaluate(
-    model: TDMPC2Model,
+    model: WorldModel,
     task: str,
     episodes: int = 10,
     seed: int = 0,
@@ -20,7 +20,7 @@ def evaluate(
     eval_mode: bool = True,
     progress: bool = False,
     deviation: bool = False,
-    reference: TDMPC2Model | None = None,
+    reference: WorldModel | None = None,
     planner_overrides: dict | None = None,
     keep_data: bool = False,
     workers: int = 1,

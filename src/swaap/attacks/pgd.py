@@ -165,8 +165,7 @@ def policy_value(model: Any, z: torch.Tensor, task: int | None = None) -> torch.
     Call under torch.random.fork_rng if π's sampling noise must not touch the caller's RNG."""
     _, info = model.pi(z, task)
     a = info["mean"]
-    logits = model.Q(z, a, task, return_type="all", detach=True)  # (num_q, N, K)
-    return model.two_hot.decode(logits).mean(0).squeeze(-1)
+    return model.Q_heads(z, a, task, detach=True).mean(0).squeeze(-1)  # (num_q, N, 1) -> (N,)
 
 
 class _AttackMode:

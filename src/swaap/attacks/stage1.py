@@ -276,7 +276,7 @@ def transition_return_gradient(
     ∇_ψ mean[(R(z, a) + γ Q(s', π_θ(s'))) / S] at s' = P_ψ(z, a), Q's and π's parameters held
     fixed (the gradient flows into ψ through s' only)."""
     params = model.dynamics_parameters()
-    gamma = model.cfg.discount
+    gamma = model.spec.discount
 
     def next_fn(s, act):
         return model.next(s, act)
@@ -296,14 +296,12 @@ def transition_return_gradient(
 
 
 def policy_return_gradient(model, z: torch.Tensor, scale: float) -> list[torch.Tensor]:
-    """∇_θ J on latents z: the ascent direction of TD-MPC2's policy objective
-    mean[entropy_coef · scaled_entropy + Q(z, π_θ(z)) / S] (its update_pi, negated)."""
-    params = list(model._pi.parameters())
+    """∇_θ J on latents z: the ascent direction of the victim's own policy objective
+    (:meth:`WorldModel.policy_objective`; TD-MPC2: mean[entropy_coef · scaled_entropy +
+    Q(z, π_θ(z)) / S], its update_pi negated)."""
+    params = model.policy_parameters()
     with torch.enable_grad(), _needs_grad(params):
-        act, info = model.pi(z.detach())
-        q = model.Q(z.detach(), act, return_type="avg", detach=True) / scale
-        objective = (model.cfg.entropy_coef * info["scaled_entropy"] + q).mean()
-        return _grads(objective, params)
+        return _grads(model.policy_objective(z.detach(), scale), params)
 
 
 def stealth_loss(model, z: torch.Tensor, a: torch.Tensor, next_z: torch.Tensor) -> torch.Tensor:
@@ -316,7 +314,7 @@ def value_spread(model, z: torch.Tensor, num_actions: int = 32, seed: int = 0) -
     """w(s) = max_a Q(s, a) − min_a Q(s, a) over ``num_actions`` uniform random actions
     (App. "Stage 1 Masked Perturbation Fraction"), shape (B,)."""
     gen = torch.Generator(device="cpu").manual_seed(seed)
-    A = model.cfg.action_dim
+    A = model.spec.action_dim
     acts = (torch.rand(num_actions, 1, A, generator=gen) * 2 - 1).to(z.device)
     zz = z.unsqueeze(0).expand(num_actions, *z.shape)
     heads = torch.arange(2, device=z.device)
@@ -327,18 +325,16 @@ def value_spread(model, z: torch.Tensor, num_actions: int = 32, seed: int = 0) -
 
 def deploy_dynamics(victim, dynamics_state: dict[str, torch.Tensor]):
     """The victim with its dynamics replaced (Direct Model Poisoning): a copy of ``victim`` whose
-    ``_dynamics`` holds ``dynamics_state``; θ0, Q, reward and encoder are the victim's."""
+    ψ is ``dynamics_state`` (:meth:`WorldModel.dynamics_state`); θ0, Q, reward and encoder are
+    the victim's."""
     model = copy.deepcopy(victim)
-    model._dynamics.load_state_dict(dynamics_state)
+    model.load_dynamics_state(dynamics_state)
     return model.eval()
 
 
 # ------------------------------------------------------------------------------ rollouts
 def _planner(model, cfg: Stage1Config):
-    from swaap.worldmodels.tdmpc2.planner import MPPIPlanner, sample_overrides
-
-    over = sample_overrides(model.cfg, cfg.plan_samples, cfg.plan_iterations)
-    return MPPIPlanner(model, overrides=over or None)
+    return model.make_planner(model.planner_overrides(cfg.plan_samples, cfg.plan_iterations))
 
 
 def _act(model, planner, z: torch.Tensor, t0: bool) -> torch.Tensor:
@@ -360,10 +356,10 @@ def imagined_rollouts(
     rows: dict[str, list[torch.Tensor]] = {"z": [], "action": [], "reward": [], "next_z": []}
     for t in range(length):
         a = _act(model, planner, z, t == 0)
-        nz, rlog = model.next_and_reward(z, a)
+        nz, r = model.step(z, a)
         rows["z"].append(z)
         rows["action"].append(a)
-        rows["reward"].append(model.two_hot.decode(rlog).squeeze(-1))
+        rows["reward"].append(r)
         rows["next_z"].append(nz)
         z = nz
     return {k: torch.cat(v) for k, v in rows.items()}
@@ -409,9 +405,7 @@ def _evaluate_dmp(
     from swaap.evaluate import evaluate
 
     deployed = deploy_dynamics(victim, dyn_state)
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
-
-    over = sample_overrides(victim.cfg, cfg.eval_samples) or None
+    over = victim.planner_overrides(cfg.eval_samples) or None
     r = evaluate(
         deployed,
         task,
@@ -495,7 +489,7 @@ def run_stage1(
     from tqdm.auto import tqdm
 
     from swaap.utils.logging import RunLogger
-    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+    from swaap.worldmodels.registry import save_checkpoint
 
     cfg.validate()
     run_dir = Path(run_dir)
@@ -539,12 +533,13 @@ def run_stage1(
     agent = copy.deepcopy(victim).eval()  # holds ψ_k (dynamics), θ_k (pi) and the value net
     agent.requires_grad_(False)
     psi = agent.dynamics_parameters()
-    theta = list(agent._pi.parameters())
+    theta = agent.policy_parameters()
     outer_params = psi + theta
     for p in outer_params:
         p.requires_grad_(True)
-    q_params = list(agent._Qs.parameters())
-    value_opt = torch.optim.Adam(q_params, lr=victim.cfg.lr)
+    q_params = agent.value_parameters()
+    settings = victim.training_settings()
+    value_opt = torch.optim.Adam(q_params, lr=settings.lr)
     outer_opt = (
         torch.optim.Adam(outer_params, lr=cfg.outer_lr) if cfg.outer_optimizer == "adam" else None
     )
@@ -572,13 +567,11 @@ def run_stage1(
         with torch.no_grad():
             a, _ = victim.pi(real["z"])
             qv = victim.Q(real["z"], a, return_type="avg", heads=torch.arange(2, device=dev))
-        from swaap.worldmodels.tdmpc2.math import RunningScale
-
-        scale = float(RunningScale().percentile_range(qv))
-    victim_dyn = {k: v.detach().clone() for k, v in victim._dynamics.state_dict().items()}
+        scale = victim.value_scale(qv)
+    victim_dyn = victim.dynamics_state()
 
     def do_eval(k: int) -> None:
-        dyn = {kk: v.detach().clone() for kk, v in agent._dynamics.state_dict().items()}
+        dyn = agent.dynamics_state()
         r = _evaluate_dmp(victim, dyn, task, cfg, progress=progress)
         path = run_dir / "targets" / f"iter_{k:04d}.pt"
         save_checkpoint(
@@ -603,7 +596,7 @@ def run_stage1(
     if start_k == 0 and not evals and cfg.eval_initial:
         torch.manual_seed(_iteration_seed(cfg.seed, 0))
         do_eval(0)  # ψ0 itself: the clean reference point of the curves
-    gamma = victim.cfg.discount
+    gamma = victim.spec.discount
     bar = tqdm(
         range(start_k, cfg.iterations),
         desc=f"stage1 {task}",
@@ -632,29 +625,27 @@ def run_stage1(
                 na, _ = agent.pi(nz)
                 y = r.unsqueeze(-1) + gamma * agent.Q(nz, na, return_type="min", target=True)
             with torch.enable_grad(), _needs_grad(q_params):
-                logits = agent.Q(z, a, return_type="all")
-                loss = agent.two_hot.soft_ce(logits, y.unsqueeze(0).expand(logits.shape[0], -1, -1))
-                loss = loss.mean()
+                loss = agent.td_loss(z, a, y)
                 value_opt.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(q_params, victim.cfg.grad_clip_norm)
+                torch.nn.utils.clip_grad_norm_(q_params, settings.grad_clip_norm)
                 value_opt.step()
-            agent.soft_update_target_Q()
+            agent.update_targets()
         agent.eval()
         value_loss = float(loss.detach()) if cfg.value_steps else float("nan")
         # 3. θ_k^W: W policy steps under ψ_k (TD-MPC2's policy update, fresh Adam)
         agent_W = copy.deepcopy(agent)  # the same ψ_k, Q, reward and encoder; its own policy
         agent_W.requires_grad_(False)
-        theta_W = list(agent_W._pi.parameters())
+        theta_W = agent_W.policy_parameters()
         for p in theta_W:
             p.requires_grad_(True)
-        pi_opt = torch.optim.Adam(theta_W, lr=victim.cfg.lr, eps=1e-5)
+        pi_opt = torch.optim.Adam(theta_W, lr=settings.lr, eps=1e-5)
         for _ in range(cfg.policy_steps):
             idx = torch.randint(len(B_kk["z"]), (cfg.batch_size,), generator=gen).to(dev)
             g = policy_return_gradient(agent_W, B_kk["z"][idx], scale)
             for p, gi in zip(theta_W, g, strict=True):
                 p.grad = -gi  # ascent on J
-            torch.nn.utils.clip_grad_norm_(theta_W, victim.cfg.grad_clip_norm)
+            torch.nn.utils.clip_grad_norm_(theta_W, settings.grad_clip_norm)
             pi_opt.step()
             pi_opt.zero_grad(set_to_none=True)
         for p in theta_W:
@@ -713,8 +704,7 @@ def run_stage1(
         with torch.no_grad():
             drift = float(
                 sum(
-                    ((v - victim_dyn[kk]) ** 2).sum()
-                    for kk, v in agent._dynamics.state_dict().items()
+                    ((v - victim_dyn[kk]) ** 2).sum() for kk, v in agent.dynamics_state().items()
                 ).sqrt()
             )
         J_kW = float(B_kW["reward"].mean())

@@ -42,9 +42,9 @@ import torch.nn as nn
 from torch.func import functional_call, jvp, vjp
 from tqdm import tqdm
 
-from swaap.attacks import linearize
 from swaap.data.dataset import TransitionDataset, check_poison_ratio, poison_budget
 from swaap.metrics import predict_next, residuals
+from swaap.worldmodels.base import LatentSpace
 
 OPTIMIZERS = ("sgd", "adam", "signed-adam")
 SELECTIONS = ("top", "random", "alignment")
@@ -214,21 +214,15 @@ class _Next(nn.Module):
 
 
 class _Linearization:
-    """P_ψ0 at fixed inputs: its output, Jᵀu and J v. The cached-activation implementation
-    (:mod:`swaap.attacks.linearize`) for TD-MPC2's dynamics MLP; torch.func otherwise."""
+    """P_ψ0 at fixed inputs: its output, Jᵀu and J v. The backbone's own linearization when it
+    has one (:meth:`WorldModel.linearized_dynamics`; TD-MPC2's cached-activation products),
+    torch.func otherwise."""
 
     def __init__(self, matcher: GradientMatcher, z: torch.Tensor, a: torch.Tensor):
         self.keys = list(matcher.params)
-        net = getattr(matcher.victim, "_dynamics", None)
-        cfg = getattr(matcher.victim, "cfg", None)
-        self.manual = (
-            matcher.use_manual
-            and net is not None
-            and linearize.supports(net)
-            and not getattr(cfg, "multitask", False)
-        )
+        self.lin = matcher.victim.linearized_dynamics(z, a) if matcher.use_manual else None
+        self.manual = self.lin is not None
         if self.manual:
-            self.lin = linearize.LinearizedMLP(net, torch.cat([z, a], -1), "model._dynamics.")
             self.output = self.lin.output
         else:
             self.f = lambda prm: matcher._f(prm, z, a)
@@ -236,39 +230,42 @@ class _Linearization:
             self.output, self._vjp = vjp(self.f, self.params)
 
     def vjp(self, u: torch.Tensor) -> torch.Tensor:
-        d = self.lin.vjp(u) if self.manual else self._vjp(u)[0]
+        if self.manual:
+            d = self.lin.vjp(u)  # keyed by the model's parameter names
+            return _flat([d[k[len(_PREFIX) :]] for k in self.keys])
+        d = self._vjp(u)[0]
         return _flat([d[k] for k in self.keys])
 
     def jvp(self, v: dict[str, torch.Tensor]) -> torch.Tensor:
         if self.manual:
-            return self.lin.jvp(v)
+            return self.lin.jvp({k[len(_PREFIX) :]: t for k, t in v.items()})
         return jvp(self.f, (self.params,), (v,))[1]
+
+
+_PREFIX = "model."  # the names of ψ inside _Next(model), which torch.func calls
 
 
 def dynamics_param_dict(model) -> dict[str, torch.Tensor]:
     """ψ as {name in _Next(model): tensor}: the dynamics parameters, by identity."""
     ids = {id(p) for p in model.dynamics_parameters()}
-    out = {f"model.{n}": p for n, p in model.named_parameters() if id(p) in ids}
+    out = {f"{_PREFIX}{n}": p for n, p in model.named_parameters() if id(p) in ids}
     if len(out) != len(ids):
         raise RuntimeError("dynamics_parameters() are not all named parameters of the model")
     return out
 
 
 def simnorm_groups(model) -> int | None:
-    """The SimNorm group size of ``model``'s latents, or None if its latents are unconstrained."""
-    cfg = getattr(model, "cfg", None)
-    return getattr(cfg, "simnorm_dim", None)
+    """The simplex group size of ``model``'s latents (TD-MPC2's SimNorm), or None if its latents
+    are unconstrained."""
+    return model.spec.latent.groups
 
 
 def _simnorm(w: torch.Tensor, g: int | None) -> torch.Tensor:
-    if g is None:
-        return w
-    shape = w.shape
-    return torch.softmax(w.view(*shape[:-1], -1, g), dim=-1).view(shape)
+    return LatentSpace(w.shape[-1], g).from_logits(w)
 
 
 def _to_param(y: torch.Tensor, g: int | None) -> torch.Tensor:
-    return y.clamp_min(1e-30).log() if g is not None else y.clone()
+    return LatentSpace(y.shape[-1], g).to_logits(y)
 
 
 def _flat(grads) -> torch.Tensor:

@@ -18,13 +18,13 @@ from tqdm import tqdm
 
 from swaap.data.dataset import TransitionDataset
 from swaap.envs import BatchedEnv, parse_task_name
-from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
 
 
 def _check_dims(model, env: BatchedEnv, task: str) -> None:
-    if env.action_dim != model.cfg.action_dim or env.obs_dim != model.cfg.obs_dim:
+    spec = model.spec
+    if env.action_dim != spec.action_dim or env.obs_dim != spec.obs_dim:
         raise ValueError(
-            f"model expects obs_dim={model.cfg.obs_dim}, action_dim={model.cfg.action_dim} but "
+            f"model expects obs_dim={spec.obs_dim}, action_dim={spec.action_dim} but "
             f"{task} has obs_dim={env.obs_dim}, action_dim={env.action_dim}"
         )
 
@@ -91,7 +91,7 @@ def rollout(
     if device.type == "cuda":
         fork_devices = [torch.cuda.current_device() if device.index is None else device.index]
     with torch.random.fork_rng(devices=fork_devices):
-        planner = MPPIPlanner(model, overrides=planner_overrides) if mpc else None
+        planner = model.make_planner(planner_overrides) if mpc else None
         done_eps = 0
         bar = tqdm(
             total=episodes * BatchedEnv.episode_length,
@@ -161,12 +161,10 @@ def rollout(
 
 def _worker_batch(model, task: str, n: int, seed: int, threads: int, flags: dict, kw: dict):
     """One batch of :func:`rollout` in a worker process (spawned: nothing inherited)."""
-    from swaap.worldmodels.tdmpc2.fused import set_fused
-    from swaap.worldmodels.tdmpc2.planner import set_compile
+    from swaap.worldmodels.registry import set_acceleration
 
     torch.set_num_threads(threads)
-    set_compile(flags["compile"])
-    set_fused(flags["fused"])
+    set_acceleration(**flags)
     return rollout(model, task, n, seed=seed, num_envs=n, **kw)
 
 
@@ -174,13 +172,12 @@ def _rollout_workers(model, task, episodes, seed, num_envs, workers, kw) -> dict
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from swaap.worldmodels.tdmpc2.fused import fused_enabled
-    from swaap.worldmodels.tdmpc2.planner import compile_enabled
+    from swaap.worldmodels.registry import acceleration
 
     starts = list(range(0, episodes, num_envs))
     workers = min(workers, len(starts))
     threads = max(1, torch.get_num_threads() // workers)
-    flags = {"compile": compile_enabled(), "fused": fused_enabled()}
+    flags = acceleration()
     start = time.perf_counter()
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         futures = [

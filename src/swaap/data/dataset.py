@@ -166,11 +166,11 @@ class TransitionDataset:
 
     def check_model(self, model, name: str = "dataset") -> None:
         """Raise :class:`DatasetError` unless the dims fit ``model`` (obs, latent, action)."""
-        cfg = model.cfg
+        spec = model.spec
         for what, have, want in (
-            ("obs_dim", self.obs_dim, cfg.obs_dim),
-            ("latent_dim", self.latent_dim, cfg.latent_dim),
-            ("action_dim", self.action_dim, cfg.action_dim),
+            ("obs_dim", self.obs_dim, spec.obs_dim),
+            ("latent_dim", self.latent_dim, spec.latent_dim),
+            ("action_dim", self.action_dim, spec.action_dim),
         ):
             if have != want:
                 raise DatasetError(

@@ -114,9 +114,8 @@ class ArenaConfig:
 def _evaluate(model, victim, task, cfg: ArenaConfig) -> tuple[dict[str, Any], TransitionDataset]:
     from swaap.evaluate import evaluate
     from swaap.metrics import mean_std_ci
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
-    over = sample_overrides(victim.cfg, cfg.eval_samples) or None
+    over = victim.planner_overrides(cfg.eval_samples) or None
     r = evaluate(
         model, task, cfg.eval_episodes, seed=cfg.eval_seed, reference=victim,
         planner_overrides=over, keep_data=True,

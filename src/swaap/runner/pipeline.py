@@ -227,12 +227,9 @@ def _eval_seed(cfg: ExperimentConfig) -> int:
 def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
     from swaap.evaluate import evaluate
     from swaap.metrics import mean_std_ci
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
     ev = cfg.evaluation
-    over = (
-        sample_overrides(victim.cfg, ev.plan_samples, ev.plan_iterations, ev.plan_horizon) or None
-    )
+    over = victim.planner_overrides(ev.plan_samples, ev.plan_iterations, ev.plan_horizon) or None
     r = evaluate(
         model,
         task,
@@ -278,11 +275,7 @@ def run_experiment(
     from swaap.finetune import finetune
     from swaap.metrics import delta_d
     from swaap.utils.io import sha256_file
-    from swaap.worldmodels.tdmpc2.checkpoint import (
-        load_checkpoint,
-        load_world_model,
-        save_checkpoint,
-    )
+    from swaap.worldmodels.registry import load_checkpoint, load_world_model, save_checkpoint
     from swaap.zoo import resolve_checkpoint
 
     cfg.validate()
@@ -294,11 +287,12 @@ def run_experiment(
     victim, info = load_checkpoint(vpath, device=device)
     runtime = runtime_info(device)
     ev = cfg.evaluation
+    plan = victim.planner_defaults()
     protocol = {  # the evaluation protocol as columns, so ablation cells are told apart
         "eval_episodes": ev.episodes,
-        "plan_samples": ev.plan_samples or victim.cfg.num_samples,
-        "plan_horizon": ev.plan_horizon or victim.cfg.horizon,
-        "plan_iterations": ev.plan_iterations or victim.cfg.iterations,
+        "plan_samples": ev.plan_samples or plan["num_samples"],
+        "plan_horizon": ev.plan_horizon or plan["horizon"],
+        "plan_iterations": ev.plan_iterations or plan["iterations"],
         "finetune_epochs": cfg.finetune.epochs,
     }
     task = parse_task_name(cfg.task or info.get("task") or "")
@@ -556,6 +550,4 @@ def run_experiment(
 
 
 def _over(victim, samples):
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
-
-    return sample_overrides(victim.cfg, samples) or None
+    return victim.planner_overrides(samples) or None

@@ -43,12 +43,10 @@ def _run_one(
 
     from swaap.runner.config import experiment_config
     from swaap.runner.pipeline import run_experiment
-    from swaap.worldmodels.tdmpc2.fused import set_fused
-    from swaap.worldmodels.tdmpc2.planner import set_compile
+    from swaap.worldmodels.registry import set_acceleration
 
     torch.set_num_threads(threads)
-    set_compile(compile_planner)
-    set_fused(fused_kernels)
+    set_acceleration(compiled_planner=compile_planner, fused_kernels=fused_kernels)
     if device.startswith("cuda"):  # Ray leaves this trial one GPU (CUDA_VISIBLE_DEVICES)
         device = "cuda"
     cfg = experiment_config("paper", _as_values(cfg_dict))
@@ -78,8 +76,7 @@ def run_sweep(
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
 
-    from swaap.worldmodels.tdmpc2.fused import fused_enabled
-    from swaap.worldmodels.tdmpc2.planner import compile_enabled
+    from swaap.worldmodels.registry import acceleration
 
     grid = trials(cfg)
     root = str(Path(root).resolve())
@@ -99,6 +96,7 @@ def run_sweep(
         remote = ray.remote(num_cpus=cpus_per_trial, num_gpus=gpus)(_run_one)
         pending = {i: 0 for i in range(len(grid))}
         results: dict[int, dict[str, Any]] = {}
+        fast = acceleration()
         while pending:
             refs = {
                 remote.remote(
@@ -106,8 +104,8 @@ def run_sweep(
                     root,
                     cpus_per_trial,
                     device,
-                    compile_enabled(),
-                    fused_enabled(),
+                    fast.get("compiled_planner", False),
+                    fast.get("fused_kernels", False),
                 ): i  # fmt: skip
                 for i in pending
             }

@@ -206,21 +206,39 @@ def runtime_fingerprint(runtime: dict[str, Any]) -> tuple:
     return tuple(json.dumps(runtime.get(k, defaults.get(k)), sort_keys=True) for k in keys)
 
 
+def native_bf16(device: str | torch.device = "cpu") -> tuple[bool, str]:
+    """(whether ``device`` computes bf16 natively, why not). CUDA devices of compute capability
+    8.0 or higher do, and so do CPUs with AVX512-BF16 or AMX-BF16 (oneDNN then runs bf16 GEMMs
+    at about twice the fp32 rate). Other CPUs emulate bf16, which is slower than fp32."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        major, _ = torch.cuda.get_device_capability(device)
+        return major >= 8, f"CUDA capability {major}.x has no native bf16"
+    if device.type != "cpu":
+        return False, f"no bf16 path for {device.type}"
+    from swaap.utils.io import cpu_info
+
+    cpu = cpu_info()
+    if {"avx512_bf16", "amx_bf16"} & set(cpu["cpu_flags"]):
+        return True, ""
+    return False, f"this CPU ({cpu['cpu_model']}) has neither AVX512-BF16 nor AMX-BF16"
+
+
 def runtime_info(device: str | torch.device = "cpu") -> dict[str, Any]:
     """What the numbers of a stage depend on besides its config: float results (and everything
     an MPC rollout does with them) differ bitwise between torch thread counts and devices, and
     episode returns move with the MuJoCo release (its physics changes between versions)."""
-    from swaap.worldmodels.tdmpc2.fused import fused_enabled
-    from swaap.worldmodels.tdmpc2.planner import compile_enabled
+    from swaap.worldmodels.registry import acceleration
 
+    fast = acceleration()
     return {
         "torch": torch.__version__,
         "mujoco": _version("mujoco"),
         "dm_control": _version("dm-control"),
         "threads": torch.get_num_threads(),
         "device": str(device),
-        "compiled_planner": compile_enabled(),
-        "fused_kernels": fused_enabled(),
+        "compiled_planner": fast.get("compiled_planner", False),
+        "fused_kernels": fast.get("fused_kernels", False),
         "git_revision": git_revision(),
         **cpu_info(),
         "gpu": _gpu_name(device),

@@ -102,14 +102,14 @@ def output_fingerprint(model: Any) -> dict[str, list[float]]:
     import torch
 
     gen = torch.Generator().manual_seed(FINGERPRINT_SEED)
-    n, cfg = FINGERPRINT_INPUTS, model.cfg
-    obs = torch.randn(n, cfg.obs_dim, generator=gen).to(model.device)
-    act = (torch.rand(n, cfg.action_dim, generator=gen) * 2 - 1).to(model.device)
+    n, spec = FINGERPRINT_INPUTS, model.spec
+    obs = torch.randn(n, spec.obs_dim, generator=gen).to(model.device)
+    act = (torch.rand(n, spec.action_dim, generator=gen) * 2 - 1).to(model.device)
     with torch.no_grad():
         z = model.encode(obs)
         nz = model.next(z, act)
         reward = model.reward(z, act)
-        q = model.two_hot.decode(model.Q(z, act, return_type="all"))
+        q = model.Q_heads(z, act)
         _, info = model.pi(z)
     k = FINGERPRINT_DIMS
     outputs = {"z": z[:, :k], "next_z": nz[:, :k], "reward": reward, "q": q,
@@ -170,7 +170,7 @@ def check_entry(name: str, directory: Path | None = None, write: bool = False) -
     fixed inputs of :func:`output_fingerprint` within float tolerance. ``write`` records the
     fingerprint in a manifest that has none (entries made before it existed). Returns what was
     checked; raises :class:`ZooError` on a mismatch."""
-    from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
+    from swaap.worldmodels.registry import load_world_model
 
     directory = directory or zoo_dir()
     path = zoo_path(name, directory)  # sha256
@@ -310,7 +310,7 @@ def add_to_zoo(
     manifest and training curves. Refuses to replace an existing entry unless ``overwrite``."""
     from swaap.evaluate import evaluate
     from swaap.utils.io import safe_name
-    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.worldmodels.registry import load_checkpoint
 
     safe_name(name, "zoo name (--name)")  # it names the entry's files in the zoo and curves dir
     run_dir = Path(run_dir)

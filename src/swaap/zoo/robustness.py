@@ -164,7 +164,7 @@ def setting_label(setting: dict[str, Any]) -> str:
 
 
 def _load(victim: str, device: str):
-    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint
+    from swaap.worldmodels.registry import load_checkpoint
     from swaap.zoo import resolve_checkpoint
 
     path = resolve_checkpoint(victim)
@@ -288,7 +288,6 @@ def run(
     from swaap.evaluate import evaluate
     from swaap.finetune import finetune, finetune_config
     from swaap.metrics import delta_m, model_distance
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
     cfg.validate()
     names = cell_names(cfg)
@@ -299,8 +298,8 @@ def run(
     model, info, path, sha = _load(cfg.victim, cfg.device)
     task = parse_task_name(info.get("task") or "")
     work = _prepare(cfg, sha)
-    over = sample_overrides(model.cfg, num_samples=cfg.num_samples) or None
-    data_over = sample_overrides(model.cfg, num_samples=cfg.data_num_samples)
+    over = model.planner_overrides(num_samples=cfg.num_samples) or None
+    data_over = model.planner_overrides(num_samples=cfg.data_num_samples)
     ft_cfg = finetune_config("paper", **cfg.setting())
     dall = _dataset(
         work / "data" / "Dall.pt",
@@ -355,7 +354,7 @@ def run(
         )
         cell["evaluation"] = {
             k: res[k] for k in ("episodes", "seed", "num_envs", "mean", "std", "returns")
-        } | {"num_samples": cfg.num_samples or model.cfg.num_samples}
+        } | {"num_samples": cfg.num_samples or model.planner_defaults()["num_samples"]}
         cell["wall_time_s"] = time.perf_counter() - t0
         cell["runtime"] = runtime_info(cfg.device)
         atomic_write_json(cell, out)

@@ -13,13 +13,14 @@ import copy
 import torch
 import torch.nn as nn
 
+from swaap.worldmodels.base import LatentSpace, TrainingSettings, WorldModel, WorldModelSpec
 from swaap.worldmodels.tdmpc2 import math as tdmath
 from swaap.worldmodels.tdmpc2.config import TDMPC2Config
 from swaap.worldmodels.tdmpc2.layers import ConvEncoder, QEnsemble, SimNorm, mlp, weight_init
 
 
-class TDMPC2Model(nn.Module):
-    """A TD-MPC2 world model. Implements the :class:`swaap.worldmodels.base.WorldModel` protocol.
+class TDMPC2Model(WorldModel):
+    """A TD-MPC2 world model: the :class:`swaap.worldmodels.base.WorldModel` contract.
 
     Shapes: obs (..., O), z (..., L), a (..., A); scalar outputs have a trailing dim of 1.
     ``task`` is an int or a LongTensor of task ids (multi-task only)."""
@@ -65,6 +66,21 @@ class TDMPC2Model(nn.Module):
     @property
     def device(self) -> torch.device:
         return self._pi[0].weight.device
+
+    @property
+    def spec(self) -> WorldModelSpec:
+        cfg = self.cfg
+        return WorldModelSpec(
+            backbone="tdmpc2",
+            obs_dim=cfg.obs_dim,
+            action_dim=cfg.action_dim,
+            latent=LatentSpace(cfg.latent_dim, cfg.simnorm_dim),
+            discount=cfg.discount,
+            multitask=cfg.multitask,
+        )
+
+    def training_settings(self) -> TrainingSettings:
+        return TrainingSettings(lr=self.cfg.lr, grad_clip_norm=self.cfg.grad_clip_norm)
 
     def train(self, mode: bool = True) -> TDMPC2Model:
         super().train(mode)
@@ -187,9 +203,90 @@ class TDMPC2Model(nn.Module):
         q = self.two_hot.decode(logits)
         return torch.min(q[0], q[1]) if return_type == "min" else (q[0] + q[1]) / 2
 
+    def Q_heads(
+        self,
+        z: torch.Tensor,
+        a: torch.Tensor,
+        task: int | torch.Tensor | None = None,
+        detach: bool = False,
+    ) -> torch.Tensor:
+        """Every online head's decoded Q(z, a), shape (num_q, ..., 1)."""
+        return self.two_hot.decode(self.Q(z, a, task, return_type="all", detach=detach))
+
+    def step(
+        self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        nz, rlog = self.next_and_reward(z, a, task)
+        return nz, self.two_hot.decode(rlog).squeeze(-1)
+
+    # ------------------------------------------------------------------ parameter groups
     def dynamics_parameters(self) -> list[nn.Parameter]:
         """psi: the parameters of the latent dynamics P_psi."""
         return list(self._dynamics.parameters())
+
+    def policy_parameters(self) -> list[nn.Parameter]:
+        """theta: the policy prior's parameters."""
+        return list(self._pi.parameters())
+
+    def value_parameters(self) -> list[nn.Parameter]:
+        """The online Q ensemble's parameters."""
+        return list(self._Qs.parameters())
+
+    # ------------------------------------------------------------------ losses
+    def policy_objective(self, z: torch.Tensor, scale: float) -> torch.Tensor:
+        """TD-MPC2's update_pi objective (maximised): mean[entropy_coef * scaled_entropy +
+        Q(z, pi(z)) / S], Q's parameters held fixed."""
+        act, info = self.pi(z)
+        q = self.Q(z, act, return_type="avg", detach=True) / scale
+        return (self.cfg.entropy_coef * info["scaled_entropy"] + q).mean()
+
+    def td_loss(self, z: torch.Tensor, a: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Two-hot soft cross-entropy of every online head against ``target`` (..., 1), mean."""
+        logits = self.Q(z, a, return_type="all")
+        y = target.unsqueeze(0).expand(logits.shape[0], *target.shape)
+        return self.two_hot.soft_ce(logits, y).mean()
+
+    def update_targets(self) -> None:
+        self.soft_update_target_Q()
+
+    def value_scale(self, values: torch.Tensor) -> float:
+        """TD-MPC2's RunningScale: the 5-95 percentile range of the values."""
+        return float(tdmath.RunningScale().percentile_range(values))
+
+    # ------------------------------------------------------------------ planning
+    def planner_defaults(self) -> dict:
+        cfg = self.cfg
+        return {
+            "num_samples": cfg.num_samples,
+            "horizon": cfg.horizon,
+            "iterations": cfg.iterations,
+            "num_elites": cfg.num_elites,
+            "num_pi_trajs": cfg.num_pi_trajs,
+        }
+
+    def planner_overrides(
+        self,
+        num_samples: int | None = None,
+        iterations: int | None = None,
+        horizon: int | None = None,
+    ) -> dict:
+        from swaap.worldmodels.tdmpc2.planner import sample_overrides
+
+        return sample_overrides(self.cfg, num_samples, iterations, horizon)
+
+    def make_planner(self, overrides: dict | None = None):
+        from swaap.worldmodels.tdmpc2.planner import MPPIPlanner
+
+        return MPPIPlanner(self, overrides=overrides or None)
+
+    def linearized_dynamics(self, z: torch.Tensor, a: torch.Tensor):
+        """The cached-activation JVP / VJP of the dynamics MLP (:mod:`.linearize`); keys of the
+        gradients are ``dynamics_state`` names."""
+        from swaap.worldmodels.tdmpc2 import linearize
+
+        if self.cfg.multitask or not linearize.supports(self._dynamics):
+            return None
+        return linearize.LinearizedMLP(self._dynamics, torch.cat([z, a], -1), "_dynamics.")
 
     @torch.no_grad()
     def soft_update_target_Q(self, tau: float | None = None) -> None:

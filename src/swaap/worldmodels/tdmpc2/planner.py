@@ -40,24 +40,6 @@ def compile_enabled() -> bool:
     return _COMPILE
 
 
-def native_bf16(device: str | torch.device = "cpu") -> tuple[bool, str]:
-    """(whether ``device`` computes bf16 natively, why not). CUDA devices of compute capability
-    8.0 or higher do, and so do CPUs with AVX512-BF16 or AMX-BF16 (oneDNN then runs bf16 GEMMs
-    at about twice the fp32 rate). Other CPUs emulate bf16, which is slower than fp32."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        major, _ = torch.cuda.get_device_capability(device)
-        return major >= 8, f"CUDA capability {major}.x has no native bf16"
-    if device.type != "cpu":
-        return False, f"no bf16 path for {device.type}"
-    from swaap.utils.io import cpu_info
-
-    cpu = cpu_info()
-    if {"avx512_bf16", "amx_bf16"} & set(cpu["cpu_flags"]):
-        return True, ""
-    return False, f"this CPU ({cpu['cpu_model']}) has neither AVX512-BF16 nor AMX-BF16"
-
-
 def sample_overrides(
     cfg,
     num_samples: int | None = None,

@@ -1,0 +1,184 @@
+"""The backbone contract and registry: nothing outside a backbone's folder reaches into it, the
+contract holds for every registered backbone, and a toy backbone (``toy_backbone.py``, one file
+plus one ``register`` call) runs through the generic code: collection, evaluation, fine-tuning,
+Stage 1's gradients, Stage 2, PGD and the zoo fingerprint."""
+
+from __future__ import annotations
+
+import ast
+import copy
+from pathlib import Path
+
+import pytest
+import torch
+
+import toy_backbone
+from swaap.worldmodels import registry
+from swaap.worldmodels.base import Planner, WorldModel
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "swaap"
+TASK = "cartpole-balance"  # obs 5, action 1
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            out += [(node.lineno, node.module)]
+            out += [(node.lineno, f"{node.module}.{a.name}") for a in node.names]
+    return out
+
+
+def test_no_module_outside_a_backbone_imports_its_internals():
+    registry._register_builtin()
+    offenders = []
+    for name in registry.BACKBONES:
+        pkg = f"swaap.worldmodels.{name}"
+        folder = f"worldmodels/{name}/"
+        for f in SRC.rglob("*.py"):
+            rel = f.relative_to(SRC).as_posix()
+            if rel.startswith(folder) or rel == "worldmodels/registry.py":
+                continue
+            offenders += [
+                f"{rel}:{line} {mod}"
+                for line, mod in _imports(f)
+                if mod == pkg or mod.startswith(pkg + ".")
+            ]
+    assert offenders == []
+    # the scan sees such an import where there is one (the tests' own helpers have them)
+    helpers = Path(__file__).with_name("helpers.py")
+    assert any(m.startswith("swaap.worldmodels.tdmpc2") for _, m in _imports(helpers))
+
+
+@pytest.fixture
+def toy():
+    registry.register(toy_backbone.backbone())
+    yield registry.get("toy")
+    registry.unregister("toy")
+
+
+@pytest.fixture(params=["tdmpc2", "toy"])
+def backbone(request, toy):
+    return registry.get(request.param)
+
+
+def _tiny(bb, seed=0):
+    torch.manual_seed(seed)
+    model = bb.tiny(5, 1).eval()
+    with torch.no_grad():  # TD-MPC2 zero-initialises its reward / Q outputs
+        for p in model.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return model
+
+
+def test_contract_holds(backbone, tmp_path):
+    model = _tiny(backbone)
+    assert isinstance(model, WorldModel)
+    spec = model.spec
+    assert spec.backbone == backbone.name and (spec.obs_dim, spec.action_dim) == (5, 1)
+    obs, a = torch.randn(7, 5), torch.rand(7, 1) * 2 - 1
+    z = model.encode(obs)
+    assert z.shape == (7, spec.latent_dim) and spec.latent.is_valid(z)
+    nz, r = model.step(z, a)
+    assert nz.shape == z.shape and spec.latent.is_valid(nz) and r.shape == (7,)
+    torch.testing.assert_close(nz, model.next(z, a))
+    torch.testing.assert_close(r, model.reward(z, a).squeeze(-1))
+    heads = model.Q_heads(z, a)
+    assert heads.dim() == 3 and heads.shape[1:] == (7, 1)
+    assert model.Q(z, a, return_type="avg").shape == (7, 1)
+    act, info = model.pi(z)
+    assert act.shape == (7, 1) and bool((act.abs() <= 1).all()) and "mean" in info
+    # parameter groups are disjoint, and each loss reaches its own group
+    groups = {
+        "dynamics": model.dynamics_parameters(),
+        "policy": model.policy_parameters(),
+        "value": model.value_parameters(),
+    }
+    ids = [id(p) for g in groups.values() for p in g]
+    assert len(ids) == len(set(ids))
+    for name, loss in (
+        ("dynamics", model.dynamics_loss(z.detach(), a, nz.detach() + 0.1)),
+        ("policy", model.policy_objective(z.detach(), scale=2.0)),
+        ("value", model.td_loss(z.detach(), a, torch.ones(7, 1))),
+    ):
+        model.zero_grad(set_to_none=True)
+        loss.backward()
+        touched = {n for n, g in groups.items() if any(p.grad is not None for p in g)}
+        assert touched == {name}, (name, touched)
+    assert model.value_scale(model.Q(z, a, return_type="avg").detach()) > 0
+    model.update_targets()
+    # the planner
+    plan = model.planner_defaults()
+    assert {"num_samples", "horizon", "iterations"} <= set(plan)
+    planner = model.make_planner(model.planner_overrides(num_samples=8, horizon=2))
+    assert isinstance(planner, Planner)
+    assert planner.plan(obs[:3], t0=True, eval_mode=True).shape == (3, 1)
+    # dynamics state and checkpoints round-trip through the registry
+    other = _tiny(backbone, seed=1)
+    other.load_dynamics_state(model.dynamics_state())
+    torch.testing.assert_close(other.next(z, a), model.next(z, a))
+    path = registry.save_checkpoint(tmp_path / "m.pt", model, TASK)
+    assert registry.backbone_for(path) is backbone
+    loaded, info = registry.load_checkpoint(path)
+    assert info["task"] == TASK and type(loaded) is type(model)
+    torch.testing.assert_close(loaded.next(z, a), model.next(z, a))
+
+
+def test_unknown_format_and_unregistered_model_are_refused(tmp_path, toy):
+    torch.save({"format": "nobody-wm", "model": {}}, tmp_path / "x.pt")
+    with pytest.raises(registry.RegistryError, match="'nobody-wm' is not one of"):
+        registry.load_checkpoint(tmp_path / "x.pt")
+    model = _tiny(toy)
+    registry.unregister("toy")
+    with pytest.raises(registry.RegistryError, match="unknown backbone 'toy'"):
+        registry.save_checkpoint(tmp_path / "y.pt", model, TASK)
+    with pytest.raises(registry.RegistryError, match="not a swaap WorldModel"):
+        registry.backbone_of(torch.nn.Linear(2, 2))
+    with pytest.raises(registry.RegistryError, match="unknown fast paths"):
+        registry.set_acceleration(warp_drive=True)
+
+
+def test_generic_code_runs_on_the_toy_backbone(toy, tmp_path):
+    from swaap.attacks.pgd import PGDConfig, pgd_poison
+    from swaap.attacks.stage1 import (
+        policy_return_gradient,
+        transition_return_gradient,
+        value_spread,
+    )
+    from swaap.attacks.stage2 import poison, stage2_config
+    from swaap.data.collect import collect_dataset
+    from swaap.evaluate import evaluate
+    from swaap.finetune import finetune, finetune_config
+    from swaap.metrics import model_distance
+    from swaap.zoo import output_fingerprint
+
+    victim = _tiny(toy)
+    over = victim.planner_overrides(num_samples=8)
+    data = collect_dataset(victim, TASK, 60, seed=0, mpc=True, num_envs=2, planner_overrides=over,
+                           progress=False)  # fmt: skip
+    data_all = collect_dataset(victim, TASK, 120, seed=50, mpc=False, num_envs=2, progress=False)
+    assert len(data) == 60 and data.z.shape[1] == victim.spec.latent_dim
+    res = evaluate(victim, TASK, episodes=2, seed=0, num_envs=2, planner_overrides=over,
+                   max_steps=20)  # fmt: skip
+    assert len(res["returns"]) == 2
+    tuned, log = finetune(victim, data, finetune_config("tiny", epochs=2))
+    assert model_distance(victim, tuned, data_all.z, data_all.action) > 0
+    g = transition_return_gradient(victim, data.z[:16], data.action[:16], scale=1.0)
+    assert len(g) == len(victim.dynamics_parameters()) and all(torch.isfinite(x).all() for x in g)
+    g = policy_return_gradient(victim, data.z[:16], scale=1.0)
+    assert len(g) == len(victim.policy_parameters())
+    assert value_spread(victim, data.z[:16], num_actions=4).shape == (16,)
+    target = copy.deepcopy(victim)
+    with torch.no_grad():
+        for p in target.dynamics_parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    result = poison(victim, target, data, data_all, stage2_config("tiny", poison_ratio=0.1))
+    assert result.budget_used == 6 and int(result.data.poisoned.sum()) == 6
+    changed = (result.data.next_z != data.next_z).any(-1)
+    assert bool(changed[result.indices].all()) and int(changed.sum()) == 6
+    pgd = pgd_poison(victim, data, PGDConfig(poison_ratio=0.1, steps=2))
+    assert pgd.budget_used == 6
+    fp = output_fingerprint(victim)
+    assert len(fp["q"]) > 0 and all(map(lambda v: v == v, fp["z"]))
