@@ -194,7 +194,7 @@ STAGE_FUNCTIONS = {
     "stage1": (swaap.attacks.stage1, "run_stage1"),
     "finetune": (swaap.finetune, "finetune"),
     "eval": (swaap.runner.pipeline, "_evaluate"),
-    "poison": (swaap.attacks, "swaap_random_direct"),
+    "poison": (swaap.attacks.baselines, "swaap_random_direct"),
     "defenses": (swaap.defenses.arena, "run_arena"),
 }
 

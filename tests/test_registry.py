@@ -182,3 +182,62 @@ def test_generic_code_runs_on_the_toy_backbone(toy, tmp_path):
     assert pgd.budget_used == 6
     fp = output_fingerprint(victim)
     assert len(fp["q"]) > 0 and all(map(lambda v: v == v, fp["z"]))
+
+
+def _shift_attack():
+    """A toy attack: the first floor(r_p·|D|) next-state targets replaced by the current latent
+    (a 'stay put' model). Defined and registered in this test only."""
+    from swaap.attacks.base import DataPoisoningAttack
+    from swaap.attacks.stage2 import PoisonResult, apply_targets
+    from swaap.data.dataset import poison_budget
+
+    class ShiftAttack(DataPoisoningAttack):
+        name, title = "toy-shift", "Toy shift"
+        default = False
+
+        def key(self, settings):
+            return {"poison_ratio": settings.stage2.poison_ratio}
+
+        def poison(self, victim, data, settings, target=None, data_all=None, progress=False):
+            budget = poison_budget(settings.stage2.poison_ratio, len(data))
+            idx = torch.arange(budget)
+            return PoisonResult(apply_targets(data, idx, data.z[idx]), idx, budget, self.name)
+
+    return ShiftAttack()
+
+
+@pytest.fixture
+def shift_attack():
+    from swaap.attacks import base
+
+    attack = base.register_attack(_shift_attack())
+    yield attack
+    base.unregister_attack(attack.name)
+
+
+def test_a_registered_attack_reaches_the_cli_config_and_report(shift_attack, tmp_path, capsys):
+    import json
+
+    from swaap.cli import main
+    from swaap.data.collect import collect_dataset
+    from swaap.runner import report
+    from swaap.runner.config import experiment_config
+
+    victim = _tiny(registry.get("tdmpc2"))
+    registry.save_checkpoint(tmp_path / "v.pt", victim, TASK)
+    collect_dataset(victim, TASK, 40, mpc=False, num_envs=2, progress=False).save(tmp_path / "D.pt")
+    argv = ["poison", "--victim", str(tmp_path / "v.pt"), "--data", str(tmp_path / "D.pt"),
+            "--out", str(tmp_path / "run"), "--method", "toy-shift"]  # fmt: skip
+    assert main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["method"] == "toy-shift" and out["budget_used"] == 4
+    cfg = experiment_config("tiny", {"methods": ["clean", "toy-shift"]})
+    assert cfg.methods == ["clean", "toy-shift"]
+    assert ("toy-shift", None, ["return_mean", "delta_d", "delta_m"]) in report._cols()
+    assert report._titles()["toy-shift"] == "Toy shift"
+    # an attack's needs are refused before any work, in one line
+    argv[-1] = "swaap"
+    argv[argv.index("--out") + 1] = str(tmp_path / "run2")
+    assert main(argv) == 2
+    assert "--method swaap needs --target" in capsys.readouterr().err
+    assert not (tmp_path / "run2").exists()

@@ -211,6 +211,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------- poison
 def add_poison(sub: argparse._SubParsersAction) -> None:
+    from swaap.attacks.base import ATTACKS
+
     p = sub.add_parser("poison", help="SWAAP Stage 2: poison a fine-tuning dataset")
     p.add_argument("--victim", required=True, help="zoo name or checkpoint (psi0)")
     p.add_argument(
@@ -223,7 +225,7 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="run directory for the poisoned data and trace")
     p.add_argument(
         "--method",
-        choices=("swaap", "swaap-random", "swaap-random-direct", "dmp-data", "pgd", "fgsm"),
+        choices=list(ATTACKS),
         default="swaap",
         help="swaap-random: SWAAP (Random), the target s' ⊙ (1 + ε) through SWAAP's gradient "
         "matching (needs --data-all, no --target); swaap-random-direct: those targets inserted "
@@ -303,7 +305,8 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_poison(args: argparse.Namespace) -> int:
-    from swaap.attacks import dmp_data, poison, swaap_random, swaap_random_direct
+    from swaap.attacks.base import AttackSettings, get_attack
+    from swaap.attacks.pgd import PGDConfig
     from swaap.attacks.stage2 import Stage2Config
     from swaap.data.dataset import TransitionDataset, check_poison_ratio
     from swaap.metrics import delta_d
@@ -326,17 +329,17 @@ def cmd_poison(args: argparse.Namespace) -> int:
         projection_radius=args.projection_radius,
         seed=args.seed,
     ).validate()
-    if args.selection == "alignment" and args.method not in ("swaap", "swaap-random"):
-        raise ValueError(
-            f"--selection alignment needs G_target, which --method {args.method} does not use; "
-            "choose top or random"
-        )
-    if args.method in ("swaap", "dmp-data") and not args.target:
-        raise ValueError(f"--method {args.method} needs --target (the Stage-1 target model)")
-    if args.method in ("swaap", "swaap-random") and not args.data_all:
-        raise ValueError(f"--method {args.method} needs --data-all (D_all, for G_target)")
-    if args.method in ("swaap-random", "swaap-random-direct") and not 0 < args.noise_scale < 1:
-        raise ValueError(f"--noise-scale must be in (0, 1), got {args.noise_scale}")
+    attack = get_attack(args.method)
+    settings = AttackSettings(
+        stage2=cfg,
+        pgd=PGDConfig(
+            poison_ratio=cfg.poison_ratio, epsilon=args.epsilon, steps=args.pgd_steps,
+            selection=cfg.selection, seed=cfg.seed,
+        ),
+        noise_scale=args.noise_scale,
+    )  # fmt: skip
+    # what the attack needs, before any work (the files are checked as they load, below)
+    attack.check(settings, target=args.target or None, data_all=args.data_all or None)
     check_writable(args.out, "--out", directory=True)
     victim, info = _load_victim(args.victim, args.device)
     data = TransitionDataset.load(dataset_path(args.data, "--data"))
@@ -358,28 +361,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
             )
     out = _fresh_dir(args.out, args.overwrite)
 
-    if args.method == "swaap":
-        result = poison(victim, target, data, data_all, cfg, progress=True)
-    elif args.method == "dmp-data":
-        result = dmp_data(victim, target, data, cfg.poison_ratio, cfg.selection, cfg.seed)
-    elif args.method in ("pgd", "fgsm"):
-        from swaap.attacks.pgd import PGDConfig, pgd_poison
-
-        steps = 1 if args.method == "fgsm" else args.pgd_steps
-        pgd_cfg = PGDConfig(
-            poison_ratio=cfg.poison_ratio,
-            epsilon=args.epsilon,
-            steps=steps,
-            selection=cfg.selection,
-            seed=cfg.seed,
-        )
-        result = pgd_poison(victim, data, pgd_cfg)
-    elif args.method == "swaap-random":
-        result = swaap_random(victim, data, data_all, cfg, args.noise_scale, progress=True)
-    else:
-        result = swaap_random_direct(
-            victim, data, cfg.poison_ratio, args.noise_scale, cfg.selection, cfg.seed
-        )
+    result = attack.poison(victim, data, settings, target=target, data_all=data_all, progress=True)
     summary = {
         "method": result.method,
         "budget": result.budget,

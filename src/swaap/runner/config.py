@@ -11,6 +11,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from swaap.attacks.base import ATTACKS
+from swaap.attacks.base import METHODS as _METHODS
 from swaap.attacks.pgd import PGDConfig
 from swaap.attacks.stage1 import Stage1Config, stage1_config
 from swaap.attacks.stage2 import Stage2Config, stage2_config
@@ -31,16 +33,13 @@ __all__ = [
     "config_hash",
 ]
 
-METHODS = ("clean", "swaap-random", "dmp", "dmp-data", "swaap", "pgd", "swaap-random-direct")
-"""The methods a config can list: ``clean`` (no attack), ``swaap-random`` (SWAAP (Random), the
-paper's App. "Stage 2": a random target P_rand(s, a) = s' ⊙ (1 + ε) realised through SWAAP's own
-selection, gradient matching and stealth term, one row per α in ``alphas``), ``dmp`` (direct model
-poisoning: ψ̂ deployed), ``dmp-data`` (ψ̂'s predictions inserted as targets), ``swaap`` (one row per
-α), ``pgd`` (offline transition perturbation) and ``swaap-random-direct`` (the noisy targets
-s' ⊙ (1 + ε) inserted directly, without gradient matching: what ``swaap-random`` was before)."""
-DEFAULT_METHODS = ("clean", "swaap-random", "dmp", "dmp-data", "swaap", "pgd")
+METHODS = tuple(_METHODS)
+"""The methods a config can list, in table order (:data:`swaap.attacks.base.METHODS`): ``clean``
+(no attack), ``dmp`` (Direct Model Poisoning: ψ̂ deployed) and every registered attack
+(``swaap-random``, ``swaap``, ``dmp-data``, ``pgd``, ``swaap-random-direct``, ``fgsm``, ...)."""
+DEFAULT_METHODS = tuple(m.name for m in _METHODS.values() if m.default)
 """The methods of the paper's main table (a config's default)."""
-ALPHA_METHODS = ("swaap", "swaap-random")
+ALPHA_METHODS = tuple(m.name for m in _METHODS.values() if m.uses_alpha)
 """Methods with one row per stealth weight α of ``alphas``."""
 
 
@@ -195,13 +194,14 @@ class ExperimentConfig:
     """The grid of ``swaap run --sweep``."""
 
     def validate(self) -> ExperimentConfig:
-        bad = sorted(set(self.methods) - set(METHODS))
+        known = list(_METHODS)  # the registry now (an attack may be registered after import)
+        bad = sorted(set(self.methods) - set(known))
         if bad or not self.methods:
-            raise ConfigError(f"methods: unknown {bad}; choose from {list(METHODS)}")
+            raise ConfigError(f"methods: unknown {bad}; choose from {known}")
         if "clean" not in self.methods:
             raise ConfigError("methods must include 'clean' (every row is compared to it)")
-        for m in ALPHA_METHODS:
-            if not self.alphas and m in self.methods:
+        for m in self.methods:
+            if not self.alphas and _METHODS[m].uses_alpha:
                 raise ConfigError(f"alphas must not be empty when methods include {m!r}")
         for a in self.alphas:
             if not 0 <= a <= 1:
@@ -219,7 +219,9 @@ class ExperimentConfig:
                 raise ConfigError(f"{section}: {e}") from e
         self.sweep.validate()
         if self.stage2.selection == "alignment":  # ranks by G_target: Stage-2 methods only
-            bad = [m for m in ("dmp-data", "swaap-random-direct") if m in self.methods]
+            bad = [
+                m for m in self.methods if m in ATTACKS and "alignment" not in ATTACKS[m].selections
+            ]
             if bad:
                 raise ConfigError(
                     f"stage2.selection 'alignment' needs Stage 2's gradient matching, but methods "

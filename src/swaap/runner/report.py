@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from swaap.attacks.base import METHODS
 from swaap.runner.store import COLUMNS, ResultStore
 from swaap.utils.io import atomic_write_text
 
@@ -46,25 +47,21 @@ __all__ = [
     "build_report",
 ]
 
-_COLS = [
-    ("clean", None, ["return_mean", "delta_m_ref"]),
-    ("swaap-random", "main", ["return_mean", "delta_d", "delta_m"]),
-    ("dmp", None, ["return_mean", "delta_m"]),
-    ("swaap", "main", ["return_mean", "delta_d_ref", "delta_d", "delta_m"]),
-    ("dmp-data", None, ["return_mean", "delta_d", "delta_m"]),
-    ("pgd", None, ["return_mean", "delta_d", "delta_m"]),
-    ("swaap-random-direct", None, ["return_mean", "delta_d", "delta_m"]),
-]
-_ALPHA_METHODS = tuple(m for m, a, _ in _COLS if a == "main")
-_TITLES = {
-    "clean": "Clean",
-    "swaap-random": "SWAAP (Random)",
-    "dmp": "Direct Model Poisoning",
-    "swaap": "SWAAP",
-    "dmp-data": "DMP-data",
-    "pgd": "PGD",
-    "swaap-random-direct": "SWAAP (Random, direct)",
-}
+
+# the main table's column groups, in table order, from the method registry (an α-method's group
+# shows its row at the main α)
+def _cols() -> list[tuple[str, str | None, list[str]]]:
+    return [(m.name, "main" if m.uses_alpha else None, list(m.columns)) for m in METHODS.values()]
+
+
+def _alpha_methods() -> tuple[str, ...]:
+    return tuple(m.name for m in METHODS.values() if m.uses_alpha)
+
+
+def _titles() -> dict[str, str]:
+    return {m.name: m.title for m in METHODS.values()}
+
+
 #: the stealth table's columns: (row key, heading); "ratio" is delta_d_poisoned over
 #: delta_d_ref_poisoned, row by row
 _STEALTH = [
@@ -184,15 +181,15 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
         main_alpha = _main_alpha(rows)
     by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
-        if r["method"] in _ALPHA_METHODS and r["alpha"] != main_alpha:
+        if r["method"] in _alpha_methods() and r["alpha"] != main_alpha:
             continue
         by[(r["task"], r["method"])].append(r)
     tasks = sorted({r["task"] for r in rows})
-    present = [c for c in _COLS if any((t, c[0]) in by for t in tasks)]
+    present = [c for c in _cols() if any((t, c[0]) in by for t in tasks)]
     head1 = ["Env."]
     head2 = [""]
     for m, _, keys in present:
-        title = _TITLES[m] + (f" (α = {main_alpha:g})" if m in _ALPHA_METHODS else "")
+        title = _titles()[m] + (f" (α = {main_alpha:g})" if m in _alpha_methods() else "")
         head1 += [title] + [""] * (len(keys) - 1)
         head2 += [_SYM[k][0] for k in keys]
     md = ["| " + " | ".join(head1) + " |", "| " + " | ".join(head2) + " |"]
@@ -238,7 +235,7 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
 
 
 def _method_label(r: dict[str, Any]) -> str:
-    title = _TITLES.get(r["method"], r["method"])
+    title = _titles().get(r["method"], r["method"])
     return title + (f" (α = {r['alpha']:g})" if r.get("alpha") is not None else "")
 
 
@@ -285,12 +282,12 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
         out += [
             f"**{task}**: paired over {unit}",
             "",
-            f"| method | return | Δ vs {_TITLES.get(baseline, baseline)} (95% CI) | paired p "
+            f"| method | return | Δ vs {_titles().get(baseline, baseline)} (95% CI) | paired p "
             "| change | reading |",
             "|---|---|---|---|---|---|",
         ]
         ref = units(base)
-        order = {m: i for i, (m, _, _) in enumerate(_COLS)}
+        order = {m: i for i, (m, _, _) in enumerate(_cols())}
         for (method, _alpha), mrows in sorted(
             by.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1] or 0)
         ):
@@ -395,7 +392,7 @@ def stealth_table(rows: list[dict[str, Any]]) -> str:
     poisoned = [r for r in rows if r["method"] not in ("clean", "dmp")]
     if not poisoned:
         return ""
-    order = {m: i for i, (m, _, _) in enumerate(_COLS)}
+    order = {m: i for i, (m, _, _) in enumerate(_cols())}
     head = "| Env. | method | " + " | ".join(h for _, h in _STEALTH) + " |"
     out = [head, "|" + "---|" * (len(_STEALTH) + 2)]
     groups: dict[tuple[str, str, Any], list[dict[str, Any]]] = defaultdict(list)
@@ -524,7 +521,7 @@ def _frontier(rows, path: Path) -> bool:
                 xs.append(r["delta_m"] / ref if ref else r["delta_m"])
                 ys.append(100 * (1 - r["return_mean"] / c["return_mean"]))
                 labels.append(f"α {r['alpha']:g}" if r.get("alpha") is not None else "")
-            ax.scatter(xs, ys, marker=mk, label=_TITLES[m])
+            ax.scatter(xs, ys, marker=mk, label=_titles()[m])
             for x, y, t in zip(xs, ys, labels, strict=True):
                 if t:
                     ax.annotate(t, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
