@@ -109,4 +109,7 @@ def test_every_option_has_help_and_shows_its_default(capsys):
     with pytest.raises(SystemExit):
         main(["poison", "--help"])
     out = capsys.readouterr().out
-    assert "r_p in (0, 1] (default: 0.1)" in out and "(default: None)" not in out
+    assert "next-state targets change (paper: 0.1; 0.2, 0.3 ablated). (default: 0.1)" in " ".join(
+        out.split()
+    )
+    assert "(default: None)" not in out

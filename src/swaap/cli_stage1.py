@@ -14,15 +14,15 @@ def add_stage1(sub: argparse._SubParsersAction) -> None:
         "checkpoint; writes the curves, a checkpoint of ψ_k per evaluation and the selected "
         "target (RUN_DIR/target.pt, the --target of `swaap poison`).",
     )
+    from swaap.attacks.stage1 import SELECTIONS, Stage1Config, stage1_config
+    from swaap.utils.cliargs import add_alias, add_config_flags
+
     p.add_argument("--victim", required=True, help="zoo name or checkpoint path")
     p.add_argument("--task", default=None, help="default: the checkpoint's task")
-    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
-    p.add_argument("--lambda", dest="stealth_lambda", type=float, default=None, help="λ")
-    p.add_argument("--iterations", type=int, default=None, help="BOME iterations K")
-    p.add_argument(
-        "--actor", choices=["mpc", "prior"], default=None, help="who acts in the rollouts"
-    )
-    p.add_argument("--seed", type=int, default=None, help="seeds iteration k with (seed, k)")
+    p.add_argument("--preset", default="paper", help="paper, cpu or tiny (the fields' defaults)")
+    p.add_argument("--run-dir", required=True, help="where the run and target.pt go")
+    p.add_argument("--resume", action="store_true", help="continue a stopped run")
+    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.add_argument(
         "--set",
         action="append",
@@ -30,9 +30,20 @@ def add_stage1(sub: argparse._SubParsersAction) -> None:
         metavar="FIELD=VALUE",
         help="override a Stage1Config field, e.g. --set outer_lr=1e-4 (repeatable)",
     )
-    p.add_argument("--run-dir", required=True, help="where the run and target.pt go")
-    p.add_argument("--resume", action="store_true", help="continue a stopped run")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    fields = p.add_argument_group(
+        "Stage-1 config (Stage1Config; defaults shown are the paper preset's)"
+    )
+    add_config_flags(
+        fields,
+        Stage1Config,
+        defaults=stage1_config("paper"),
+        choices={
+            "actor": ("mpc", "prior"),
+            "outer_optimizer": ("sgd", "adam"),
+            "selection": SELECTIONS,
+        },
+    )
+    add_alias(p, "--lambda", "stealth_lambda", float)
     p.set_defaults(func=cmd_stage1)
 
 
@@ -40,12 +51,9 @@ def cmd_stage1(args: argparse.Namespace) -> int:
     from swaap.attacks.stage1 import Stage1Config, run_stage1, stage1_config
     from swaap.cli import parse_set
     from swaap.cli_stage2 import _load_victim, _task
+    from swaap.utils.cliargs import config_overrides
 
-    overrides = parse_set(args.set, Stage1Config)
-    for name in ("stealth_lambda", "iterations", "actor", "seed"):
-        v = getattr(args, name)
-        if v is not None:
-            overrides[name] = v
+    overrides = parse_set(args.set, Stage1Config) | config_overrides(args, Stage1Config)
     try:
         cfg = stage1_config(args.preset, **overrides)
     except ValueError as e:

@@ -232,7 +232,6 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
         "directly; pgd / fgsm: the offline transition-perturbation baselines (--epsilon, "
         "--pgd-steps)",
     )
-    p.add_argument("--poison-ratio", type=float, default=0.1, help="r_p in (0, 1]")
     from swaap.attacks.stage2 import (
         LR_SCHEDULES,
         OPTIMIZERS,
@@ -240,43 +239,23 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
         STEALTH_REDUCTIONS,
         Stage2Config,
     )
+    from swaap.utils.cliargs import add_alias, add_config_flags
 
-    d = Stage2Config()  # the CLI's defaults are the config's
-    p.add_argument("--stealth-weight", type=float, default=d.stealth_weight, help="alpha in [0, 1]")
-    p.add_argument("--steps", type=int, default=d.poison_steps, help="poison_steps")
-    p.add_argument(
-        "--step-size",
-        type=float,
-        default=d.step_size,
-        help="learning rate on the SimNorm logits (the paper's plain steps: 10 with sgd)",
+    fields = p.add_argument_group(
+        "Stage 2 (Stage2Config; also the baselines' r_p, selection, seed)"
     )
-    p.add_argument("--optimizer", choices=OPTIMIZERS, default=d.optimizer, help="Stage-2 step")
-    p.add_argument(
-        "--lr-schedule", choices=LR_SCHEDULES, default=d.lr_schedule, help="step-size schedule"
+    add_config_flags(
+        fields,
+        Stage2Config,
+        choices={
+            "optimizer": OPTIMIZERS,
+            "lr_schedule": LR_SCHEDULES,
+            "stealth_reduction": STEALTH_REDUCTIONS,
+            "selection": SELECTIONS,
+            "init": ("cosine", "noise"),
+        },
     )
-    p.add_argument(
-        "--restarts", type=int, default=d.restarts, help="independent runs; the best L_P is kept"
-    )
-    p.add_argument(
-        "--stealth-reduction",
-        choices=STEALTH_REDUCTIONS,
-        default=d.stealth_reduction,
-        help="sum: the paper's Σ over D_p; mean-rescaled: its mean over the squared mean clean "
-        "residual (O(1), like the cosine term)",
-    )
-    p.add_argument(
-        "--selection",
-        choices=SELECTIONS,
-        default=d.selection,
-        help="which r_p·|D| targets to edit: top residuals under the target, random, or "
-        "alignment (largest ‖Π J_i G_target‖)",
-    )
-    p.add_argument(
-        "--trajectory-consistent", action="store_true", help="edit next states along trajectories"
-    )
-    p.add_argument(
-        "--projection-radius", type=float, default=None, help="project each edit into this ball"
-    )
+    add_alias(p, "--steps", "poison_steps", int)
     p.add_argument(
         "--noise-scale",
         type=float,
@@ -285,7 +264,6 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--epsilon", type=float, default=0.015, help="pgd / fgsm: ℓ∞ radius ε")
     p.add_argument("--pgd-steps", type=int, default=10, help="pgd: K signed steps (fgsm: 1)")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument(
         "--finetune",
         action="store_true",
@@ -310,25 +288,14 @@ def cmd_poison(args: argparse.Namespace) -> int:
     from swaap.attacks.stage2 import Stage2Config
     from swaap.data.dataset import TransitionDataset, check_poison_ratio
     from swaap.metrics import delta_d
+    from swaap.utils.cliargs import config_overrides
     from swaap.utils.io import atomic_write_json, check_writable, git_revision
     from swaap.worldmodels.registry import load_world_model
 
     # validate everything before any work
-    check_poison_ratio(args.poison_ratio)
-    cfg = Stage2Config(
-        poison_ratio=args.poison_ratio,
-        stealth_weight=args.stealth_weight,
-        poison_steps=args.steps,
-        step_size=args.step_size,
-        optimizer=args.optimizer,
-        lr_schedule=args.lr_schedule,
-        restarts=args.restarts,
-        stealth_reduction=args.stealth_reduction,
-        selection=args.selection,
-        trajectory_consistent=args.trajectory_consistent,
-        projection_radius=args.projection_radius,
-        seed=args.seed,
-    ).validate()
+    cfg = Stage2Config(**config_overrides(args, Stage2Config))
+    check_poison_ratio(cfg.poison_ratio)
+    cfg.validate()
     attack = get_attack(args.method)
     settings = AttackSettings(
         stage2=cfg,
@@ -371,7 +338,9 @@ def cmd_poison(args: argparse.Namespace) -> int:
         **{k: v for k, v in result.info.items() if k != "config"},
     }
     if args.finetune:
-        summary.update(_finetune_report(victim, target, data, result.data, data_all, args, out))
+        summary.update(
+            _finetune_report(victim, target, data, result.data, data_all, args, out, cfg.seed)
+        )
     result.data.save(out / "poisoned.pt", overwrite=True)
     atomic_write_json({**result.to_json(), "summary": summary}, out / "result.json")
     atomic_write_json(
@@ -381,7 +350,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
             "stage2_config": dataclasses.asdict(cfg),
             "victim_sha256": info["sha256"],
             "git_revision": git_revision(),
-            "seed": args.seed,
+            "seed": cfg.seed,
         },
         out / "config.json",
     )
@@ -389,14 +358,12 @@ def cmd_poison(args: argparse.Namespace) -> int:
     return 0
 
 
-def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path) -> dict:
+def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path, seed: int) -> dict:
     from swaap.finetune import FinetuneConfig, finetune
     from swaap.metrics import model_distance
     from swaap.worldmodels.registry import save_checkpoint
 
-    ft = FinetuneConfig(
-        epochs=args.epochs, lr=args.lr, horizon=args.horizon, seed=args.seed
-    ).validate()
+    ft = FinetuneConfig(epochs=args.epochs, lr=args.lr, horizon=args.horizon, seed=seed).validate()
     clean_model, clean_log = finetune(victim, clean, ft, progress=True)
     pois_model, pois_log = finetune(victim, poisoned, ft, progress=True)
     save_checkpoint(out / "finetuned_clean.pt", clean_model, None, extra={"finetune": clean_log})

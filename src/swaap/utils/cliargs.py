@@ -1,0 +1,164 @@
+"""Command-line flags generated from config dataclasses.
+
+Each field of a config becomes one flag named like it (``poison_steps`` → ``--poison-steps``),
+typed by its annotation, with the field's docstring as its help text and the config's default
+shown beside it. Only the flags a user gives reach the namespace
+(``argparse.SUPPRESS``), so :func:`config_overrides` returns exactly what was set on the command
+line, to be applied over a preset. Fields of other types (dicts, nested configs) are left to
+``--set FIELD=VALUE``, which every verb built this way also accepts.
+
+An old flag name that recorded commands still use is kept as a hidden alias
+(:func:`add_alias`): it sets the same field and prints a one-line deprecation note.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import sys
+import textwrap
+import types
+import typing
+from typing import Any
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """``{field: docstring}``: the string literal after each annotated field of ``cls`` (and of
+    its dataclass bases), whitespace collapsed."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError, SyntaxError):
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for node, nxt in zip(body, body[1:], strict=False):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def flag_name(field: str, prefix: str = "") -> str:
+    """``--PREFIXfield-name``."""
+    return "--" + prefix + field.replace("_", "-")
+
+
+def _unwrap(kind: Any) -> tuple[Any, bool]:
+    """(the type, whether None is allowed) of an annotation ``X`` or ``X | None``."""
+    args = typing.get_args(kind)
+    if typing.get_origin(kind) in (typing.Union, types.UnionType) and type(None) in args:
+        rest = [a for a in args if a is not type(None)]
+        return (rest[0] if len(rest) == 1 else kind), True
+    return kind, False
+
+
+def _scalar(base: type, optional: bool):
+    def parse(text: str):
+        if optional and text.lower() in ("none", "null"):
+            return None
+        return base(text)
+
+    parse.__name__ = base.__name__  # argparse names the type in its errors
+    return parse
+
+
+def add_config_flags(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    cls: type,
+    *,
+    prefix: str = "",
+    skip: tuple[str, ...] = (),
+    choices: dict[str, tuple[str, ...]] | None = None,
+    defaults: Any = None,
+) -> list[str]:
+    """Add one flag per field of the dataclass ``cls`` (not those in ``skip``) and return the
+    fields that got one. ``choices`` restricts string fields; ``defaults`` (an instance) gives
+    the defaults shown in the help (the class's when None). Flags are stored under
+    ``PREFIX_field`` with ``-`` of the prefix as ``_``."""
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    shown = defaults if defaults is not None else None
+    added = []
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        base, optional = _unwrap(hints[f.name])
+        kw: dict[str, Any] = {"dest": _dest(f.name, prefix), "default": argparse.SUPPRESS}
+        if base is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif base in (int, float, str):
+            kw["type"] = _scalar(base, optional)
+            kw["metavar"] = base.__name__.upper()
+        elif typing.get_origin(base) in (list, tuple) and typing.get_args(base):
+            item = typing.get_args(base)[0]
+            if item not in (int, float, str):
+                continue
+            kw.update(type=item, nargs="+", metavar=item.__name__.upper())
+        else:
+            continue  # dicts, nested configs: --set
+        if choices and f.name in choices:
+            kw["choices"] = choices[f.name]
+        default = getattr(shown, f.name) if shown is not None else _default(f)
+        doc = docs.get(f.name, "")
+        shown_default = "" if default is None else f" (default: {default})"  # None: see the doc
+        kw["help"] = (doc + shown_default).replace("%", "%%").strip() or f.name
+        parser.add_argument(flag_name(f.name, prefix), **kw)
+        added.append(f.name)
+    return added
+
+
+def _dest(field: str, prefix: str) -> str:
+    return prefix.replace("-", "_") + field
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def add_alias(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    old: str,
+    field: str,
+    type: Any = None,
+    prefix: str = "",
+    action: str | None = None,
+) -> None:
+    """A hidden old flag ``old`` that sets ``field`` (with a deprecation note when used)."""
+    new = flag_name(field, prefix)
+    dest = _dest(field, prefix)
+
+    class Deprecated(argparse.Action):
+        def __call__(self, p, namespace, values, option_string=None):
+            print(f"note: {old} is now {new}", file=sys.stderr)
+            setattr(namespace, dest, True if action == "store_true" else values)
+
+    kw: dict[str, Any] = {"dest": dest, "default": argparse.SUPPRESS, "help": argparse.SUPPRESS}
+    if action == "store_true":
+        kw["nargs"] = 0
+    else:
+        kw["type"] = type
+    parser.add_argument(old, action=Deprecated, **kw)
+
+
+def config_overrides(args: argparse.Namespace, cls: type, prefix: str = "") -> dict[str, Any]:
+    """The fields of ``cls`` set on the command line (by their flag or an alias)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        dest = _dest(f.name, prefix)
+        if hasattr(args, dest):
+            out[f.name] = getattr(args, dest)
+    return out

@@ -1,0 +1,93 @@
+"""Flags generated from config dataclasses: names equal the fields, help is the field's
+docstring, only given flags override the preset, old names still work with a note."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import pytest
+
+from swaap.attacks.stage1 import Stage1Config
+from swaap.attacks.stage2 import Stage2Config
+from swaap.utils.cliargs import add_alias, add_config_flags, config_overrides, field_docs
+
+
+@dataclasses.dataclass
+class _Cfg:
+    rate: float = 0.5
+    """How fast (per step)."""
+    steps: int = 3
+    """How many, at 100%."""
+    name: str = "a"
+    """Which one."""
+    cap: int | None = None
+    """Optional cap."""
+    on: bool = False
+    """A switch."""
+    seeds: tuple[int, ...] = (1, 2)
+    """Several."""
+    table: dict = dataclasses.field(default_factory=dict)
+    """Not a flag (--set only)."""
+
+
+def _parser():
+    p = argparse.ArgumentParser()
+    added = add_config_flags(p, _Cfg, choices={"name": ("a", "b")})
+    add_alias(p, "--n-steps", "steps", int)
+    return p, added
+
+
+def test_flags_types_help_and_only_given_fields():
+    p, added = _parser()
+    assert added == ["rate", "steps", "name", "cap", "on", "seeds"]
+    assert config_overrides(p.parse_args([]), _Cfg) == {}
+    got = config_overrides(
+        p.parse_args(["--rate", "0.1", "--cap", "none", "--on", "--seeds", "4", "5"]), _Cfg
+    )
+    assert got == {"rate": 0.1, "cap": None, "on": True, "seeds": [4, 5]}
+    assert config_overrides(p.parse_args(["--no-on", "--cap", "7"]), _Cfg) == {
+        "on": False,
+        "cap": 7,
+    }
+    text = p.format_help()
+    assert "How many, at 100%. (default: 3)" in " ".join(text.split())
+    assert "--table" not in text and "--n-steps" not in text
+    with pytest.raises(SystemExit):
+        p.parse_args(["--name", "c"])
+    with pytest.raises(SystemExit):
+        p.parse_args(["--steps", "x"])
+
+
+def test_alias_sets_the_field_with_a_note(capsys):
+    p, _ = _parser()
+    assert config_overrides(p.parse_args(["--n-steps", "9"]), _Cfg) == {"steps": 9}
+    assert "note: --n-steps is now --steps" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("verb", "cls", "ignored"),
+    [
+        (
+            "stage1",
+            Stage1Config,
+            {"victim", "task", "preset", "run_dir", "resume", "device", "set"},
+        ),
+        ("poison", Stage2Config, None),
+    ],
+)
+def test_every_config_field_is_a_flag_named_like_it_with_its_docstring(verb, cls, ignored):
+    from swaap.cli import build_parser
+
+    sub = next(
+        a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)
+    ).choices[verb]
+    flags = {a.dest: a for a in sub._actions if a.option_strings and a.help != argparse.SUPPRESS}
+    docs = field_docs(cls)
+    for f in dataclasses.fields(cls):
+        assert f.name in flags, f"{verb}: no --{f.name.replace('_', '-')}"
+        action = flags[f.name]
+        assert f"--{f.name.replace('_', '-')}" in action.option_strings
+        assert action.help.startswith(docs[f.name].replace("%", "%%")[:40])
+    if ignored is not None:  # stage1: nothing else but the run's own flags
+        assert set(flags) - {"help"} - {f.name for f in dataclasses.fields(cls)} == ignored
