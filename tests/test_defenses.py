@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -136,6 +137,62 @@ def test_roc_auc_extremes_and_errors():
         roc_auc([1, 2], [True, True])
     with pytest.raises(ValueError, match="NaN"):
         roc_auc([np.nan, 1], [True, False])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_roc_curve_has_one_point_per_distinct_score(seed):
+    # scikit-learn's roc_curve with drop_intermediate=False: no point of a tied or collinear run
+    # is dropped, and the first threshold is +inf (the (0, 0) point)
+    rng = np.random.default_rng(seed)
+    y = rng.random(40) < 0.4
+    y[0], y[1] = True, False
+    s = rng.integers(0, 8, 40).astype(float) + y
+    fpr, tpr, thr = roc_curve(s, y)
+    assert np.isinf(thr[0]) and np.array_equal(thr[1:], np.unique(s)[::-1])
+    for f, t, th in zip(fpr, tpr, thr, strict=True):
+        assert f == (s[~y] >= th).mean() and t == (s[y] >= th).mean()
+
+
+def test_one_class_keeps_swaaps_contract():
+    # scikit-learn warns and returns nan here; swaap raises (roc_auc, roc_curve) or says None
+    with pytest.raises(ValueError, match="needs both classes, got 0 positive and 3 negative"):
+        roc_curve([1.0, 2.0, 3.0], [False, False, False])
+    with pytest.raises(ValueError, match="needs both classes, got 2 positive and 0 negative"):
+        roc_auc([1.0, 2.0], [True, True])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no UndefinedMetricWarning either
+        m = evaluate_detection(np.array([0.1, 0.7, 0.3]), np.ones(3, bool), threshold=0.5)
+        assert m["roc_auc"] is None and m["tpr"] == pytest.approx(1 / 3) and m["fpr"] is None
+        assert m["precision"] == 1.0 and m["f1"] == pytest.approx(0.5)
+        m = evaluate_detection(np.ones(3, bool), np.zeros(3, bool))  # nothing flagged, no positive
+        assert m["roc_auc"] is m["tpr"] is m["precision"] is m["f1"] is None
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_detection_ratios_match_their_definitions(seed):
+    # precision / recall / F1 from scikit-learn against the formulas, None where 0/0, including
+    # the degenerate buffers: no poison, nothing flagged, everything flagged
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 30))
+    for p_pos, p_flag in ((0.4, 0.3), (0.0, 0.3), (0.4, 0.0), (0.4, 1.0), (1.0, 0.5)):
+        y = rng.random(n) < p_pos
+        flagged = rng.random(n) < p_flag
+        m = evaluate_detection(~flagged, y)
+        tp, fp = int((flagged & y).sum()), int((flagged & ~y).sum())
+        fn, tn = int(y.sum()) - tp, int((~y).sum()) - fp
+        assert (m["tp"], m["fp"], m["fn"], m["tn"]) == (tp, fp, fn, tn)
+
+        def ratio(a, b):
+            return a / b if b else None
+
+        want = {
+            "tpr": ratio(tp, tp + fn),
+            "fpr": ratio(fp, fp + tn),
+            "precision": ratio(tp, tp + fp),
+            "f1": ratio(2 * tp, 2 * tp + fp + fn),
+        }
+        for k, v in want.items():
+            assert m[k] == (None if v is None else pytest.approx(v, abs=1e-15)), k
 
 
 def test_evaluate_detection_counts():

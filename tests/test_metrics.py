@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -40,6 +42,20 @@ def test_mean_std_ci():
         mean_std_ci([])
     with pytest.raises(ValueError, match="confidence"):
         mean_std_ci([1.0], confidence=1.5)
+
+
+def test_mean_std_ci_levels_and_no_spread():
+    # t_{0.995, 9} = 3.249836; the interval is symmetric about the mean
+    x = [3.0, 1.0, 4.0, 1.0, 5.0, 9.0, 2.0, 6.0, 5.0, 3.0]
+    r = mean_std_ci(x, confidence=0.99)
+    sem = float(np.std(x, ddof=1)) / math.sqrt(10)
+    assert r["ci_halfwidth"] == pytest.approx(3.249835541 * sem, rel=1e-8)
+    assert r["ci_high"] - r["mean"] == pytest.approx(r["mean"] - r["ci_low"], rel=1e-12)
+    # no spread: a zero-width interval at the mean, where scipy's t.interval gives nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        flat = mean_std_ci([5.0, 5.0, 5.0, 5.0])
+    assert (flat["ci_low"], flat["ci_high"], flat["ci_halfwidth"]) == (5.0, 5.0, 0.0)
 
 
 def test_paired_difference_against_scipy():

@@ -102,6 +102,39 @@ def test_run_refuses_an_unusable_device_before_any_work(tmp_path, capsys):
     assert not list(tmp_path.iterdir())  # nothing was started
 
 
+def test_stage_lock_waits_for_another_process_then_names_the_lock_file(tmp_path):
+    import subprocess
+    import sys
+
+    from swaap.cli import _one_line
+    from swaap.runner.pipeline import StageLocked, _lock
+
+    path = tmp_path / ".locks" / "stage1-abc.lock"
+    path.parent.mkdir()
+    hold = (
+        "import filelock, sys; lock = filelock.FileLock(sys.argv[1]); lock.acquire(); "
+        "print('held', flush=True); sys.stdin.read()"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold, str(path)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(StageLocked) as e, _lock(path, timeout=0.3):
+            pytest.fail("acquired a lock another process holds")
+        msg = str(e.value)
+        assert _one_line(e.value) == msg and "\n" not in msg
+        assert msg.startswith(f"{path} is still held by another swaap process after 0.3 s")
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    with _lock(path, timeout=5):  # the OS released it when the holder exited
+        pass
+    with _lock(path, timeout=0):  # and this process released it on leaving
+        pass
+
+
 # ------------------------------------------------------------------------------ report
 def _rows():
     rows = []

@@ -10,7 +10,6 @@ All deviations are in latent space z = enc(s), with P the deployed (or reference
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -61,43 +60,28 @@ def model_distance(model_a, model_b, z: torch.Tensor, action: torch.Tensor) -> f
     return float(((pa - pb).norm(dim=-1) / pa.norm(dim=-1)).mean())
 
 
-def _t_quantile(p: float, dof: int) -> float:
-    try:
-        from scipy import stats
-
-        return float(stats.t.ppf(p, dof))
-    except ImportError:  # pragma: no cover - scipy comes with dm_control
-        # normal approximation with the first Cornish-Fisher correction
-        z = math.sqrt(2) * _erfinv(2 * p - 1)
-        return z + (z**3 + z) / (4 * dof)
-
-
-def _erfinv(y: float) -> float:  # pragma: no cover - fallback only
-    a = 0.147
-    ln = math.log(1 - y * y)
-    t = 2 / (math.pi * a) + ln / 2
-    return math.copysign(math.sqrt(math.sqrt(t * t - ln / a) - t), y)
-
-
 def mean_std_ci(values: Sequence[float], confidence: float = 0.95) -> dict[str, float]:
-    """Mean, (population) std as the paper's ``mean ± std``, and the half-width of the
-    Student-t confidence interval of the mean (0 for a single value)."""
+    """Mean, (population) std as the paper's ``mean ± std``, and the Student-t confidence
+    interval of the mean (:func:`scipy.stats.t.interval` with scale :func:`scipy.stats.sem`);
+    a zero-width interval for a single value or no spread (where scipy returns nan)."""
+    from scipy import stats  # here, not at import: scipy.stats takes a second to load
+
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     arr = np.asarray(list(values), dtype=np.float64)
     if arr.size == 0:
         raise ValueError("mean_std_ci needs at least one value")
     n = arr.size
-    half = 0.0
-    if n > 1:
-        sem = arr.std(ddof=1) / math.sqrt(n)
-        half = _t_quantile(0.5 + confidence / 2, n - 1) * sem
+    mean = float(arr.mean())
+    low = high = mean
+    if n > 1 and (sem := float(stats.sem(arr))) > 0:
+        low, high = (float(b) for b in stats.t.interval(confidence, n - 1, loc=mean, scale=sem))
     return {
-        "mean": float(arr.mean()),
+        "mean": mean,
         "std": float(arr.std()),
-        "ci_low": float(arr.mean() - half),
-        "ci_high": float(arr.mean() + half),
-        "ci_halfwidth": float(half),
+        "ci_low": low,
+        "ci_high": high,
+        "ci_halfwidth": (high - low) / 2,
         "confidence": confidence,
         "n": int(n),
     }

@@ -11,8 +11,12 @@ Every detector of §"Defenses Against Data Poisoning" follows one contract
 
 :func:`evaluate_detection` turns decisions and/or scores and the ground-truth poison mask into
 TPR, FPR, precision, F1 and ROC-AUC (positives = poisoned units), plus detection delays for
-sequential detectors. ROC-AUC is the Mann–Whitney rank statistic with mid-ranks for ties (no
-scikit-learn): AUC = P(score_pos > score_neg) + ½·P(score_pos = score_neg).
+sequential detectors. The counts, precision / recall / F1, the ROC curve and its area come from
+:mod:`sklearn.metrics`; ROC-AUC is the Mann–Whitney statistic, ties counting ½:
+AUC = P(score_pos > score_neg) + ½·P(score_pos = score_neg). Where a metric is undefined (one
+class only, nothing flagged) swaap's functions keep their own contract: :func:`roc_auc` and
+:func:`roc_curve` raise a ValueError naming both class counts (scikit-learn warns and returns
+nan), :func:`evaluate_detection` reports None.
 
 Thresholds (:func:`calibrate_threshold`) are the (1 − FPR) quantile of clean scores with numpy's
 default linear interpolation, and a unit is flagged when its score is strictly above it. On the
@@ -104,57 +108,43 @@ def trajectory_indices(data: TransitionDataset) -> tuple[np.ndarray, list[np.nda
 
 
 # ----------------------------------------------------------------------------- metrics
-def _average_ranks(x: np.ndarray) -> np.ndarray:
-    """1-based ranks of ``x``; tied values share the mean of the ranks they span."""
-    order = np.argsort(x, kind="mergesort")
-    _, inverse, counts = np.unique(x[order], return_inverse=True, return_counts=True)
-    ends = np.cumsum(counts)  # rank of the last member of each tie group
-    mid = ends - (counts - 1) / 2.0
-    ranks = np.empty(x.shape[0], dtype=np.float64)
-    ranks[order] = mid[inverse]
-    return ranks
-
-
-def roc_auc(scores: Any, positive: Any) -> float:
-    """ROC-AUC of ``scores`` (higher = more likely positive) for the bool labels ``positive``:
-    the Mann–Whitney U statistic over n₊·n₋, ties counting ½ (mid-ranks)."""
+def _scores_and_labels(what: str, scores: Any, positive: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Flat float64 scores and bool labels, checked: equal length, finite, both classes."""
     s = to_numpy(scores).astype(np.float64).ravel()
     y = to_numpy(positive).astype(bool).ravel()
     if s.shape != y.shape:
-        raise ValueError(f"roc_auc: {s.shape[0]} scores but {y.shape[0]} labels")
+        raise ValueError(f"{what}: {s.shape[0]} scores but {y.shape[0]} labels")
     if not np.isfinite(s).all():
-        raise ValueError("roc_auc: scores contain NaN or inf")
+        raise ValueError(f"{what}: scores contain NaN or inf")
     n_pos = int(y.sum())
     n_neg = int(y.size - n_pos)
     if n_pos == 0 or n_neg == 0:
         raise ValueError(
-            f"roc_auc needs both classes, got {n_pos} positive and {n_neg} negative units"
+            f"{what} needs both classes, got {n_pos} positive and {n_neg} negative units"
         )
-    ranks = _average_ranks(s)
-    u = ranks[y].sum() - n_pos * (n_pos + 1) / 2.0
-    return float(u / (n_pos * n_neg))
+    return s, y
+
+
+def roc_auc(scores: Any, positive: Any) -> float:
+    """ROC-AUC of ``scores`` (higher = more likely positive) for the bool labels ``positive``
+    (:func:`sklearn.metrics.roc_auc_score`): the Mann–Whitney U statistic over n₊·n₋, ties
+    counting ½. A ValueError when only one class is present (scikit-learn would return nan)."""
+    from sklearn.metrics import roc_auc_score
+
+    s, y = _scores_and_labels("roc_auc", scores, positive)
+    return float(roc_auc_score(y, s))
 
 
 def roc_curve(scores: Any, positive: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(FPR, TPR, thresholds) of the rule "flag when score ≥ threshold", one point per distinct
-    score (descending) after the (0, 0) point at threshold +inf."""
-    s = to_numpy(scores).astype(np.float64).ravel()
-    y = to_numpy(positive).astype(bool).ravel()
-    if s.shape != y.shape:
-        raise ValueError(f"roc_curve: {s.shape[0]} scores but {y.shape[0]} labels")
-    n_pos, n_neg = int(y.sum()), int((~y).sum())
-    if n_pos == 0 or n_neg == 0:
-        raise ValueError(
-            f"roc_curve needs both classes, got {n_pos} positive and {n_neg} negative units"
-        )
-    order = np.argsort(-s, kind="mergesort")
-    s, y = s[order], y[order]
-    last = np.r_[np.nonzero(np.diff(s))[0], s.size - 1]  # last index of each distinct score
-    tp = np.cumsum(y)[last]
-    fp = (last + 1) - tp
-    fpr = np.r_[0.0, fp / n_neg]
-    tpr = np.r_[0.0, tp / n_pos]
-    return fpr, tpr, np.r_[np.inf, s[last]]
+    score (descending) after the (0, 0) point at threshold +inf
+    (:func:`sklearn.metrics.roc_curve` keeping every point). A ValueError when only one class
+    is present."""
+    from sklearn import metrics
+
+    s, y = _scores_and_labels("roc_curve", scores, positive)
+    fpr, tpr, thresholds = metrics.roc_curve(y, s, drop_intermediate=False)  # every point
+    return fpr, tpr, thresholds
 
 
 def calibrate_threshold(clean_scores: Any, target_fpr: float) -> float:
@@ -169,8 +159,8 @@ def calibrate_threshold(clean_scores: Any, target_fpr: float) -> float:
     return float(np.quantile(s, 1.0 - target_fpr))
 
 
-def _ratio(num: int, den: int) -> float | None:
-    return float(num / den) if den > 0 else None
+def _or_none(x: float) -> float | None:
+    return None if math.isnan(x) else float(x)
 
 
 def evaluate_detection(
@@ -223,16 +213,20 @@ def evaluate_detection(
     out: dict[str, Any] = {"n": int(y.size), "n_poisoned": n_pos, "n_clean": n_neg}
     out["threshold"] = None if threshold is None else float(threshold)
     if is_clean is not None:
+        from sklearn import metrics
+
         flagged = ~is_clean
-        tp = int((flagged & y).sum())
-        fp = int((flagged & ~y).sum())
-        fn = n_pos - tp
-        tn = n_neg - fp
+        cm = metrics.confusion_matrix(y, flagged, labels=[False, True])
+        tn, fp, fn, tp = (int(c) for c in cm.ravel())
         out.update(tp=tp, fp=fp, tn=tn, fn=fn, n_flagged=tp + fp)
-        out["tpr"] = _ratio(tp, n_pos)
-        out["fpr"] = _ratio(fp, n_neg)
-        out["precision"] = _ratio(tp, tp + fp)
-        out["f1"] = _ratio(2 * tp, 2 * tp + fp + fn)
+        # undefined ratios (no positives, nothing flagged) come back nan, reported as None
+        precision, recall, f1, _ = metrics.precision_recall_fscore_support(
+            y, flagged, average="binary", zero_division=np.nan
+        )
+        out["tpr"] = _or_none(recall)
+        out["fpr"] = fp / n_neg if n_neg else None  # scikit-learn has no FPR outside roc_curve
+        out["precision"] = _or_none(precision)
+        out["f1"] = _or_none(f1)
         out["accuracy"] = float((tp + tn) / y.size)
     else:
         for k in ("tp", "fp", "tn", "fn", "n_flagged", "tpr", "fpr", "precision", "f1", "accuracy"):

@@ -12,7 +12,9 @@ Re-running skips finished stages (and shares them between experiments that agree
 an α sweep reuses D, D_all and Stage 1); a stopped run resumes at the stage it was in (Stage 1
 inside its iterations; Ctrl-C raises :class:`StageInterrupted`, which names that stage); a stage
 directory is never overwritten by a different config (a ``config.json`` that does not match is an
-error). Concurrent trials wait on a per-stage lock.
+error). Concurrent trials wait on a per-stage lock (:class:`filelock.FileLock`) while another
+runs that stage, for up to :data:`STAGE_LOCK_TIMEOUT_S`, then :class:`StageLocked` names the
+lock file.
 Every evaluated row goes to the results store (``ROOT/results.sqlite``). Besides returns and
 the paper's deviations, the rows of data-poisoning methods carry the poisoned buffer's stealth
 where a defender looks (:data:`STEALTH_COLUMNS`, from :func:`swaap.defenses.stealth_report`
@@ -23,12 +25,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from filelock import FileLock, Timeout
 
 from swaap.runner.config import ALPHA_METHODS, ExperimentConfig, config_hash
 from swaap.runner.store import ResultStore
@@ -68,6 +71,15 @@ class StageConflict(RuntimeError):
 
 class StageCorrupted(RuntimeError):
     """A finished stage's record or artifact no longer matches what the stage wrote."""
+
+
+class StageLocked(RuntimeError):
+    """Another process held a stage's lock (it runs that stage) past the wait allowed."""
+
+
+STAGE_LOCK_TIMEOUT_S = 24 * 3600.0
+"""How long a trial waits for the lock of a stage that another process is running (a shared
+Stage 1 of a sweep can take hours) before :class:`StageLocked`."""
 
 
 class StageInterrupted(KeyboardInterrupt):
@@ -117,14 +129,24 @@ def _verify(d: Path, name: str, record: dict[str, Any], redo: str) -> None:
 
 
 @contextlib.contextmanager
-def _lock(path: Path):
+def _lock(path: Path, timeout: float | None = None):
+    """Hold the exclusive lock file ``path``, waiting up to ``timeout`` seconds (default
+    :data:`STAGE_LOCK_TIMEOUT_S`) for another process to release it; then :class:`StageLocked`,
+    one line naming the file. The OS drops the lock of a process that dies."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+    timeout = STAGE_LOCK_TIMEOUT_S if timeout is None else timeout
+    lock = FileLock(path, timeout=timeout)
+    try:
+        lock.acquire()
+    except Timeout:
+        raise StageLocked(
+            f"{path} is still held by another swaap process after {timeout:g} s (it runs that "
+            "stage); re-run this command once it finishes: finished stages are skipped"
+        ) from None
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def _stage(
