@@ -33,7 +33,8 @@ from typing import TYPE_CHECKING, Any
 
 from filelock import FileLock, Timeout
 
-from swaap.runner.config import ALPHA_METHODS, ExperimentConfig, config_hash
+from swaap.attacks.base import ATTACKS, METHODS, AttackSettings
+from swaap.runner.config import ExperimentConfig, config_hash
 from swaap.runner.store import ResultStore
 from swaap.utils.io import atomic_write_json, git_revision, runtime_info, sha256_file
 
@@ -266,11 +267,22 @@ def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
     return r
 
 
+def attack_settings(cfg: ExperimentConfig, alpha: float | None) -> AttackSettings:
+    """What this experiment's attacks read at α (None: the Stage-2 config's): r_p, α and the
+    seeds shifted by the experiment seed."""
+    s2 = dataclasses.replace(
+        cfg.stage2, poison_ratio=cfg.poison_ratio, seed=cfg.stage2.seed + cfg.seed,
+        stealth_weight=cfg.stage2.stealth_weight if alpha is None else alpha,
+    )  # fmt: skip
+    pgd = dataclasses.replace(cfg.pgd, poison_ratio=cfg.poison_ratio, seed=cfg.pgd.seed + cfg.seed)
+    return AttackSettings(stage2=s2, pgd=pgd, noise_scale=cfg.noise_scale)
+
+
 def method_rows(cfg: ExperimentConfig) -> list[tuple[str, float | None]]:
     """(method, α) of every row the config evaluates, in table order."""
     rows: list[tuple[str, float | None]] = []
     for m in cfg.methods:
-        if m in ALPHA_METHODS:
+        if METHODS[m].uses_alpha:
             rows += [(m, a) for a in cfg.alphas]
         else:
             rows.append((m, None))
@@ -286,10 +298,7 @@ def run_experiment(
 ) -> list[dict[str, Any]]:
     """Run (or resume) one experiment under ``root`` on ``device``; returns its result rows (also
     stored). Each row's ``runtime`` says which torch, thread count and device produced it."""
-    from swaap.attacks import dmp_data, poison, swaap_random, swaap_random_direct
-    from swaap.attacks.pgd import PGDConfig, pgd_poison
     from swaap.attacks.stage1 import run_stage1
-    from swaap.attacks.stage2 import Stage2Config
     from swaap.data.collect import collect_dataset
     from swaap.data.dataset import TransitionDataset
     from swaap.defenses import stealth_report
@@ -371,7 +380,7 @@ def run_experiment(
     data_key = data_dir.name
 
     # ---- stage 1
-    need_target = any(m in cfg.methods for m in ("swaap", "dmp", "dmp-data"))
+    need_target = any(METHODS[m].needs_target for m in cfg.methods)
     target = None
     s1_spec = {**base, **keys["stage1"]}
     if need_target:
@@ -400,28 +409,13 @@ def run_experiment(
     for method, alpha in method_rows(cfg):
         label = method if alpha is None else f"{method}-a{alpha:g}"
         upstream = {"data": data_key}
-        if method in ("swaap", "dmp", "dmp-data"):
+        if METHODS[method].needs_target:
             upstream["stage1"] = s1_key
         poison_spec: dict[str, Any] = {**base, **upstream, "method": method}
-        if method in ALPHA_METHODS:  # swaap, swaap-random: Stage 2 at this α
-            s2 = dataclasses.replace(
-                cfg.stage2, stealth_weight=alpha, poison_ratio=cfg.poison_ratio,
-                seed=cfg.stage2.seed + cfg.seed,
-            )  # fmt: skip
-            poison_spec["stage2"] = dataclasses.asdict(s2)
-            if method == "swaap-random":
-                poison_spec["noise_scale"] = cfg.noise_scale
-        elif method in ("swaap-random-direct", "dmp-data"):
-            poison_spec.update(
-                poison_ratio=cfg.poison_ratio, noise_scale=cfg.noise_scale,
-                selection=cfg.stage2.selection, seed=cfg.stage2.seed + cfg.seed,
-            )  # fmt: skip
-        elif method == "pgd":
-            poison_spec["pgd"] = dataclasses.asdict(
-                dataclasses.replace(
-                    cfg.pgd, poison_ratio=cfg.poison_ratio, seed=cfg.pgd.seed + cfg.seed
-                )
-            )
+        attack = ATTACKS.get(method)
+        if attack is not None:
+            settings = attack_settings(cfg, alpha)
+            poison_spec.update(attack.key(settings))
 
         deployed = None
         row: dict[str, Any] = {
@@ -440,28 +434,11 @@ def run_experiment(
             row["delta_d"] = None
         else:
 
-            def do_poison(d: Path, method=method, poison_spec=poison_spec) -> dict[str, Any]:
-                if method == "swaap":
-                    s2 = Stage2Config(**poison_spec["stage2"]).validate()
-                    res = poison(victim, target, D, D_all, s2, progress=progress)
-                elif method == "swaap-random":
-                    s2 = Stage2Config(**poison_spec["stage2"]).validate()
-                    res = swaap_random(
-                        victim, D, D_all, s2, noise_scale=poison_spec["noise_scale"],
-                        progress=progress,
-                    )  # fmt: skip
-                elif method == "swaap-random-direct":
-                    res = swaap_random_direct(
-                        victim, D, cfg.poison_ratio, cfg.noise_scale, cfg.stage2.selection,
-                        poison_spec["seed"],
-                    )  # fmt: skip
-                elif method == "dmp-data":
-                    res = dmp_data(
-                        victim, target, D, cfg.poison_ratio, cfg.stage2.selection,
-                        poison_spec["seed"],
-                    )  # fmt: skip
-                else:
-                    res = pgd_poison(victim, D, PGDConfig(**poison_spec["pgd"]).validate())
+            def do_poison(d: Path, attack=attack, settings=settings) -> dict[str, Any]:
+                attack.check(settings, target, D_all)
+                res = attack.poison(
+                    victim, D, settings, target=target, data_all=D_all, progress=progress
+                )
                 res.data.save(d / "poisoned.pt", overwrite=True)
                 summary = {
                     "budget": res.budget,
