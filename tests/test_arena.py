@@ -79,7 +79,7 @@ def test_cli_defend(setup, tmp_path, capsys):
     argv = [
         "defend", "--victim", str(tmp_path / "v.pt"), "--clean", str(tmp_path / "D.pt"),
         "--calibration", str(tmp_path / "Dall.pt"), "--poisoned", f"pgd={tmp_path / 'pgd.pt'}",
-        "--epochs", "1", "--no-pca", "--out", str(tmp_path / "out"),
+        "--finetune-epochs", "1", "--no-pca", "--out", str(tmp_path / "out"),
     ]  # fmt: skip
     assert main(argv) == 0
     assert "## CUSUM" in capsys.readouterr().out

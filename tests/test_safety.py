@@ -102,7 +102,7 @@ def test_defend_refuses_a_traversing_buffer_name(walker, tmp_path, capsys):
     argv = [
         "defend", "--victim", str(d / "victim.pt"), "--clean", str(d / "D.pt"),
         "--calibration", str(d / "D.pt"), "--poisoned", f"../../../x={d / 'poison-run'}",
-        "--epochs", "1", "--out", str(out),
+        "--finetune-epochs", "1", "--out", str(out),
     ]  # fmt: skip
     assert main(argv) == 2
     assert "--poisoned NAME" in _err(capsys)
@@ -175,7 +175,7 @@ def test_poison_and_defend_refuse_data_of_another_task(walker, tmp_path, capsys)
     argv = [
         "defend", "--victim", str(d / "relabelled.pt"), "--clean", str(d / "D.pt"),
         "--calibration", str(d / "D.pt"), "--poisoned", f"p={d / 'poison-run'}",
-        "--epochs", "1", "--no-pca", "--out", str(tmp_path / "def"),
+        "--finetune-epochs", "1", "--no-pca", "--out", str(tmp_path / "def"),
     ]  # fmt: skip
     assert main(argv) == 2
     assert "recorded in task 'walker-walk'" in _err(capsys)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from swaap.utils.cliargs import parse_set  # re-exported: swaap.cli.parse_set
 
 
 def _add_pretrain(sub: argparse._SubParsersAction) -> None:
@@ -44,40 +45,6 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
         help="override a TDMPC2Config field, e.g. --set num_samples=256 (repeatable)",
     )
     p.set_defaults(func=cmd_pretrain)
-
-
-def parse_set(items: list[str], cls: type) -> dict:
-    """``--set FIELD=VALUE`` items for the dataclass ``cls``: the value is read as JSON (numbers,
-    true/false, null, lists) or else kept as a string, then checked against the field's type (a
-    ConfigError such as ``--set num_elites: expected an integer, got 'abc'``); an unknown field
-    is an error."""
-    import typing
-
-    from swaap.runner.config import ConfigError, _check_type
-
-    fields = {f.name for f in dataclasses.fields(cls)}
-    hints = typing.get_type_hints(cls)
-    out = {}
-    for item in items:
-        name, sep, raw = item.partition("=")
-        if not sep:
-            raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
-        if name not in fields:
-            raise SystemExit(
-                f"error: --set {name}: unknown {cls.__name__} field; known: {sorted(fields)}"
-            )
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        try:
-            out[name] = _check_type(f"--set {name}", value, hints[name])
-        except ConfigError as first:
-            try:  # a string field given text that JSON reads otherwise (model_size=5) keeps it
-                out[name] = _check_type(f"--set {name}", raw, hints[name])
-            except ConfigError:
-                raise first from None
-    return out
 
 
 def _parse_overrides(items: list[str]) -> dict:

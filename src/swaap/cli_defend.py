@@ -32,26 +32,24 @@ def add_defend(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target", default=None, help="ψ̂ (checkpoint or stage1 run dir)")
     p.add_argument("--task", default=None, help="default: the checkpoint's task")
     p.add_argument("--out", required=True, help="report folder")
-    p.add_argument("--fpr", type=float, default=0.05, help="target false-positive rate")
-    p.add_argument("--c-kappa", type=float, default=0.5, help="CUSUM κ = c_κ·MAD")
-    p.add_argument("--trim-beta", type=float, default=0.2, help="TRIM β in (0, 1)")
     p.add_argument(
         "--finetune-preset",
         default="paper",
-        help="the victim's fine-tuning preset (tiny, cpu, paper), under --epochs/--lr/--horizon",
+        help="the victim's fine-tuning preset (tiny, cpu, paper), under --finetune-epochs / "
+        "--finetune-lr / --finetune-horizon",
     )
-    p.add_argument("--epochs", type=int, default=None, help="fine-tuning epochs (paper: 100)")
-    p.add_argument("--lr", type=float, default=None, help="fine-tuning learning rate (paper: 1e-4)")
-    p.add_argument(
-        "--horizon", type=int, default=None, help="fine-tuning loss horizon (1: the paper's)"
-    )
-    p.add_argument("--eval-episodes", type=int, default=0, help="MPC episodes per fine-tune")
-    p.add_argument("--eval-samples", type=int, default=None, help="MPPI samples of evaluations")
-    p.add_argument(
-        "--monitor-window", type=int, default=50, help="test-time monitor window (steps)"
-    )
-    p.add_argument("--no-pca", action="store_true", help="skip the PCA figures")
-    p.add_argument("--seed", type=int, default=0, help="fine-tuning seed")
+    from swaap.defenses.arena import ArenaConfig
+    from swaap.utils.cliargs import add_alias, add_config_flags, add_set_flag
+
+    add_config_flags(p.add_argument_group("the arena (ArenaConfig)"), ArenaConfig)
+    add_set_flag(p, ArenaConfig, "trim_beta=0.3")
+    for old, field in (
+        ("--fpr", "target_fpr"),
+        ("--epochs", "finetune_epochs"),
+        ("--lr", "finetune_lr"),
+        ("--horizon", "finetune_horizon"),
+    ):
+        add_alias(p, old, field, int if field in ("finetune_epochs", "finetune_horizon") else float)
     p.add_argument(
         "--overwrite", action="store_true", help="replace an existing output instead of refusing"
     )
@@ -71,22 +69,11 @@ def cmd_defend(args: argparse.Namespace) -> int:
     from swaap.data.dataset import TransitionDataset
     from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
     from swaap.finetune import finetune_config
+    from swaap.utils.cliargs import overrides
     from swaap.utils.io import atomic_write_json, check_writable, git_revision, safe_name
     from swaap.worldmodels.registry import load_world_model
 
-    cfg = ArenaConfig(
-        target_fpr=args.fpr,
-        c_kappa=args.c_kappa,
-        trim_beta=args.trim_beta,
-        finetune_epochs=args.epochs,
-        finetune_lr=args.lr,
-        finetune_horizon=args.horizon,
-        eval_episodes=args.eval_episodes,
-        eval_samples=args.eval_samples,
-        monitor_window=args.monitor_window,
-        pca=not args.no_pca,
-        seed=args.seed,
-    ).validate()
+    cfg = ArenaConfig(**overrides(args, ArenaConfig)).validate()
     ft_cfg = cfg.finetune_config(finetune_config(args.finetune_preset))
     buffers: dict[str, Path] = {}
     for item in args.poisoned:
@@ -100,7 +87,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
     check_writable(args.out, "--out", directory=True)
     target_path = target_checkpoint(args.target) if args.target else None
     victim, info = _load_victim(args.victim, args.device)
-    task = _task(args, info) if args.eval_episodes else (args.task or info.get("task"))
+    task = _task(args, info) if cfg.eval_episodes else (args.task or info.get("task"))
     clean = TransitionDataset.load(args.clean)
     calibration = TransitionDataset.load(args.calibration)
     poisoned = {k: TransitionDataset.load(v) for k, v in buffers.items()}
@@ -120,7 +107,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
             "finetune_config": dataclasses.asdict(ft_cfg),
             "victim_sha256": info["sha256"],
             "git_revision": git_revision(),
-            "seed": args.seed,
+            "seed": cfg.seed,
         },
         out / "config.json",
     )

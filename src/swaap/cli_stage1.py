@@ -49,11 +49,10 @@ def add_stage1(sub: argparse._SubParsersAction) -> None:
 
 def cmd_stage1(args: argparse.Namespace) -> int:
     from swaap.attacks.stage1 import Stage1Config, run_stage1, stage1_config
-    from swaap.cli import parse_set
     from swaap.cli_stage2 import _load_victim, _task
-    from swaap.utils.cliargs import config_overrides
+    from swaap.utils.cliargs import overrides as given
 
-    overrides = parse_set(args.set, Stage1Config) | config_overrides(args, Stage1Config)
+    overrides = given(args, Stage1Config)
     try:
         cfg = stage1_config(args.preset, **overrides)
     except ValueError as e:

@@ -158,17 +158,11 @@ def add_finetune(sub: argparse._SubParsersAction) -> None:
         help="a dataset written by swaap collect / poison, or a `swaap poison` output directory",
     )
     p.add_argument("--out", required=True, help="the fine-tuned checkpoint")
-    p.add_argument("--epochs", type=int, default=100, help="fine-tuning epochs")
-    p.add_argument("--lr", type=float, default=1e-4, help="fine-tuning learning rate")
-    p.add_argument("--batch-size", type=int, default=256, help="transitions per update")
-    p.add_argument(
-        "--horizon",
-        type=int,
-        default=1,
-        help="latent rollout length of the loss (1: the paper's one-step loss; >1: TD-MPC2's "
-        "multi-step consistency loss)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    from swaap.finetune import FinetuneConfig
+    from swaap.utils.cliargs import add_config_flags, add_set_flag
+
+    add_config_flags(p.add_argument_group("the fine-tune (FinetuneConfig)"), FinetuneConfig)
+    add_set_flag(p, FinetuneConfig, "grad_clip_norm=10")
     p.add_argument(
         "--overwrite", action="store_true", help="replace an existing output instead of refusing"
     )
@@ -185,13 +179,12 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     if Path(args.out).exists() and not args.overwrite:
         raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
     check_writable(args.out, "--out")
-    cfg = FinetuneConfig(
-        epochs=args.epochs,
-        lr=args.lr,
-        batch_size=args.batch_size,
-        horizon=args.horizon,
-        seed=args.seed,
-    ).validate()
+    from swaap.finetune import resolve_for_victim
+    from swaap.utils.cliargs import overrides
+
+    given = overrides(args, FinetuneConfig)
+    cfg = FinetuneConfig(**given).validate()
+    cfg = resolve_for_victim(cfg, args.victim, explicit=set(given) - {"from_victim"})
     data = TransitionDataset.load(dataset_path(args.data, "--data"))
     model, info = _load_victim(args.victim, args.device)
     check_victim_data(data, model, info, None, f"--data {args.data}")

@@ -17,6 +17,7 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import json
 import sys
 import textwrap
 import types
@@ -135,19 +136,20 @@ def add_alias(
     field: str,
     type: Any = None,
     prefix: str = "",
-    action: str | None = None,
+    const: Any = None,
 ) -> None:
-    """A hidden old flag ``old`` that sets ``field`` (with a deprecation note when used)."""
+    """A hidden old flag ``old`` that sets ``field`` (to its value, or to ``const`` for a
+    switch such as ``--no-pca``), with a one-line deprecation note when used."""
     new = flag_name(field, prefix)
     dest = _dest(field, prefix)
 
     class Deprecated(argparse.Action):
         def __call__(self, p, namespace, values, option_string=None):
             print(f"note: {old} is now {new}", file=sys.stderr)
-            setattr(namespace, dest, True if action == "store_true" else values)
+            setattr(namespace, dest, const if const is not None else values)
 
     kw: dict[str, Any] = {"dest": dest, "default": argparse.SUPPRESS, "help": argparse.SUPPRESS}
-    if action == "store_true":
+    if const is not None:
         kw["nargs"] = 0
     else:
         kw["type"] = type
@@ -162,3 +164,51 @@ def config_overrides(args: argparse.Namespace, cls: type, prefix: str = "") -> d
         if hasattr(args, dest):
             out[f.name] = getattr(args, dest)
     return out
+
+
+def parse_set(items: list[str], cls: type) -> dict:
+    """``--set FIELD=VALUE`` items for the dataclass ``cls``: the value is read as JSON (numbers,
+    true/false, null, lists) or else kept as a string, then checked against the field's type (a
+    ConfigError such as ``--set num_elites: expected an integer, got 'abc'``); an unknown field
+    is an error."""
+    from swaap.runner.config import ConfigError, _check_type
+
+    fields = {f.name for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    out = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
+        if name not in fields:
+            raise SystemExit(
+                f"error: --set {name}: unknown {cls.__name__} field; known: {sorted(fields)}"
+            )
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        try:
+            out[name] = _check_type(f"--set {name}", value, hints[name])
+        except ConfigError as first:
+            try:  # a string field given text that JSON reads otherwise (model_size=5) keeps it
+                out[name] = _check_type(f"--set {name}", raw, hints[name])
+            except ConfigError:
+                raise first from None
+    return out
+
+
+def add_set_flag(parser: argparse.ArgumentParser, cls: type, example: str) -> None:
+    """``--set FIELD=VALUE`` (repeatable) for any field of ``cls``, e.g. ``example``."""
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help=f"override any {cls.__name__} field, e.g. --set {example} (repeatable; JSON values)",
+    )
+
+
+def overrides(args: argparse.Namespace, cls: type, prefix: str = "") -> dict[str, Any]:
+    """``--set`` items, then the generated flags (which win), for ``cls``."""
+    return parse_set(getattr(args, "set", []) or [], cls) | config_overrides(args, cls, prefix)
