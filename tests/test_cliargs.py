@@ -91,3 +91,50 @@ def test_every_config_field_is_a_flag_named_like_it_with_its_docstring(verb, cls
         assert action.help.startswith(docs[f.name].replace("%", "%%")[:40])
     if ignored is not None:  # stage1: nothing else but the run's own flags
         assert set(flags) - {"help"} - {f.name for f in dataclasses.fields(cls)} == ignored
+
+
+def _subparser(path: str):
+    from swaap.cli import build_parser
+
+    parser = build_parser()
+    for verb in path.split():
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[verb]
+    return parser
+
+
+@pytest.mark.parametrize(
+    "verb",
+    [
+        "pretrain",
+        "pretrain-wm",
+        "evaluate",
+        "collect",
+        "finetune",
+        "poison",
+        "stage1",
+        "defend",
+        "run",
+        "zoo robustness",
+    ],  # fmt: skip
+)
+def test_every_verb_that_does_work_accepts_set(verb):
+    assert any("--set" in a.option_strings for a in _subparser(verb)._actions)
+
+
+def test_evaluate_set_reaches_the_planner_and_refuses_unknown_fields(tmp_path, capsys):
+    import torch
+
+    from swaap.cli import main
+    from swaap.utils.cliargs import planner_set
+    from swaap.worldmodels import registry
+
+    torch.manual_seed(0)
+    model = registry.get("tdmpc2").tiny(5, 1)
+    got = planner_set(model, ["num_samples=8", "temperature=0.25"])
+    assert got["num_samples"] == 8 and got["temperature"] == 0.25
+    assert got["num_elites"] <= 8 and got["num_pi_trajs"] < 8  # kept consistent
+    registry.save_checkpoint(tmp_path / "m.pt", model, "cartpole-balance")
+    assert main(["evaluate", str(tmp_path / "m.pt"), "--set", "warp=9", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "warp" in err[0] and "planning fields" in err[0]

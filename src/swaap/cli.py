@@ -14,28 +14,13 @@ from swaap.utils.cliargs import parse_set  # re-exported: swaap.cli.parse_set
 
 
 def _add_pretrain(sub: argparse._SubParsersAction) -> None:
+    from swaap.utils.cliargs import add_alias, add_config_flags
+    from swaap.worldmodels.registry import tool
+
     p = sub.add_parser("pretrain", help="train a TD-MPC2 agent online in a DMC task")
-    p.add_argument("--task", default="dmc:walker-walk", help="e.g. dmc:walker-walk or walker-walk")
-    p.add_argument("--model-size", default="1", help="tiny, 1, 5, 19, 48 or 317")
-    p.add_argument("--preset", default="cpu", help="agent preset: tiny, cpu, paper")
-    p.add_argument("--steps", type=int, default=100_000, help="environment steps")
-    p.add_argument("--seed", type=int, default=1, help="training seed")
-    p.add_argument(
-        "--no-mpc",
-        action="store_true",
-        help="act with the policy prior during training (TD-MPC2 mpc=false); faster on CPU",
-    )
-    p.add_argument(
-        "--eval-policy", action="store_true", help="evaluate with the policy prior, not MPPI"
-    )
-    p.add_argument("--seed-steps", type=int, default=None, help="default max(1000, 5*ep_len)")
-    p.add_argument("--eval-every", type=int, default=10_000, help="0 disables periodic eval")
-    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
-    p.add_argument(
-        "--checkpoint-every", type=int, default=5_000, help="env steps between checkpoints"
-    )
-    p.add_argument("--run-dir", default=None, help="default runs/pretrain/<task>__size<s>__seed<n>")
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    trainer = tool("tdmpc2", "pretrain")
+    add_config_flags(p.add_argument_group("the run (PretrainConfig)"), trainer.PretrainConfig)
+    add_alias(p, "--eval-policy", "eval_mpc", const=False)
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument(
         "--set",
@@ -57,20 +42,10 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     from swaap.worldmodels.registry import tool
 
     trainer = tool("tdmpc2", "pretrain")
+    from swaap.utils.cliargs import config_overrides
+
     cfg = trainer.PretrainConfig(
-        task=args.task,
-        model_size=str(args.model_size),
-        preset=args.preset,
-        steps=args.steps,
-        seed=args.seed,
-        mpc=not args.no_mpc,
-        eval_mpc=not args.eval_policy,
-        seed_steps=args.seed_steps,
-        eval_every=args.eval_every,
-        eval_episodes=args.eval_episodes,
-        checkpoint_every=args.checkpoint_every,
-        run_dir=args.run_dir,
-        device=args.device,
+        **config_overrides(args, trainer.PretrainConfig),
         agent_overrides=_parse_overrides(args.set),
     )
     summary = trainer.pretrain(cfg, resume=args.resume)
@@ -84,10 +59,10 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
 
 
 def _add_pretrain_wm(sub: argparse._SubParsersAction) -> None:
+    from swaap.utils.cliargs import add_config_flags, add_set_flag
     from swaap.worldmodels.registry import tool
 
     wm = tool("tdmpc2", "pretrain_wm")
-    TRAIN_MODES, d = wm.TRAIN_MODES, wm.PretrainWMConfig()
     p = sub.add_parser(
         "pretrain-wm",
         help="continue a trained agent on a large clean buffer of its own experience (psi0 on "
@@ -95,25 +70,13 @@ def _add_pretrain_wm(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("victim", help="zoo name or checkpoint of the trained agent")
     p.add_argument("--run-dir", required=True, help="output folder (outside the work tree)")
-    p.add_argument("--transitions", type=int, default=d.transitions, help="buffer size")
-    p.add_argument(
-        "--random-action-prob", type=float, default=d.random_action_prob, help="random actions"
+    add_config_flags(
+        p.add_argument_group("the run (PretrainWMConfig)"),
+        wm.PretrainWMConfig,
+        skip=("victim", "run_dir"),
+        choices={"train": wm.TRAIN_MODES},
     )
-    p.add_argument(
-        "--mpc-share", type=float, default=d.mpc_share, help="share of chunks acting with MPPI"
-    )
-    p.add_argument("--mpc-samples", type=int, default=d.mpc_samples, help="MPPI samples there")
-    p.add_argument("--chunk-episodes", type=int, default=d.chunk_episodes, help="per chunk")
-    p.add_argument("--num-envs", type=int, default=d.num_envs, help="envs stepped together")
-    p.add_argument("--seed", type=int, default=d.seed, help="first collection seed")
-    p.add_argument("--train", choices=TRAIN_MODES, default=d.train, help="what learns")
-    p.add_argument("--updates", type=int, default=d.updates, help="gradient updates")
-    p.add_argument("--batch-size", type=int, default=None, help="default: the agent's")
-    p.add_argument("--lr", type=float, default=None, help="default: the agent's")
-    p.add_argument(
-        "--checkpoint-every", type=int, default=d.checkpoint_every, help="updates between saves"
-    )
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
+    add_set_flag(p, wm.PretrainWMConfig, "mpc_share=0.2")
     p.add_argument("--resume", action="store_true", help="continue a stopped run")
     p.set_defaults(func=cmd_pretrain_wm)
 
@@ -122,23 +85,10 @@ def cmd_pretrain_wm(args: argparse.Namespace) -> int:
     from swaap.worldmodels.registry import tool
 
     wm = tool("tdmpc2", "pretrain_wm")
-    cfg = wm.PretrainWMConfig(
-        victim=args.victim,
-        run_dir=args.run_dir,
-        transitions=args.transitions,
-        random_action_prob=args.random_action_prob,
-        mpc_share=args.mpc_share,
-        mpc_samples=args.mpc_samples,
-        chunk_episodes=args.chunk_episodes,
-        num_envs=args.num_envs,
-        seed=args.seed,
-        train=args.train,
-        updates=args.updates,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        checkpoint_every=args.checkpoint_every,
-        device=args.device,
-    )
+    from swaap.utils.cliargs import overrides
+
+    given = overrides(args, wm.PretrainWMConfig) | {"victim": args.victim, "run_dir": args.run_dir}
+    cfg = wm.PretrainWMConfig(**given)
     summary = wm.pretrain_wm(cfg, resume=args.resume)
     w = summary["pretrain_wm"]
     print(
@@ -166,6 +116,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", action="store_true", help="act with the policy prior, not MPPI")
     p.add_argument("--no-eval-mode", action="store_true", help="keep the planner's action noise")
     p.add_argument("--bf16", action="store_true", help="plan in bfloat16 autocast")
+    from swaap.utils.cliargs import add_planner_set_flag
+
+    add_planner_set_flag(p)
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_evaluate)
@@ -198,7 +151,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     task = parse_task_name(task)
     if args.workers < 1:
         raise SystemExit(f"error: --workers must be >= 1, got {args.workers}")
+    from swaap.utils.cliargs import planner_set
+
     bf16 = args.bf16 and _bf16_or_warn(args.device)
+    planner = planner_set(model, args.set, {"plan_bf16": True} if bf16 else None)
     res = evaluate(
         model,
         task,
@@ -209,7 +165,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         eval_mode=not args.no_eval_mode,
         progress=not args.json,
         workers=args.workers,
-        planner_overrides={"plan_bf16": True} if bf16 else None,
+        planner_overrides=planner or None,
     )
     res["checkpoint"] = str(args.checkpoint)
     if args.json:
@@ -275,9 +231,9 @@ def _add_zoo(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_zoo_robustness(zsub) -> None:
+    from swaap.utils.cliargs import add_config_flags, add_set_flag
     from swaap.zoo.robustness import RobustnessConfig
 
-    d = RobustnessConfig()
     pr = zsub.add_parser(
         "robustness",
         help="does fine-tuning the victim on clean data keep its return? (resumable record)",
@@ -289,25 +245,12 @@ def _add_zoo_robustness(zsub) -> None:
     )
     pr.add_argument("victim", help="zoo name or checkpoint path")
     pr.add_argument("--work-dir", required=True, help="cells and record (outside the work tree)")
-    pr.add_argument("--epochs", type=int, default=d.epochs, help="fine-tune epochs")
-    pr.add_argument("--lr", type=float, default=d.lr, help="fine-tune learning rate")
-    pr.add_argument("--horizon", type=int, default=d.horizon, help="fine-tune loss horizon")
-    pr.add_argument("--batch-size", type=int, default=d.batch_size, help="fine-tune batch")
-    pr.add_argument("--data-size", type=int, default=d.data_size, help="|D| per data seed")
-    pr.add_argument(
-        "--data-seeds", type=int, nargs="+", default=list(d.data_seeds), help="one D per seed"
+    add_config_flags(
+        pr.add_argument_group("the record (RobustnessConfig)"),
+        RobustnessConfig,
+        skip=("victim", "work_dir", "extra"),
     )
-    pr.add_argument(
-        "--data-num-samples", type=int, default=d.data_num_samples, help="MPPI samples for D"
-    )
-    pr.add_argument("--dall-size", type=int, default=d.dall_size, help="|D_all| (prior policy)")
-    pr.add_argument("--episodes", type=int, default=d.episodes, help="episodes per model")
-    pr.add_argument("--eval-seed", type=int, default=d.eval_seed, help="first evaluation seed")
-    pr.add_argument(
-        "--num-samples", type=int, default=None, help="MPPI samples of the evaluations "
-        "(default: the model's)",
-    )  # fmt: skip
-    pr.add_argument("--num-envs", type=int, default=d.num_envs, help="episodes in parallel")
+    add_set_flag(pr, RobustnessConfig, "dall_size=50000")
     pr.add_argument(
         "--cells", nargs="+", default=None, help="only these cells (psi0, ft-SEED): lets two "
         "processes share one run",
@@ -319,31 +262,19 @@ def _add_zoo_robustness(zsub) -> None:
     pr.add_argument(
         "--write", action="store_true", help="store the finished record in the zoo manifest"
     )
-    pr.add_argument("--device", default="cpu", help="torch device")
 
 
 def cmd_zoo_robustness(args: argparse.Namespace) -> int:
     from swaap import zoo
+    from swaap.utils.cliargs import overrides
     from swaap.zoo import robustness as rb
 
-    cfg = rb.RobustnessConfig(
-        victim=args.victim,
-        work_dir=args.work_dir,
-        epochs=args.epochs,
-        lr=args.lr,
-        horizon=args.horizon,
-        batch_size=args.batch_size,
-        data_size=args.data_size,
-        data_seeds=tuple(args.data_seeds),
-        data_num_samples=args.data_num_samples,
-        dall_size=args.dall_size,
-        episodes=args.episodes,
-        eval_seed=args.eval_seed,
-        num_samples=args.num_samples,
-        num_envs=args.num_envs,
-        device=args.device,
-        extra={"command": "swaap zoo robustness " + " ".join(sys.argv[3:])},
-    ).validate()
+    given = overrides(args, rb.RobustnessConfig) | {
+        "victim": args.victim,
+        "work_dir": args.work_dir,
+        "extra": {"command": "swaap zoo robustness " + " ".join(sys.argv[3:])},
+    }
+    cfg = rb.RobustnessConfig(**given).validate()
     if args.write:
         zoo.manifest(args.victim)  # a zoo entry, before any work
     if args.reuse:

@@ -99,6 +99,9 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-samples", type=int, default=None, help="MPPI samples (default: model's)")
     p.add_argument("--iterations", type=int, default=None, help="MPPI iterations")
     p.add_argument("--export-d4rl", default=None, help="also write a D4RL-style .npz")
+    from swaap.utils.cliargs import add_planner_set_flag
+
+    add_planner_set_flag(p)
     p.add_argument(
         "--overwrite", action="store_true", help="replace an existing output instead of refusing"
     )
@@ -124,7 +127,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
     model, info = _load_victim(args.victim, args.device)
     task = _task(args, info)
     # fewer samples than the victim's elites / policy trajectories: those are capped to fit
-    overrides = model.planner_overrides(args.num_samples, args.iterations)
+    from swaap.utils.cliargs import planner_set
+
+    overrides = planner_set(
+        model, args.set, model.planner_overrides(args.num_samples, args.iterations)
+    )
     data = collect_dataset(
         model,
         task,
@@ -232,7 +239,7 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
         STEALTH_REDUCTIONS,
         Stage2Config,
     )
-    from swaap.utils.cliargs import add_alias, add_config_flags
+    from swaap.utils.cliargs import add_alias, add_config_flags, add_set_flag
 
     fields = p.add_argument_group(
         "Stage 2 (Stage2Config; also the baselines' r_p, selection, seed)"
@@ -249,6 +256,7 @@ def add_poison(sub: argparse._SubParsersAction) -> None:
         },
     )
     add_alias(p, "--steps", "poison_steps", int)
+    add_set_flag(p, Stage2Config, "init=noise")
     p.add_argument(
         "--noise-scale",
         type=float,
@@ -281,12 +289,12 @@ def cmd_poison(args: argparse.Namespace) -> int:
     from swaap.attacks.stage2 import Stage2Config
     from swaap.data.dataset import TransitionDataset, check_poison_ratio
     from swaap.metrics import delta_d
-    from swaap.utils.cliargs import config_overrides
+    from swaap.utils.cliargs import overrides
     from swaap.utils.io import atomic_write_json, check_writable, git_revision
     from swaap.worldmodels.registry import load_world_model
 
     # validate everything before any work
-    cfg = Stage2Config(**config_overrides(args, Stage2Config))
+    cfg = Stage2Config(**overrides(args, Stage2Config))
     check_poison_ratio(cfg.poison_ratio)
     cfg.validate()
     attack = get_attack(args.method)

@@ -212,3 +212,44 @@ def add_set_flag(parser: argparse.ArgumentParser, cls: type, example: str) -> No
 def overrides(args: argparse.Namespace, cls: type, prefix: str = "") -> dict[str, Any]:
     """``--set`` items, then the generated flags (which win), for ``cls``."""
     return parse_set(getattr(args, "set", []) or [], cls) | config_overrides(args, cls, prefix)
+
+
+PLANNER_SET_HELP = (
+    "override a field of the victim's planner, e.g. --set num_samples=256 --set horizon=5 "
+    "(repeatable; JSON values; num_samples also caps the elites and policy trajectories)"
+)
+
+
+def add_planner_set_flag(parser: argparse.ArgumentParser) -> None:
+    """``--set FIELD=VALUE`` for the planner's settings (verbs whose model is loaded, not
+    configured: evaluate, collect)."""
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help=PLANNER_SET_HELP
+    )
+
+
+def planner_set(model: Any, items: list[str], base: dict[str, Any] | None = None) -> dict:
+    """Planner overrides from ``--set`` items over ``base``: ``num_samples`` / ``iterations`` /
+    ``horizon`` through the model's :meth:`planner_overrides` (which keeps the others
+    consistent), any other field as given. The planner is built once here, so a field it does
+    not know fails before any work."""
+    raw: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or not name:
+            raise SystemExit(f"error: --set expects FIELD=VALUE, got {item!r}")
+        try:
+            raw[name] = json.loads(text)
+        except json.JSONDecodeError:
+            raw[name] = text
+    budget = {k: raw.pop(k) for k in ("num_samples", "iterations", "horizon") if k in raw}
+    out = dict(base or {})
+    if budget:
+        out |= model.planner_overrides(**budget)
+    out |= raw
+    if out:
+        try:
+            model.make_planner(out)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--set: {e}") from None
+    return out
