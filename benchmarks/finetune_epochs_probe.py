@@ -20,7 +20,6 @@ def main(argv: list[str] | None = None) -> None:
     from swaap.finetune import finetune, finetune_config
     from swaap.utils.io import runtime_info
     from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
     from swaap.zoo import resolve_checkpoint
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -45,7 +44,7 @@ def main(argv: list[str] | None = None) -> None:
             model, _ = finetune(victim, data, finetune_config("cpu", epochs=epochs))
             r = evaluate(
                 model, args.task, episodes=args.episodes, num_envs=args.episodes, seed=0,
-                planner_overrides=sample_overrides(victim.cfg, args.samples),
+                planner_overrides=victim.planner_overrides(args.samples),
             )  # fmt: skip
             row = {"epochs": epochs, "data": name, "samples": args.samples, "mean": r["mean"],
                    "returns": r["returns"]}  # fmt: skip

@@ -25,7 +25,6 @@ from swaap.evaluate import evaluate
 from swaap.metrics import mean_std_ci
 from swaap.utils.io import atomic_write_json, atomic_write_text, git_revision, sha256_file
 from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint, load_world_model
-from swaap.worldmodels.tdmpc2.planner import sample_overrides
 from swaap.zoo import resolve_checkpoint
 
 
@@ -43,7 +42,7 @@ def main(argv=None) -> int:
     vpath = resolve_checkpoint(args.victim)
     victim, info = load_checkpoint(vpath)
     task = info.get("task")
-    over = sample_overrides(victim.cfg, args.eval_samples) or None
+    over = victim.planner_overrides(args.eval_samples) or None
 
     def run_eval(model):
         r = evaluate(

@@ -66,7 +66,6 @@ def run(args: argparse.Namespace) -> None:
         load_world_model,
         save_checkpoint,
     )
-    from swaap.worldmodels.tdmpc2.planner import sample_overrides
     from swaap.zoo import resolve_checkpoint
 
     data_dir, out = Path(args.data_dir).expanduser(), Path(args.out).expanduser()
@@ -155,7 +154,7 @@ def run(args: argparse.Namespace) -> None:
                   f"(psi0 {dist0:.5f})", flush=True)  # fmt: skip
 
     # ---- eval cells (fine-tune seed = the first)
-    over = sample_overrides(victim.cfg, args.plan_samples) or None
+    over = victim.planner_overrides(args.plan_samples) or None
     for label in args.eval:
         seed = args.ft_seeds[0]
         cell = cells / f"eval-{label}-s{seed}.json"
