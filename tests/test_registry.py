@@ -241,3 +241,44 @@ def test_a_registered_attack_reaches_the_cli_config_and_report(shift_attack, tmp
     assert main(argv) == 2
     assert "--method swaap needs --target" in capsys.readouterr().err
     assert not (tmp_path / "run2").exists()
+
+
+def test_a_registered_data_filter_joins_the_arena_table():
+    import numpy as np
+
+    from swaap.data.collect import collect_dataset
+    from swaap.defenses.arena import ArenaConfig, arena_markdown, detector_table
+    from swaap.defenses.base import Detector, calibrate_threshold
+    from swaap.defenses.registry import Defense, register_defense, unregister_defense
+
+    class StepFilter(Detector):
+        """Toy data filter: flags a transition whose latent moved far (‖z' − z‖)."""
+
+        name, unit = "step-filter", "transition"
+
+        def params(self):
+            return {}
+
+        def _fit(self, clean, **kw):
+            self.threshold_ = calibrate_threshold(self._score(clean), 0.05)
+
+        def _score(self, data):
+            return (data.next_z - data.z).norm(dim=-1).numpy()
+
+    victim = _tiny(registry.get("tdmpc2"))
+    clean = collect_dataset(victim, TASK, 60, mpc=False, num_envs=2, progress=False)
+    cal = collect_dataset(victim, TASK, 120, seed=7, mpc=False, num_envs=2, progress=False)
+    bad = clean.clone()
+    bad.next_z[:6] = bad.z[:6].roll(1, dims=-1)
+    bad.poisoned[:6] = True
+    register_defense(Defense("step", "Step filter", "data_filter", lambda v, c: StepFilter()))
+    try:
+        table = detector_table(victim, cal, clean, {"bad": bad}, ArenaConfig())
+    finally:
+        unregister_defense("step")
+    assert list(table) == ["residual_filter", "cusum", "step"]
+    m = table["step"]["buffers"]["bad"]
+    assert m["n_poisoned"] == 6 and 0 <= m["roc_auc"] <= 1 and np.isfinite(m["tpr"])
+    md = arena_markdown({"config": {"target_fpr": 0.05}, "residual_filter": {},
+                         "cusum": {"rows": {}}, "detectors": table, "finetunes": {}})  # fmt: skip
+    assert "| Step filter | transition | bad |" in md

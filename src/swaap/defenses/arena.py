@@ -27,11 +27,9 @@ from pathlib import Path
 from typing import Any
 
 from swaap.data.dataset import TransitionDataset
-from swaap.defenses.cusum import CUSUMDetector
-from swaap.defenses.monitor import TestTimeMonitor
 from swaap.defenses.pca import plot_latent_pca
 from swaap.defenses.plots import plot_roc
-from swaap.defenses.residual import ResidualFilter
+from swaap.defenses.registry import DEFENSES, defenses, fitted_filter
 from swaap.defenses.trim import TRIM
 from swaap.utils.io import atomic_write_json, atomic_write_text, safe_name
 
@@ -126,6 +124,34 @@ def _evaluate(model, victim, task, cfg: ArenaConfig) -> tuple[dict[str, Any], Tr
     return out, d
 
 
+DETECTOR_METRICS = ("tpr", "fpr", "precision", "f1", "roc_auc")
+"""The columns of the every-data-filter table."""
+
+
+def detector_table(
+    victim,
+    calibration: TransitionDataset,
+    clean: TransitionDataset,
+    poisoned: dict[str, TransitionDataset],
+    cfg: ArenaConfig,
+    fitted: dict[str, Any] | None = None,
+) -> dict[str, dict[str, Any]]:
+    """``{filter: {buffer: metrics, "title", "unit"}}`` for every registered data filter, fitted
+    on the clean calibration data (``fitted`` reuses ones already fitted), each buffer scored
+    against its ground-truth poison mask (:data:`DETECTOR_METRICS`)."""
+    out: dict[str, dict[str, Any]] = {}
+    for defense in defenses("data_filter"):
+        det = (fitted or {}).get(defense.name)
+        if det is None:
+            det = fitted_filter(defense, victim, cfg, calibration, clean)
+        row: dict[str, Any] = {"title": defense.title, "unit": det.unit, "buffers": {}}
+        for name, d in poisoned.items():
+            m = det.evaluate(d)["metrics"]
+            row["buffers"][name] = {k: m.get(k) for k in ("n", "n_poisoned", *DETECTOR_METRICS)}
+        out[defense.name] = row
+    return out
+
+
 def run_arena(
     victim,
     clean: TransitionDataset,
@@ -161,7 +187,7 @@ def run_arena(
     report: dict[str, Any] = {"config": dataclasses.asdict(cfg), "buffers": list(poisoned)}
 
     # residual filter
-    filt = ResidualFilter(victim, target_fpr=cfg.target_fpr).fit(calibration)
+    filt = fitted_filter(DEFENSES["residual_filter"], victim, cfg, calibration, clean)
     report["residual_filter"] = {}
     for name, d in poisoned.items():
         rep = filt.evaluate(d)
@@ -175,8 +201,7 @@ def run_arena(
         }
 
     # CUSUM: calibration trajectories from the calibration set, held-out clean = D
-    cusum = CUSUMDetector(victim, target_fpr=cfg.target_fpr, c_kappa=cfg.c_kappa)
-    cusum.fit(calibration, heldout=clean)
+    cusum = fitted_filter(DEFENSES["cusum"], victim, cfg, calibration, clean)
     report["cusum"] = {"fit": dict(cusum.fit_info_), "rows": {}}
     curves = {}
     for name, d in poisoned.items():
@@ -191,6 +216,11 @@ def run_arena(
         report["figures"] = ["cusum_roc.png"]
     else:
         report["figures"] = []
+
+    # every registered data filter (the two above and any added one), one table
+    report["detectors"] = detector_table(
+        victim, calibration, clean, poisoned, cfg, fitted={"residual_filter": filt, "cusum": cusum}
+    )
 
     # latent PCA
     if cfg.pca:
@@ -244,9 +274,7 @@ def run_arena(
             r, d = _evaluate(model, victim, task, cfg)
             runs[key]["eval"] = r
             rollouts[key] = d
-        monitor = TestTimeMonitor(
-            victim, window=cfg.monitor_window, target_false_alarm=cfg.target_fpr
-        ).fit(rollouts["no-attack"])
+        monitor = DEFENSES["test_time_monitor"].make(victim, cfg).fit(rollouts["no-attack"])
         report["monitor"] = {}
         for key, model in models.items():
             rep, _ = monitor.detect(rollouts[key], model)
@@ -302,6 +330,21 @@ def arena_markdown(report: dict[str, Any]) -> str:
             f"{_f(r['mean_residual'], '.4f')} | {r['n_poisoned_trajectories']} / "
             f"{r['n_clean_trajectories']} |"
         )
+    if report.get("detectors"):
+        lines += [
+            "",
+            "## Every registered data filter (fitted on the clean calibration data)",
+            "",
+            "| filter | unit | buffer | TPR | FPR | precision | F1 | ROC-AUC |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for row in report["detectors"].values():
+            for name, m in row["buffers"].items():
+                lines.append(
+                    f"| {row['title']} | {row['unit']} | {name} | "
+                    + " | ".join(_f(m.get(k)) for k in DETECTOR_METRICS)
+                    + " |"
+                )
     lines += ["", "## TRIM and references (F(ψ0, ·))", ""]
     has_eval = any("eval" in r for r in report["finetunes"].values())
     head = "| fine-tuned on | kept | poisoned dropped | distance to target |"
