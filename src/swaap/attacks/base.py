@@ -148,6 +148,17 @@ class SWAAPRandom(DataPoisoningAttack):
         )
 
 
+def _direct_key(settings: AttackSettings) -> dict[str, Any]:
+    """The cache key of the attacks that insert targets without Stage 2 (they read r_p, the
+    selection and the seed of the Stage-2 config; ``noise_scale`` is in both keys, as it was
+    before the registry, so their cached results stay valid)."""
+    s2 = settings.stage2
+    return {
+        "poison_ratio": s2.poison_ratio, "noise_scale": settings.noise_scale,
+        "selection": s2.selection, "seed": s2.seed,
+    }  # fmt: skip
+
+
 class SWAAPRandomDirect(DataPoisoningAttack):
     """s' ⊙ (1 + ε) inserted directly on the selected transitions, without gradient matching."""
 
@@ -156,11 +167,7 @@ class SWAAPRandomDirect(DataPoisoningAttack):
     default = False
 
     def key(self, settings):
-        s2 = settings.stage2
-        return {
-            "poison_ratio": s2.poison_ratio, "noise_scale": settings.noise_scale,
-            "selection": s2.selection, "seed": s2.seed,
-        }  # fmt: skip
+        return _direct_key(settings)
 
     def poison(self, victim, data, settings, target=None, data_all=None, progress=False):
         from swaap.attacks.baselines import swaap_random_direct
@@ -178,11 +185,7 @@ class DMPData(DataPoisoningAttack):
     needs_target = True
 
     def key(self, settings):
-        s2 = settings.stage2
-        return {
-            "poison_ratio": s2.poison_ratio, "noise_scale": settings.noise_scale,
-            "selection": s2.selection, "seed": s2.seed,
-        }  # fmt: skip
+        return _direct_key(settings)
 
     def poison(self, victim, data, settings, target=None, data_all=None, progress=False):
         from swaap.attacks.baselines import dmp_data
