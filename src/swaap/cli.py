@@ -272,7 +272,7 @@ def cmd_zoo_robustness(args: argparse.Namespace) -> int:
     given = overrides(args, rb.RobustnessConfig) | {
         "victim": args.victim,
         "work_dir": args.work_dir,
-        "extra": {"command": "swaap zoo robustness " + " ".join(sys.argv[3:])},
+        "extra": {"command": "swaap " + " ".join(sys.argv[1:])},  # with the global flags
     }
     cfg = rb.RobustnessConfig(**given).validate()
     if args.write:
