@@ -266,3 +266,40 @@ def test_batched_state_roundtrip():
     other.set_state(state)
     np.testing.assert_array_equal(a, other.rand_act())
     np.testing.assert_array_equal(o, other.reset())
+
+
+def test_a_registered_suite_is_found_by_prefix_and_in_turn():
+    """A second suite (here a relabelled DMC task with its own episode length) is one
+    register_suite call: prefix and bare names resolve, BatchedEnv and collection follow its
+    episode length, and unknown prefixes list the registered ones."""
+    from swaap.envs import dmc
+    from swaap.envs.registry import Suite, episode_length, register_suite, unregister_suite
+
+    class Short(dmc.DMCEnv):
+        episode_length = 20
+
+        def __init__(self, name, seed=0):
+            super().__init__("cartpole-balance", seed=seed)
+            self.name = f"toy:{name}"
+
+    suite = Suite(
+        "toy", "a toy suite", lambda: ("short-pole",), lambda bare, seed: Short(bare, seed),
+        lambda bare: 20, bare_names=False,
+    )  # fmt: skip
+    register_suite(suite)
+    try:
+        assert parse_task_name("toy:short-pole") == "toy:short-pole"
+        assert parse_task_name("short-pole") == "toy:short-pole"  # bare: each suite in turn
+        assert parse_task_name("dmc:walker-walk") == "walker-walk"
+        assert episode_length("short-pole") == 20 and episode_length("walker-walk") == 500
+        env = BatchedEnv("toy:short-pole", 2, seed=3)
+        try:
+            assert env.episode_length == 20 and env.name == "toy:short-pole"
+        finally:
+            env.close()
+        with pytest.raises(ValueError, match="known prefixes: dmc:, toy:"):
+            parse_task_name("mw:push")
+        with pytest.raises(ValueError, match="short-pole"):
+            make_env("toy:long-pole")
+    finally:
+        unregister_suite("toy")

@@ -17,7 +17,7 @@ import torch
 from tqdm import tqdm
 
 from swaap.data.dataset import TransitionDataset
-from swaap.envs import BatchedEnv, parse_task_name
+from swaap.envs import BatchedEnv, episode_length, parse_task_name
 
 
 def _check_dims(model, env: BatchedEnv, task: str) -> None:
@@ -94,7 +94,7 @@ def rollout(
         planner = model.make_planner(planner_overrides) if mpc else None
         done_eps = 0
         bar = tqdm(
-            total=episodes * BatchedEnv.episode_length,
+            total=episodes * episode_length(task),
             desc=desc or f"rollout {task}",
             disable=not progress,
             leave=False,
@@ -258,7 +258,7 @@ def collect_dataset(
     for DMControl). ``victim`` (e.g. the checkpoint's sha256) goes into the metadata."""
     if transitions < 1:
         raise ValueError(f"transitions must be >= 1, got {transitions}")
-    ell = BatchedEnv.episode_length
+    ell = episode_length(task)
     episodes = -(-transitions // ell)
     res = rollout(
         model,

@@ -27,7 +27,6 @@ __all__ = [
     "DMC_TASKS",
     "DMCEnv",
     "BatchedEnv",
-    "make_env",
     "parse_task_name",
     "scale_action",
 ]
@@ -282,18 +281,14 @@ def _copy_plain(obj):
     return obj
 
 
-def make_env(name: str, seed: int = 0) -> DMCEnv:
-    """Makes one TD-MPC2-style DMC environment (``"walker-walk"`` or ``"dmc:walker-walk"``)."""
-    return DMCEnv(name, seed=seed)
-
-
 class BatchedEnv:
     """``num_envs`` copies of a task seeded ``seed, seed+1, ...``, stepped together in-process.
+    The task may be of any registered suite (:mod:`swaap.envs.registry`).
 
     All copies share the episode length, so they finish together.
     """
 
-    episode_length = EPISODE_LENGTH
+    episode_length = EPISODE_LENGTH  # DMC's; an instance has its task's
     action_repeat = ACTION_REPEAT
 
     def __init__(self, name: str, num_envs: int, seed: int = 0):
@@ -301,8 +296,11 @@ class BatchedEnv:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
         self.seed = int(seed)
-        self.envs = [DMCEnv(name, seed=self.seed + i) for i in range(self.num_envs)]
+        from swaap.envs.registry import make_env
+
+        self.envs = [make_env(name, seed=self.seed + i) for i in range(self.num_envs)]
         self.name = self.envs[0].name
+        self.episode_length = int(self.envs[0].episode_length)
         self.obs_dim = self.envs[0].obs_dim
         self.action_dim = self.envs[0].action_dim
 

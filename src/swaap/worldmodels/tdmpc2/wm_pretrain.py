@@ -126,11 +126,11 @@ def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: b
     collected and written, and its episodes added as they come (each chunk is read or made once).
     Returns (buffer, stats)."""
     from swaap.data.collect import rollout
-    from swaap.envs.dmc import BatchedEnv
+    from swaap.envs import episode_length
     from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
     from swaap.worldmodels.tdmpc2.planner import sample_overrides
 
-    ell = BatchedEnv.episode_length
+    ell = episode_length(task)
     episodes = -(-cfg.transitions // ell)
     n_chunks = -(-episodes // cfg.chunk_episodes)
     chunk_dir = run_dir / "buffer"
