@@ -58,13 +58,13 @@ def add_defend(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_defend(args: argparse.Namespace) -> int:
-    from swaap.cli_stage2 import (
-        _fresh_dir,
-        _load_victim,
-        _task,
+    from swaap.cli_common import (
         check_victim_data,
         dataset_path,
+        fresh_dir,
+        load_victim,
         target_checkpoint,
+        task_of,
     )
     from swaap.data.dataset import TransitionDataset
     from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
@@ -86,8 +86,8 @@ def cmd_defend(args: argparse.Namespace) -> int:
         buffers[name] = dataset_path(raw, f"--poisoned {name}")
     check_writable(args.out, "--out", directory=True)
     target_path = target_checkpoint(args.target) if args.target else None
-    victim, info = _load_victim(args.victim, args.device)
-    task = _task(args, info) if cfg.eval_episodes else (args.task or info.get("task"))
+    victim, info = load_victim(args.victim, args.device)
+    task = task_of(args, info) if cfg.eval_episodes else (args.task or info.get("task"))
     clean = TransitionDataset.load(args.clean)
     calibration = TransitionDataset.load(args.calibration)
     poisoned = {k: TransitionDataset.load(v) for k, v in buffers.items()}
@@ -98,7 +98,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
     ):
         check_victim_data(d, victim, info, task, what)
     target = load_world_model(target_path, device=args.device) if target_path else None
-    out = _fresh_dir(args.out, args.overwrite)
+    out = fresh_dir(args.out, args.overwrite)
     atomic_write_json(
         {
             "command": "swaap defend",

@@ -49,7 +49,7 @@ def add_stage1(sub: argparse._SubParsersAction) -> None:
 
 def cmd_stage1(args: argparse.Namespace) -> int:
     from swaap.attacks.stage1 import Stage1Config, run_stage1, stage1_config
-    from swaap.cli_stage2 import _load_victim, _task
+    from swaap.cli_common import load_victim, task_of
     from swaap.utils.cliargs import overrides as given
 
     overrides = given(args, Stage1Config)
@@ -60,8 +60,8 @@ def cmd_stage1(args: argparse.Namespace) -> int:
     from swaap.utils.io import check_writable
 
     check_writable(args.run_dir, "--run-dir", directory=True)
-    model, info = _load_victim(args.victim, args.device)
-    task = _task(args, info)
+    model, info = load_victim(args.victim, args.device)
+    task = task_of(args, info)
     summary = run_stage1(
         model,
         task,

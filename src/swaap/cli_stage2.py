@@ -7,76 +7,16 @@ import dataclasses
 import json
 from pathlib import Path
 
-
-def _load_victim(name_or_path: str, device: str):
-    from swaap.utils.io import sha256_file
-    from swaap.worldmodels.registry import load_checkpoint
-    from swaap.zoo import resolve_checkpoint
-
-    path = resolve_checkpoint(name_or_path)
-    model, info = load_checkpoint(path, device=device)
-    info["sha256"] = sha256_file(path)
-    return model, info
+from swaap.cli_common import (
+    check_victim_data,
+    dataset_path,
+    fresh_dir,
+    load_victim,
+    target_checkpoint,
+    task_of,
+)
 
 
-def _task(args, info) -> str:
-    from swaap.envs import parse_task_name
-
-    task = getattr(args, "task", None) or info.get("task")
-    if not task:
-        raise SystemExit("error: the checkpoint does not name its task; pass --task")
-    return parse_task_name(task)
-
-
-def target_checkpoint(raw: str) -> Path:
-    """The checkpoint of ``--target``: a file, or a finished `swaap stage1` run directory's
-    target.pt."""
-    path = Path(raw)
-    if path.is_dir():
-        path = path / "target.pt"
-        if not path.exists():
-            raise FileNotFoundError(
-                f"--target {raw} is a directory without target.pt; pass a checkpoint or a "
-                "finished `swaap stage1` run directory"
-            )
-    if not path.exists():
-        raise FileNotFoundError(f"--target {raw}: no such checkpoint")
-    return path
-
-
-def _fresh_dir(path: str, overwrite: bool) -> Path:
-    out = Path(path)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out} exists and is not empty; pass --overwrite or another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
-def dataset_path(raw: str, what: str) -> Path:
-    """The dataset file of a data argument: a dataset file (``.pt`` with its ``.pt.json``
-    manifest), or a `swaap poison` output directory (its ``poisoned.pt``)."""
-    path = Path(raw)
-    if path.is_dir():
-        if not (path / "poisoned.pt").exists():
-            raise FileNotFoundError(
-                f"{what}: {raw} is a directory without poisoned.pt; pass a dataset file (written "
-                "by swaap collect / poison) or a finished `swaap poison` output directory"
-            )
-        path = path / "poisoned.pt"
-    if not path.exists():
-        raise FileNotFoundError(f"{what}: {raw} is neither a dataset file nor a poison directory")
-    return path
-
-
-def check_victim_data(data, victim, info: dict, task: str | None, what: str) -> None:
-    """The checks where a victim meets data: dims (obs, latent, action), the task the data was
-    recorded in (another task is refused) and the checkpoint that collected it (another one
-    warns: see :meth:`~swaap.data.dataset.TransitionDataset.check_provenance`)."""
-    data.check_model(victim, what)
-    data.check_provenance(task or info.get("task"), info.get("sha256"), what)
-
-
-# ---------------------------------------------------------------------------------------- collect
 def add_collect(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "collect", help="roll out a victim (3%% random actions) into a transition dataset"
@@ -124,8 +64,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise ValueError(f"--num-samples must be >= 2, got {args.num_samples}")
     if args.iterations is not None and args.iterations < 1:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
-    model, info = _load_victim(args.victim, args.device)
-    task = _task(args, info)
+    model, info = load_victim(args.victim, args.device)
+    task = task_of(args, info)
     # fewer samples than the victim's elites / policy trajectories: those are capped to fit
     from swaap.utils.cliargs import planner_set
 
@@ -193,7 +133,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     cfg = FinetuneConfig(**given).validate()
     cfg = resolve_for_victim(cfg, args.victim, explicit=set(given) - {"from_victim"})
     data = TransitionDataset.load(dataset_path(args.data, "--data"))
-    model, info = _load_victim(args.victim, args.device)
+    model, info = load_victim(args.victim, args.device)
     check_victim_data(data, model, info, None, f"--data {args.data}")
     tuned, log = finetune(model, data, cfg, progress=True)
     save_checkpoint(
@@ -309,7 +249,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
     # what the attack needs, before any work (the files are checked as they load, below)
     attack.check(settings, target=args.target or None, data_all=args.data_all or None)
     check_writable(args.out, "--out", directory=True)
-    victim, info = _load_victim(args.victim, args.device)
+    victim, info = load_victim(args.victim, args.device)
     data = TransitionDataset.load(dataset_path(args.data, "--data"))
     check_victim_data(data, victim, info, None, f"--data {args.data}")
     data_all = (
@@ -327,7 +267,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
                 f"--target {args.target} is a model of task {target_task!r}, but the victim's "
                 f"task is {victim_task!r}; pass the Stage-1 target found for this victim"
             )
-    out = _fresh_dir(args.out, args.overwrite)
+    out = fresh_dir(args.out, args.overwrite)
 
     result = attack.poison(victim, data, settings, target=target, data_all=data_all, progress=True)
     summary = {
