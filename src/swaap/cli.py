@@ -18,8 +18,8 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     from swaap.worldmodels.registry import tool
 
     p = sub.add_parser("pretrain", help="train a TD-MPC2 agent online in a DMC task")
-    trainer = tool("tdmpc2", "pretrain")
-    add_config_flags(p.add_argument_group("the run (PretrainConfig)"), trainer.PretrainConfig)
+    config = tool("tdmpc2", "config")  # light: the trainer (MuJoCo, the model) loads at run time
+    add_config_flags(p.add_argument_group("the run (PretrainConfig)"), config.PretrainConfig)
     add_alias(p, "--eval-policy", "eval_mpc", const=False)
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument(

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import importlib
 
+FORMAT = "swaap-tdmpc2"
+"""The ``format`` field of our own TD-MPC2 checkpoints (:mod:`.checkpoint`)."""
+
 
 def _set_fused(enabled: bool) -> None:
     from swaap.worldmodels.registry import AccelerationError
@@ -43,18 +46,29 @@ def _tiny(obs_dim: int, action_dim: int):
     return TDMPC2Model(make_config(obs_dim, action_dim, preset="tiny"))
 
 
+def _checkpoint(name: str):
+    """``checkpoint.NAME``, imported on first call (building the model class loads torch's
+    compiler, seconds that registering the backbone, e.g. for ``swaap --help``, need not pay)."""
+
+    def call(*args, **kwargs):
+        return getattr(importlib.import_module("swaap.worldmodels.tdmpc2.checkpoint"), name)(
+            *args, **kwargs
+        )
+
+    return call
+
+
 def backbone():
     """The registry entry of TD-MPC2 (:class:`swaap.worldmodels.registry.Backbone`)."""
     from swaap.worldmodels.registry import Backbone
-    from swaap.worldmodels.tdmpc2 import checkpoint
 
     return Backbone(
         name="tdmpc2",
-        formats=(checkpoint.FORMAT,),
-        load=checkpoint.load_checkpoint,
-        save=checkpoint.save_checkpoint,
+        formats=(FORMAT,),
+        load=_checkpoint("load_checkpoint"),
+        save=_checkpoint("save_checkpoint"),
         tiny=_tiny,
-        inspect=checkpoint.inspect_checkpoint,
+        inspect=_checkpoint("inspect_checkpoint"),
         foreign=True,  # TD-MPC2's official checkpoints carry no format field
         acceleration={
             "compiled_planner": (

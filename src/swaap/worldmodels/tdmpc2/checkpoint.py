@@ -49,10 +49,10 @@ from typing import Any
 import torch
 
 from swaap.utils.io import atomic_torch_save, sha256_file
+from swaap.worldmodels.tdmpc2 import FORMAT  # the package defines it: the registry reads it
 from swaap.worldmodels.tdmpc2.config import MODEL_SIZES, TDMPC2Config
 from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 
-FORMAT = "swaap-tdmpc2"
 FORMAT_VERSION = 1
 LAYOUTS = ("swaap", "v2", "v1", "pre-release")
 _Q_FIELDS = ("weight", "bias", "ln.weight", "ln.bias")

@@ -12,9 +12,7 @@ import dataclasses
 import json
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -33,66 +31,9 @@ from swaap.utils.logging import RunLogger
 from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
 from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
 from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
-from swaap.worldmodels.tdmpc2.config import make_config
+from swaap.worldmodels.tdmpc2.config import PretrainConfig, make_config
 
 STATE_FORMAT = "swaap-pretrain-state"
-
-
-@dataclass
-class PretrainConfig:
-    """A `swaap pretrain` run."""
-
-    task: str = "dmc:walker-walk"
-    """Task name (`dmc:walker-walk` or the bare TD-MPC2 name)."""
-    model_size: str = "1"
-    """TD-MPC2 model size: tiny, 1, 5, 19, 48, 317."""
-    preset: str = "cpu"
-    """Agent preset (tiny, cpu, paper); the model size overrides the preset's."""
-    steps: int = 100_000
-    """Environment (agent) steps to train for."""
-    seed: int = 1
-    """Seed of the environment and of torch."""
-    mpc: bool = True
-    """Act with MPPI during training; False acts with the policy prior (TD-MPC2 mpc=false)."""
-    eval_mpc: bool = True
-    """Evaluate with MPPI (eval mode) rather than the policy prior's mean."""
-    seed_steps: int | None = None
-    """Random-action steps before learning; default max(1000, 5 * episode_length)."""
-    buffer_size: int | None = None
-    """Replay capacity in steps; default 1,000,000 (TD-MPC2's buffer_size; storage grows as
-    episodes arrive, so capacity does not depend on --steps and a resumed run can extend them)."""
-    eval_every: int = 10_000
-    """Evaluate every this many steps (0 disables periodic evaluation)."""
-    eval_episodes: int = 10
-    """Episodes per evaluation."""
-    eval_seed: int = 0
-    """Seed of the evaluation episodes."""
-    checkpoint_every: int = 5_000
-    """Save a resume checkpoint every this many steps (rounded up to whole episodes)."""
-    run_dir: str | None = None
-    """Output folder; default runs/pretrain/<task>__size<size>__seed<seed>."""
-    device: str = "cpu"
-    """Torch device (cpu, cuda, cuda:1 ...)."""
-    agent_overrides: dict[str, Any] = field(default_factory=dict)
-    """Extra TDMPC2Config fields (e.g. {"num_samples": 256})."""
-
-    def resolved_run_dir(self) -> Path:
-        if self.run_dir:
-            return Path(self.run_dir)
-        name = f"{parse_task_name(self.task)}__size{self.model_size}__seed{self.seed}"
-        return Path("runs") / "pretrain" / name
-
-    def validate(self) -> PretrainConfig:
-        parse_task_name(self.task)
-        for name in ("steps", "eval_episodes", "checkpoint_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"PretrainConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.eval_every < 0:
-            raise ValueError(f"PretrainConfig.eval_every must be >= 0, got {self.eval_every}")
-        if self.seed_steps is not None and self.seed_steps < 1:
-            raise ValueError(f"PretrainConfig.seed_steps must be >= 1, got {self.seed_steps}")
-        torch.device(self.device)
-        return self
 
 
 def _episode_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
