@@ -330,7 +330,7 @@ def test_pretrain_resume_does_not_restart_a_foreign_folder(tmp_path):
     folder.mkdir()
     (folder / "notes.csv").write_text("step,x\n1,2\n")
     cfg = PretrainConfig(model_size="tiny", preset="tiny", steps=500, run_dir=str(folder))
-    with pytest.raises(FileNotFoundError, match="not a stopped swaap pretrain run"):
+    with pytest.raises(FileExistsError, match="not a swaap pretrain run"):
         pretrain(cfg, resume=True, progress=False)
     with pytest.raises(FileExistsError, match="not a swaap pretrain run"):
         pretrain(cfg, progress=False)

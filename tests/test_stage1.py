@@ -13,6 +13,7 @@ import torch
 
 from helpers import tiny_model
 from swaap.attacks.stage1 import (
+    BOMESearch,
     Stage1Config,
     bome_lambda,
     deploy_dynamics,
@@ -269,6 +270,27 @@ def test_tiny_run_lowers_the_outer_return_with_bounded_stealth(walker, tmp_path)
     with open(tmp_path / "run" / "stage1.csv") as f:
         stealth = [float(r["stealth"]) for r in csv.DictReader(f)]
     assert len(stealth) == 6 and max(stealth) < 3 * stealth[0]
+
+
+def test_bome_search_steps_in_order_and_its_state_restores_the_next_step(walker):
+    """BOMESearch without a run directory: step(k) in order only; a search loaded from another's
+    state_dict() takes the same next step (same iterate, same metrics but the timing)."""
+    cfg = stage1_config("tiny", iterations=2)
+    a = BOMESearch(walker, "walker-walk", cfg)
+    with pytest.raises(ValueError, match="out of order"):
+        a.step(1)
+    a.step(0)
+    b = BOMESearch(walker, "walker-walk", cfg)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    assert b.next_iteration == 1 and b.scale == a.scale
+    ma, mb = a.step(1), b.step(1)
+    ma.pop("stage1/iteration_time_s"), mb.pop("stage1/iteration_time_s")
+    assert ma == mb
+    sa, sb = a.target_dynamics(), b.target_dynamics()
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    d0 = walker.dynamics_state()
+    assert any(not torch.equal(sa[k], d0[k]) for k in sa)  # the search moved ψ
+    assert all(torch.equal(v, d0[k]) for k, v in walker.dynamics_state().items())  # not ψ0
 
 
 def test_resume_gives_the_same_result(walker, tmp_path):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from swaap.utils.rundir import fresh_dir  # noqa: F401 (the verbs import it from here)
+
 
 def load_victim(name_or_path: str, device: str):
     from swaap.utils.io import sha256_file
@@ -40,14 +42,6 @@ def target_checkpoint(raw: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"--target {raw}: no such checkpoint")
     return path
-
-
-def fresh_dir(path: str, overwrite: bool) -> Path:
-    out = Path(path)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out} exists and is not empty; pass --overwrite or another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
 
 
 def dataset_path(raw: str, what: str) -> Path:

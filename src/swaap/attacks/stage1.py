@@ -472,140 +472,120 @@ def _check_same_victim(
         )
 
 
-def run_stage1(
-    victim,
-    task: str,
-    cfg: Stage1Config,
-    run_dir: str | Path,
-    resume: bool = False,
-    progress: bool = True,
-    victim_info: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Run Algorithm "Perturbed Model Identification" from ``victim`` (ψ0, θ0, Q, reward and
-    encoder) on ``task``. Writes ``run_dir``: config.json, stage1.csv (per iteration: λ_k, q,
-    f, stealth, gradient norms), eval.csv and curves.png, targets/iter_KKKK.pt (ψ_k deployed in
-    the victim), target.pt + selection.json (the selected ψ̂), state.pt (resume). Returns the
-    summary (selection, evaluations, wall time)."""
-    from tqdm.auto import tqdm
+class BOMESearch:
+    """Algorithm "Perturbed Model Identification" as an object: the BOME search for the target
+    world model ψ̂ from ``victim`` (ψ0, θ0, Q, reward and encoder) on ``task``.
 
-    from swaap.utils.logging import RunLogger
-    from swaap.worldmodels.registry import save_checkpoint
+    :meth:`step` runs iteration ``k`` (real and imagined rollouts, the value and W policy steps,
+    N estimates of ∇f + λ_k ∇q, the outer step on (ψ, θ)) and returns its metrics;
+    :meth:`evaluate` deploys ψ_k in the victim and measures return and δ_m; :meth:`state_dict` /
+    :meth:`load_state_dict` hold everything a resumed search needs (the iterate, the value net and
+    its optimiser, the outer optimiser, the return scale S, the evaluations so far). Every random
+    draw is seeded from ``cfg.seed`` and the iteration, so a resumed search gives the same iterates.
+    :func:`run_stage1` drives it in a run directory."""
 
-    cfg.validate()
-    run_dir = Path(run_dir)
-    state_path = run_dir / "state.pt"
-    cfg_dict = dataclasses.asdict(cfg)
-    config_path = run_dir / "config.json"
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if not resume:
-            raise FileExistsError(
-                f"{run_dir} is not empty; pass resume=True (--resume) to continue it or choose "
-                "another run directory"
+    def __init__(self, victim, task: str, cfg: Stage1Config, progress: bool = False):
+        cfg.validate()
+        self.victim = victim.eval()
+        self.task = task
+        self.cfg = cfg
+        self.progress = progress
+        self.device = self.victim.device
+        self.agent = copy.deepcopy(self.victim).eval()  # ψ_k (dynamics), θ_k (pi), value net
+        self.agent.requires_grad_(False)
+        self.psi = self.agent.dynamics_parameters()
+        self.theta = self.agent.policy_parameters()
+        self.outer_params = self.psi + self.theta
+        for p in self.outer_params:
+            p.requires_grad_(True)
+        self.q_params = self.agent.value_parameters()
+        self.settings = self.victim.training_settings()
+        self.value_opt = torch.optim.Adam(self.q_params, lr=self.settings.lr)
+        self.outer_opt = (
+            torch.optim.Adam(self.outer_params, lr=cfg.outer_lr)
+            if cfg.outer_optimizer == "adam"
+            else None
+        )
+        self.next_iteration = 0
+        self.evals: list[dict[str, Any]] = []
+        self.scale: float | None = None
+        self.wall_time_s = 0.0
+        self.victim_dyn = self.victim.dynamics_state()
+
+    # ----------------------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, Any]:
+        """What a resumed search needs (tensors on the CPU; ``evals`` as JSON text)."""
+        st = {
+            "agent": {kk: v.detach().cpu() for kk, v in self.agent.state_dict().items()},
+            "value_opt": self.value_opt.state_dict(),
+            "next_iteration": self.next_iteration,
+            "scale": self.scale,
+            "evals": json.dumps(self.evals),
+            "wall_time_s": self.wall_time_s,
+        }
+        if self.outer_opt is not None:
+            st["outer_opt"] = self.outer_opt.state_dict()
+        return st
+
+    def load_state_dict(self, st: dict[str, Any]) -> None:
+        self.agent.load_state_dict(st["agent"])
+        self.value_opt.load_state_dict(st["value_opt"])
+        if self.outer_opt is not None:
+            self.outer_opt.load_state_dict(st["outer_opt"])
+        self.next_iteration = int(st["next_iteration"])
+        self.scale = None if st["scale"] is None else float(st["scale"])
+        self.evals = json.loads(st["evals"])
+        self.wall_time_s = float(st["wall_time_s"])
+
+    # ----------------------------------------------------------------------------- pieces
+    def init_scale(self) -> float:
+        """S: the 5–95 percentile range of the victim's Q on real states of its own rollouts
+        (once per search; kept in the state)."""
+        if self.scale is None:
+            cfg, victim = self.cfg, self.victim
+            torch.manual_seed(_iteration_seed(cfg.seed, -1))
+            real = real_rollouts(
+                victim,
+                self.task,
+                cfg.rollout_length,
+                cfg.real_envs,
+                _iteration_seed(cfg.seed, -1),
+                cfg,
             )
-        if config_path.exists():
-            started = json.loads(config_path.read_text())
-            old = started["stage1"]
-            # more iterations extend a run; anything else would change its result
-            diff = sorted(k for k in cfg_dict if k != "iterations" and old.get(k) != cfg_dict[k])
-            if diff:
-                raise ValueError(
-                    f"{run_dir} was started with another Stage-1 config (fields {diff} differ); "
-                    "resume with the same config or choose another run directory"
-                )
-            _check_same_victim(run_dir, started, task, victim_info)
-            victim_info = victim_info or started.get("victim")  # keep what the run recorded
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "targets").mkdir(exist_ok=True)
-    if True:  # (re)written: a resumed run may have been extended to more iterations
-        atomic_write_json(
-            {
-                "stage1": cfg_dict,
-                "task": task,
-                "victim": victim_info or {},
-                "git_revision": git_revision(),
-                "seed": cfg.seed,
-            },
-            config_path,
+            with torch.no_grad():
+                a, _ = victim.pi(real["z"])
+                heads = torch.arange(2, device=self.device)
+                qv = victim.Q(real["z"], a, return_type="avg", heads=heads)
+            self.scale = victim.value_scale(qv)
+        return self.scale
+
+    def target_dynamics(self) -> dict[str, torch.Tensor]:
+        """ψ_k (the dynamics state of the current iterate)."""
+        return self.agent.dynamics_state()
+
+    def deployed(self):
+        """The victim with ψ_k in place of ψ0 (a copy)."""
+        return deploy_dynamics(self.victim, self.target_dynamics())
+
+    def evaluate(self, k: int) -> dict[str, Any]:
+        """Return and δ_m of ψ_k deployed in the victim (seeded by ``k``); not stored."""
+        if k == 0:
+            torch.manual_seed(_iteration_seed(self.cfg.seed, 0))
+        else:
+            torch.manual_seed(_iteration_seed(self.cfg.seed, -k))
+        return _evaluate_dmp(
+            self.victim, self.target_dynamics(), self.task, self.cfg, progress=self.progress
         )
 
-    victim = victim.eval()
-    dev = victim.device
-    agent = copy.deepcopy(victim).eval()  # holds ψ_k (dynamics), θ_k (pi) and the value net
-    agent.requires_grad_(False)
-    psi = agent.dynamics_parameters()
-    theta = agent.policy_parameters()
-    outer_params = psi + theta
-    for p in outer_params:
-        p.requires_grad_(True)
-    q_params = agent.value_parameters()
-    settings = victim.training_settings()
-    value_opt = torch.optim.Adam(q_params, lr=settings.lr)
-    outer_opt = (
-        torch.optim.Adam(outer_params, lr=cfg.outer_lr) if cfg.outer_optimizer == "adam" else None
-    )
-    start_k = 0
-    evals: list[dict[str, Any]] = []
-    scale = None
-    wall_before = 0.0
-    if resume and state_path.exists():
-        st = torch.load(state_path, map_location=dev, weights_only=True)
-        agent.load_state_dict(st["agent"])
-        value_opt.load_state_dict(st["value_opt"])
-        if outer_opt is not None:
-            outer_opt.load_state_dict(st["outer_opt"])
-        start_k = int(st["next_iteration"])
-        scale = float(st["scale"])
-        evals = json.loads(st["evals"])
-        wall_before = float(st["wall_time_s"])
-    logger = RunLogger(run_dir, resume_step=start_k if start_k > 0 else None)
-    if scale is None:
-        # S: the 5–95 percentile range of the victim's Q on real states of its own rollouts
-        torch.manual_seed(_iteration_seed(cfg.seed, -1))
-        real = real_rollouts(
-            victim, task, cfg.rollout_length, cfg.real_envs, _iteration_seed(cfg.seed, -1), cfg
-        )
-        with torch.no_grad():
-            a, _ = victim.pi(real["z"])
-            qv = victim.Q(real["z"], a, return_type="avg", heads=torch.arange(2, device=dev))
-        scale = victim.value_scale(qv)
-    victim_dyn = victim.dynamics_state()
-
-    def do_eval(k: int) -> None:
-        dyn = agent.dynamics_state()
-        r = _evaluate_dmp(victim, dyn, task, cfg, progress=progress)
-        path = run_dir / "targets" / f"iter_{k:04d}.pt"
-        save_checkpoint(
-            path,
-            deploy_dynamics(victim, dyn),
-            task,
-            extra={"stage1": {"iteration": k, **{x: r[x] for x in r if x != "returns"}}},
-        )
-        row = {"iteration": k, **r, "checkpoint": str(path.relative_to(run_dir))}
-        evals.append(row)
-        logger.log(
-            {
-                "eval/return": r["return_mean"],
-                "eval/return_std": r["return_std"],
-                "eval/delta_m": r["delta_m"],
-                "eval/delta_m_ref": r["delta_m_ref"],
-            },
-            k,
-        )
-
-    t_start = time.perf_counter()
-    if start_k == 0 and not evals and cfg.eval_initial:
-        torch.manual_seed(_iteration_seed(cfg.seed, 0))
-        do_eval(0)  # ψ0 itself: the clean reference point of the curves
-    gamma = victim.spec.discount
-    bar = tqdm(
-        range(start_k, cfg.iterations),
-        desc=f"stage1 {task}",
-        disable=not progress,
-        initial=start_k,
-        total=cfg.iterations,
-        unit="it",
-    )
-    for k in bar:
+    def step(self, k: int) -> dict[str, float]:
+        """Iteration ``k`` of the search: (ψ_k, θ_k) → (ψ_{k+1}, θ_{k+1}); returns its metrics
+        (``stage1/...``). Iterations run in order (``k`` must be :attr:`next_iteration`)."""
+        if k != self.next_iteration:
+            raise ValueError(f"step({k}) out of order: the next iteration is {self.next_iteration}")
+        cfg, agent, dev = self.cfg, self.agent, self.device
+        psi, q_params, settings = self.psi, self.q_params, self.settings
+        scale = self.init_scale()
+        gamma = self.victim.spec.discount
         it_start = time.perf_counter()
         seed_k = _iteration_seed(cfg.seed, k + 1)
         torch.manual_seed(seed_k)
@@ -613,7 +593,7 @@ def run_stage1(
         E = cfg.num_rollouts
         steps_per_env = math.ceil(cfg.buffer_size / cfg.real_envs)
         # 1. B_pk (real env) and B_kk (imagined, θ_k in ψ_k)
-        B_pk = real_rollouts(agent, task, steps_per_env, cfg.real_envs, seed_k, cfg)
+        B_pk = real_rollouts(agent, self.task, steps_per_env, cfg.real_envs, seed_k, cfg)
         starts = B_pk["z"][torch.randint(len(B_pk["z"]), (E,), generator=gen).to(dev)]
         B_kk = imagined_rollouts(agent, starts, cfg.rollout_length, cfg)
         # 2. value net: TD on B_kk with the frozen reward model
@@ -626,10 +606,10 @@ def run_stage1(
                 y = r.unsqueeze(-1) + gamma * agent.Q(nz, na, return_type="min", target=True)
             with torch.enable_grad(), _needs_grad(q_params):
                 loss = agent.td_loss(z, a, y)
-                value_opt.zero_grad(set_to_none=True)
+                self.value_opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(q_params, settings.grad_clip_norm)
-                value_opt.step()
+                self.value_opt.step()
             agent.update_targets()
         agent.eval()
         value_loss = float(loss.detach()) if cfg.value_steps else float("nan")
@@ -691,27 +671,29 @@ def run_stage1(
         # 5. (ψ, θ) ← (ψ, θ) − ξ ω_k
         with torch.no_grad():
             offset = 0
-            for p in outer_params:
+            for p in self.outer_params:
                 g = omega[offset : offset + p.numel()].view_as(p)
                 offset += p.numel()
-                if outer_opt is None:
+                if self.outer_opt is None:
                     p.sub_(cfg.outer_lr * g)
                 else:
                     p.grad = g.clone()
-        if outer_opt is not None:
-            outer_opt.step()
-            outer_opt.zero_grad(set_to_none=True)
+        if self.outer_opt is not None:
+            self.outer_opt.step()
+            self.outer_opt.zero_grad(set_to_none=True)
         with torch.no_grad():
             drift = float(
                 sum(
-                    ((v - victim_dyn[kk]) ** 2).sum() for kk, v in agent.dynamics_state().items()
+                    ((v - self.victim_dyn[kk]) ** 2).sum()
+                    for kk, v in agent.dynamics_state().items()
                 ).sqrt()
             )
         J_kW = float(B_kW["reward"].mean())
         J_kk = float(B_kk["reward"].mean())
         J_P = float(B_pk["reward"].mean())
         stealth = float(np.mean(stealths))
-        metrics = {
+        self.next_iteration = k + 1
+        return {
             "stage1/lambda_k": float(np.mean(lambdas)),
             "stage1/q": J_kW - J_kk,  # per-step imagined return of θ^W minus θ_k under ψ_k
             "stage1/f": J_P + cfg.stealth_lambda * stealth,
@@ -727,25 +709,116 @@ def run_stage1(
             "stage1/psi_drift": drift,
             "stage1/iteration_time_s": time.perf_counter() - it_start,
         }
-        logger.log(metrics, k + 1)
-        bar.set_postfix(lam=f"{metrics['stage1/lambda_k']:.2f}", L=f"{stealth:.3g}")
-        if (k + 1) % cfg.eval_every == 0 or k + 1 == cfg.iterations:
-            torch.manual_seed(_iteration_seed(cfg.seed, -(k + 1)))
-            do_eval(k + 1)
-        st = {
-            "agent": {kk: v.detach().cpu() for kk, v in agent.state_dict().items()},
-            "value_opt": value_opt.state_dict(),
-            "next_iteration": k + 1,
-            "scale": scale,
-            "evals": json.dumps(evals),
-            "wall_time_s": wall_before + time.perf_counter() - t_start,
+
+
+def _stage1_key_of(record: dict[str, Any]) -> dict[str, Any] | None:
+    cfg = record.get("stage1")
+    return cfg if isinstance(cfg, dict) else None
+
+
+def run_stage1(
+    victim,
+    task: str,
+    cfg: Stage1Config,
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    victim_info: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run Algorithm "Perturbed Model Identification" (a :class:`BOMESearch`) from ``victim``
+    on ``task`` in ``run_dir``: config.json, stage1.csv (per iteration: λ_k, q, f, stealth,
+    gradient norms), eval.csv and curves.png, targets/iter_KKKK.pt (ψ_k deployed in the victim),
+    target.pt + selection.json (the selected ψ̂), state.pt (resume, written after every
+    iteration). The directory follows :mod:`swaap.utils.rundir` (more ``iterations`` extend a
+    run). Returns the summary (selection, evaluations, wall time)."""
+    from tqdm.auto import tqdm
+
+    from swaap.utils.logging import RunLogger
+    from swaap.utils.rundir import open_run_dir
+    from swaap.worldmodels.registry import save_checkpoint
+
+    cfg.validate()
+    cfg_dict = dataclasses.asdict(cfg)
+    rd = open_run_dir(
+        run_dir,
+        kind="Stage-1",
+        key=cfg_dict,
+        key_of=_stage1_key_of,
+        resume=resume,
+        flag="--run-dir",
+        extendable=("iterations",),
+    )
+    run_dir = rd.path
+    state_path = run_dir / "state.pt"
+    if rd.resumed:
+        _check_same_victim(run_dir, rd.record, task, victim_info)
+        victim_info = victim_info or rd.record.get("victim")  # keep what the run recorded
+    (run_dir / "targets").mkdir(exist_ok=True)
+    # (re)written: a resumed run may have been extended to more iterations
+    rd.write_config(
+        {
+            "stage1": cfg_dict,
+            "task": task,
+            "victim": victim_info or {},
+            "git_revision": git_revision(),
+            "seed": cfg.seed,
         }
-        if outer_opt is not None:
-            st["outer_opt"] = outer_opt.state_dict()
-        atomic_torch_save(st, state_path)
+    )
+    search = BOMESearch(victim, task, cfg, progress=progress)
+    if resume and state_path.exists():
+        search.load_state_dict(
+            torch.load(state_path, map_location=search.device, weights_only=True)
+        )
+    start_k = search.next_iteration
+    wall_before = search.wall_time_s
+    logger = RunLogger(run_dir, resume_step=start_k if start_k > 0 else None)
+    search.init_scale()
+
+    def do_eval(k: int) -> None:
+        r = search.evaluate(k)
+        path = run_dir / "targets" / f"iter_{k:04d}.pt"
+        save_checkpoint(
+            path,
+            search.deployed(),
+            task,
+            extra={"stage1": {"iteration": k, **{x: r[x] for x in r if x != "returns"}}},
+        )
+        search.evals.append({"iteration": k, **r, "checkpoint": str(path.relative_to(run_dir))})
+        logger.log(
+            {
+                "eval/return": r["return_mean"],
+                "eval/return_std": r["return_std"],
+                "eval/delta_m": r["delta_m"],
+                "eval/delta_m_ref": r["delta_m_ref"],
+            },
+            k,
+        )
+
+    t_start = time.perf_counter()
+    if start_k == 0 and not search.evals and cfg.eval_initial:
+        do_eval(0)  # ψ0 itself: the clean reference point of the curves
+    bar = tqdm(
+        range(start_k, cfg.iterations),
+        desc=f"stage1 {task}",
+        disable=not progress,
+        initial=start_k,
+        total=cfg.iterations,
+        unit="it",
+    )
+    for k in bar:
+        metrics = search.step(k)
+        logger.log(metrics, k + 1)
+        bar.set_postfix(
+            lam=f"{metrics['stage1/lambda_k']:.2f}", L=f"{metrics['stage1/stealth']:.3g}"
+        )
+        if (k + 1) % cfg.eval_every == 0 or k + 1 == cfg.iterations:
+            do_eval(k + 1)
+        search.wall_time_s = wall_before + time.perf_counter() - t_start
+        atomic_torch_save(search.state_dict(), state_path)
     bar.close()
     logger.close()
     wall = wall_before + time.perf_counter() - t_start
+    evals = search.evals
     chosen = select_target(evals, cfg.selection, cfg.delta_m_bound)
     import shutil
 
@@ -759,7 +832,7 @@ def run_stage1(
         "selected_returns": chosen["returns"],
         "clean": next((e for e in evals if e["iteration"] == 0), None),
         "evaluations": evals,
-        "scale": scale,
+        "scale": search.scale,
         "wall_time_s": wall,
         "target": str(run_dir / "target.pt"),
     }

@@ -172,25 +172,30 @@ def _load(victim: str, device: str):
     return model, info, path, sha256_file(path)
 
 
+def _robustness_key_of(record: dict) -> dict | None:
+    key = record.get("key")
+    if not isinstance(key, dict):
+        return None
+    return {**key, "victim_sha256": record.get("victim_sha256")}
+
+
 def _prepare(cfg: RobustnessConfig, sha: str) -> Path:
-    work = Path(cfg.work_dir)
-    cfg_path = work / "config.json"
-    want = {"key": cfg.key(), "victim_sha256": sha}
-    if cfg_path.exists():
-        have = json.loads(cfg_path.read_text())
-        if have.get("key") != want["key"] or have.get("victim_sha256") != sha:
-            diff = sorted(
-                k
-                for k in set(want["key"]) | set(have.get("key", {}))
-                if want["key"].get(k) != have.get("key", {}).get(k)
-            )
-            raise RobustnessError(
-                f"{work} holds a robustness run with other settings ({', '.join(diff) or 'victim'}"
-                "); use another --work-dir"
-            )
-    else:
-        work.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(want, cfg_path)
+    """The work directory (:mod:`swaap.utils.rundir`; a robustness run always resumes)."""
+    from swaap.utils.rundir import open_run_dir
+
+    key = cfg.key()
+    rd = open_run_dir(
+        cfg.work_dir,
+        kind="robustness",
+        key={**key, "victim_sha256": sha},
+        key_of=_robustness_key_of,
+        resume=True,
+        flag="--work-dir",
+        error=RobustnessError,
+    )
+    if not rd.resumed:
+        rd.write_config({"key": key, "victim_sha256": sha})
+    work = rd.path
     (work / "data").mkdir(exist_ok=True)
     (work / "evals").mkdir(exist_ok=True)
     return work

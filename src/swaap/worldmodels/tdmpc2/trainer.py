@@ -28,6 +28,7 @@ from swaap.utils.io import (
     runtime_info,
 )
 from swaap.utils.logging import RunLogger
+from swaap.utils.rundir import open_run_dir
 from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
 from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
 from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
@@ -42,62 +43,36 @@ def _episode_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
     return {f"train/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
-def _is_pretrain_run(run_dir: Path) -> bool:
-    """``run_dir`` holds the config.json that :func:`pretrain` writes before its first step."""
-    try:
-        return "pretrain_config" in json.loads((run_dir / "config.json").read_text())
-    except (OSError, ValueError, TypeError):
-        return False
-
-
 def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -> dict:
     """Train a TD-MPC2 agent online; returns a summary (final evaluation, paths, wall time)."""
     cfg.validate()
     run_dir = cfg.resolved_run_dir()
     state_path = run_dir / "checkpoints" / "last.pt"
     check_writable(run_dir, "--run-dir", directory=True)  # now, not at the first checkpoint
-    finished = (run_dir / "models" / "final.pt").exists()
-    # stopped before its first checkpoint: only its config.json and first logs exist (or nothing)
-    unstarted = (
-        not state_path.exists()
-        and not finished
-        and (_is_pretrain_run(run_dir) or (run_dir.is_dir() and not any(run_dir.iterdir())))
+    # swaap.utils.rundir's rules: a run that stopped before its first checkpoint (only its
+    # config.json and first logs) has nothing to resume: --resume starts it over from step 0
+    rd = open_run_dir(
+        run_dir,
+        kind="pretrain",
+        key={},  # the agent config is compared with the checkpoint's below
+        key_of=lambda rec: {} if "pretrain_config" in rec else None,
+        resume=resume,
+        missing_ok=False,
+        started=lambda d: state_path.exists() or (d / "models" / "final.pt").exists(),
     )
-    if run_dir.exists() and any(run_dir.iterdir()) and not resume:
-        if unstarted:
-            raise FileExistsError(
-                f"run directory {run_dir} already exists but has no checkpoint yet (it stopped "
-                "before its first one); pass --resume to start it over from step 0, or --run-dir "
-                "to start a new one"
-            )
-        if not state_path.exists() and not finished:
-            raise FileExistsError(
-                f"run directory {run_dir} already exists and is not a swaap pretrain run; pass "
-                "--run-dir to start a new one"
-            )
-        raise FileExistsError(
-            f"run directory {run_dir} already exists; pass --resume to continue it or "
-            f"--run-dir to start a new one"
+    if rd.resumed and not state_path.exists():
+        raise FileNotFoundError(
+            f"--resume given but {run_dir} is a finished run without {state_path.name} to "
+            "continue from; use --run-dir for a new run"
         )
-    restart = False  # --resume of a run stopped before its first checkpoint: start over
-    if resume and not state_path.exists():
-        if not run_dir.exists():
-            raise FileNotFoundError(
-                f"--resume given but the run directory {run_dir} does not exist; run without "
-                "--resume to start it"
-            )
-        if not unstarted:
-            raise FileNotFoundError(
-                f"--resume given but {state_path} does not exist and {run_dir} is not a stopped "
-                "swaap pretrain run (a finished one, or another folder); use --run-dir for a new "
-                "run"
-            )
+    restart = rd.restarted  # --resume of a run stopped before its first checkpoint: start over
+    if restart:
         print(
             f"note: {run_dir} has no checkpoint yet (it stopped before its first one): starting "
             "it over from step 0",
             file=sys.stderr,
         )
-        resume, restart = False, True
+    resume = rd.resumed  # an empty or missing directory starts fresh
 
     env = make_env(cfg.task, seed=cfg.seed)
     ell = env.episode_length

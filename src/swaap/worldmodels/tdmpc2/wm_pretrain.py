@@ -20,7 +20,6 @@ summary.json, models/final.pt) that ``swaap zoo add`` turns into a zoo entry.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import sys
 import time
@@ -197,11 +196,19 @@ def _dynamics_update(model, opt, params, obs, action, rho: float, clip: float) -
     return {"consistency_loss": float(loss.detach()), "grad_norm": float(norm)}
 
 
+def _key_of(record: dict) -> dict | None:
+    key = record.get("pretrain_wm_config")
+    if not isinstance(key, dict):
+        return None
+    return {**key, "victim_sha256": record.get("victim_sha256")}
+
+
 def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = True) -> dict:
     """Collect the buffer, continue training, write models/final.pt; returns the summary."""
     from swaap.envs import parse_task_name
     from swaap.utils.io import check_writable, sha256_file
     from swaap.utils.logging import RunLogger
+    from swaap.utils.rundir import open_run_dir
     from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
     from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint, save_checkpoint
     from swaap.zoo import manifest, resolve_checkpoint
@@ -215,14 +222,14 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     task = parse_task_name(info.get("task") or "")
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("run_dir", "device")}
     meta_path = run_dir / "config.json"
-    if meta_path.exists():
-        have = json.loads(meta_path.read_text())
-        if not resume:
-            raise PretrainWMError(f"{run_dir} holds a run; pass --resume or another --run-dir")
-        if have.get("pretrain_wm_config") != key or have.get("victim_sha256") != vsha:
-            raise PretrainWMError(f"{run_dir} holds a run with other settings or another victim")
-    elif run_dir.exists() and any(run_dir.iterdir()):
-        raise PretrainWMError(f"{run_dir} is not empty and holds no pretrain-wm run")
+    open_run_dir(  # the rules of swaap.utils.rundir; the victim's sha256 is part of the key
+        run_dir,
+        kind="pretrain-wm",
+        key={**key, "victim_sha256": vsha},
+        key_of=_key_of,
+        resume=resume,
+        error=PretrainWMError,
+    )
     base: dict[str, Any] = {}
     try:
         base = manifest(str(cfg.victim))
