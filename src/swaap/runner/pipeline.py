@@ -41,7 +41,20 @@ from swaap.utils.io import atomic_write_json, git_revision, runtime_info, sha256
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["STEALTH_COLUMNS", "run_experiment", "stage_keys", "method_rows"]
+__all__ = [
+    "STEALTH_COLUMNS",
+    "Trial",
+    "method_rows",
+    "open_trial",
+    "run_experiment",
+    "stage_data",
+    "stage_defenses",
+    "stage_evaluate",
+    "stage_finetune",
+    "stage_keys",
+    "stage_poison",
+    "stage_target",
+]
 
 STEALTH_COLUMNS: dict[str, str] = {
     "delta_d_poisoned": "delta_d_poisoned",
@@ -289,59 +302,69 @@ def method_rows(cfg: ExperimentConfig) -> list[tuple[str, float | None]]:
     return rows
 
 
-def run_experiment(
-    cfg: ExperimentConfig,
-    root: str | Path,
-    progress: bool = True,
-    log: Callable[[str], None] = print,
-    device: str | torch.device = "cpu",
-) -> list[dict[str, Any]]:
-    """Run (or resume) one experiment under ``root`` on ``device``; returns its result rows (also
-    stored). Each row's ``runtime`` says which torch, thread count and device produced it."""
-    from swaap.attacks.stage1 import run_stage1
-    from swaap.data.collect import collect_dataset
-    from swaap.data.dataset import TransitionDataset
-    from swaap.defenses import stealth_report
-    from swaap.envs import parse_task_name
-    from swaap.finetune import finetune
-    from swaap.metrics import delta_d
-    from swaap.utils.io import sha256_file
-    from swaap.worldmodels.registry import load_checkpoint, load_world_model, save_checkpoint
-    from swaap.zoo import resolve_checkpoint
+@dataclasses.dataclass
+class Trial:
+    """What every stage function of one trial reads: the config, the store root, the victim ψ0
+    (its checkpoint's sha256, its task), the stage keys and the shared fine-tune config; the
+    stages append their wall times to :attr:`wall`."""
 
-    cfg.validate()
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    ResultStore(root / "results.sqlite").close()  # a broken store fails now, not after the work
-    t_start = time.perf_counter()
-    vpath = resolve_checkpoint(cfg.victim)
-    victim, info = load_checkpoint(vpath, device=device)
-    runtime = runtime_info(device)
-    ev = cfg.evaluation
-    plan = victim.planner_defaults()
-    protocol = {  # the evaluation protocol as columns, so ablation cells are told apart
-        "eval_episodes": ev.episodes,
-        "plan_samples": ev.plan_samples or plan["num_samples"],
-        "plan_horizon": ev.plan_horizon or plan["horizon"],
-        "plan_iterations": ev.plan_iterations or plan["iterations"],
-        "finetune_epochs": cfg.finetune.epochs,
-    }
-    task = parse_task_name(cfg.task or info.get("task") or "")
-    vsha = sha256_file(vpath)
-    keys = stage_keys(cfg)
-    # the victim's fine-tune F(ψ0, ·) of this trial: every method's and the arena's
-    ft_cfg = dataclasses.replace(cfg.finetune, seed=cfg.finetune.seed + cfg.seed)
-    base = {"victim": vsha, "task": task}
-    wall: dict[str, float] = {}
+    cfg: ExperimentConfig
+    root: Path
+    victim: Any
+    task: str
+    victim_sha256: str
+    device: Any
+    progress: bool
+    log: Callable[[str], None]
+    runtime: dict[str, Any]
+    keys: dict[str, Any]
+    finetune_cfg: Any
+    """The victim's fine-tune F(ψ0, ·) of this trial: every method's and the arena's."""
+    wall: dict[str, float] = dataclasses.field(default_factory=dict)
 
-    def timed(name, spec, fn):
+    @property
+    def base(self) -> dict[str, Any]:
+        return {"victim": self.victim_sha256, "task": self.task}
+
+    def stage(self, name: str, spec: dict[str, Any], fn: Callable[[Path], dict[str, Any]]):
+        """Run (or skip) stage ``name`` (:func:`_stage`), timing it; returns (dir, outputs)."""
         t = time.perf_counter()
-        out = _stage(root, name, spec, fn, log, runtime)
-        wall[name] = time.perf_counter() - t
+        out = _stage(self.root, name, spec, fn, self.log, self.runtime)
+        self.wall[name] = time.perf_counter() - t
         return out
 
-    # ---- data
-    data_spec = {**base, **keys["data"]}
+
+@dataclasses.dataclass
+class Buffers:
+    """The data stage's output: the fine-tuning buffer D and the clean reference D_all."""
+
+    dir: Path
+    D: Any
+    D_all: Any
+
+    @property
+    def key(self) -> str:
+        return self.dir.name
+
+
+@dataclasses.dataclass
+class Target:
+    """Stage 1's output: the target world model ψ̂ (deployed in the victim)."""
+
+    dir: Path
+    model: Any
+
+    @property
+    def key(self) -> str:
+        return self.dir.name
+
+
+def stage_data(t: Trial) -> Buffers:
+    """Collect D (the fine-tuning buffer) and D_all (the clean reference) with the victim."""
+    from swaap.data.collect import collect_dataset
+    from swaap.data.dataset import TransitionDataset
+
+    cfg, victim = t.cfg, t.victim
 
     def do_data(d: Path) -> dict[str, Any]:
         dc, s = cfg.data, cfg.seed
@@ -358,65 +381,252 @@ def run_experiment(
         ):
             ds = collect_dataset(
                 victim,
-                task,
+                t.task,
                 n,
                 seed=seed,
                 random_action_prob=dc.random_action_prob,
                 mpc=policy == "mpc",
                 num_envs=dc.num_envs,
                 planner_overrides=_over(victim, samples),
-                progress=progress,
-                victim=vsha,
+                progress=t.progress,
+                victim=t.victim_sha256,
             )
             ds.save(d / fname, overwrite=True)
         return {"D": "D.pt", "D_all": "Dall.pt"}
 
-    data_dir, _ = timed("data", data_spec, do_data)
+    data_dir, _ = t.stage("data", {**t.base, **t.keys["data"]}, do_data)
     D = TransitionDataset.load(data_dir / "D.pt")
     D_all = TransitionDataset.load(data_dir / "Dall.pt")
     for what, ds in (("D", D), ("D_all", D_all)):
         ds.check_model(victim, f"{what} ({data_dir})")
-        ds.check_provenance(task, vsha, f"{what} ({data_dir})")
-    data_key = data_dir.name
+        ds.check_provenance(t.task, t.victim_sha256, f"{what} ({data_dir})")
+    return Buffers(data_dir, D, D_all)
 
-    # ---- stage 1
-    need_target = any(METHODS[m].needs_target for m in cfg.methods)
-    target = None
-    s1_spec = {**base, **keys["stage1"]}
-    if need_target:
 
-        def do_stage1(d: Path) -> dict[str, Any]:
-            s1 = dataclasses.replace(cfg.stage1, seed=cfg.stage1.seed + cfg.seed)
-            summary = run_stage1(
-                victim, task, s1, d / "run", resume=True, progress=progress,
-                victim_info={"checkpoint": cfg.victim, "sha256": vsha},
-            )  # fmt: skip
-            return {
-                "target": "run/target.pt",
-                "selection": summary["selection"],
-                "wall_time_s": summary["wall_time_s"],
-            }
+def stage_target(t: Trial) -> Target:
+    """Stage 1: the BOME search for the target world model ψ̂ (resumes inside its iterations)."""
+    from swaap.attacks.stage1 import run_stage1
+    from swaap.worldmodels.registry import load_world_model
 
-        s1_dir, s1_out = timed("stage1", s1_spec, do_stage1)
-        target = load_world_model(s1_dir / s1_out["target"], device=device)
-        s1_key = s1_dir.name
+    cfg = t.cfg
 
-    # ---- poison + fine-tune + evaluate per method
-    store = ResultStore(root / "results.sqlite")
+    def do_stage1(d: Path) -> dict[str, Any]:
+        s1 = dataclasses.replace(cfg.stage1, seed=cfg.stage1.seed + cfg.seed)
+        summary = run_stage1(
+            t.victim, t.task, s1, d / "run", resume=True, progress=t.progress,
+            victim_info={"checkpoint": cfg.victim, "sha256": t.victim_sha256},
+        )  # fmt: skip
+        return {
+            "target": "run/target.pt",
+            "selection": summary["selection"],
+            "wall_time_s": summary["wall_time_s"],
+        }
+
+    s1_dir, s1_out = t.stage("stage1", {**t.base, **t.keys["stage1"]}, do_stage1)
+    return Target(s1_dir, load_world_model(s1_dir / s1_out["target"], device=t.device))
+
+
+def stage_poison(
+    t: Trial,
+    method: str,
+    alpha: float | None,
+    data: Buffers,
+    target: Target | None,
+    upstream: dict[str, str],
+) -> tuple[Path, dict[str, Any]]:
+    """Attack ``method`` at α (a registered :class:`~swaap.attacks.base.DataPoisoningAttack`)
+    edits D into D̃; the summary holds the budget and the stealth where a defender looks."""
+    from swaap.defenses import stealth_report
+
+    attack = ATTACKS[method]
+    settings = attack_settings(t.cfg, alpha)
+    spec: dict[str, Any] = {**t.base, **upstream, "method": method, **attack.key(settings)}
+    model = None if target is None else target.model
+
+    def do_poison(d: Path) -> dict[str, Any]:
+        attack.check(settings, model, data.D_all)
+        res = attack.poison(
+            t.victim, data.D, settings, target=model, data_all=data.D_all, progress=t.progress
+        )
+        res.data.save(d / "poisoned.pt", overwrite=True)
+        summary = {
+            "budget": res.budget,
+            "budget_used": res.budget_used,
+            # δ_d and the stealth where a defender looks, D_all the clean calibration
+            **stealth_report(t.victim, data.D, res.data, calibration=data.D_all),
+            "timings": res.timings,
+        }
+        atomic_write_json({**res.to_json(), "summary": summary}, d / "result.json")
+        return summary
+
+    return t.stage(f"poison/{_label(method, alpha)}", spec, do_poison)
+
+
+def stage_finetune(
+    t: Trial, label: str, buffer_path: Path, upstream: dict[str, str]
+) -> tuple[Path, Any]:
+    """The victim's own fine-tune F(ψ0, buffer); returns (dir, fine-tuned model)."""
+    from swaap.data.dataset import TransitionDataset
+    from swaap.finetune import finetune
+    from swaap.worldmodels.registry import load_world_model, save_checkpoint
+
+    spec = {**t.base, **upstream, "method": label, "finetune": t.keys["finetune"]}
+
+    def do_ft(d: Path) -> dict[str, Any]:
+        tuned, flog = finetune(
+            t.victim, TransitionDataset.load(buffer_path), t.finetune_cfg, progress=t.progress
+        )
+        save_checkpoint(d / "model.pt", tuned, t.task, extra={"finetune": flog})
+        return {
+            "model": "model.pt",
+            "final_loss": flog["epoch_loss"][-1],
+            "epoch_loss": flog["epoch_loss"],
+        }
+
+    fdir, _ = t.stage(f"finetune/{label}", spec, do_ft)
+    return fdir, load_world_model(fdir / "model.pt", device=t.device)
+
+
+def stage_evaluate(t: Trial, label: str, deployed, upstream: dict[str, str]) -> dict[str, Any]:
+    """Return of the deployed world model in the real env, and δ_m against ψ0."""
+    spec = {**t.base, **upstream, "method": label, "evaluation": t.keys["evaluation"]}
+
+    def do_eval(d: Path) -> dict[str, Any]:
+        r = _evaluate(deployed, t.victim, t.task, t.cfg)
+        atomic_write_json(r, d / "eval.json")
+        return {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
+
+    _, ev = t.stage(f"eval/{label}", spec, do_eval)
+    return ev
+
+
+def stage_defenses(
+    t: Trial,
+    data: Buffers,
+    target: Target | None,
+    poison_dirs: dict[str, Path],
+    rows: list[dict[str, Any]],
+) -> None:
+    """The defense arena on every poisoned buffer (DMP-data's aside); adds each row's
+    ``detection`` and ``defenses_dir``."""
+    from swaap.data.dataset import TransitionDataset
+
+    buffers = {k: v for k, v in poison_dirs.items() if not k.startswith("dmp-data")}
+    if not buffers:
+        return
+    cfg = t.cfg
+    spec = {
+        **t.base, "data": data.key, "arena": dataclasses.asdict(cfg.arena),
+        "finetune": t.keys["finetune"],
+        "buffers": {k: v.name for k, v in buffers.items()},
+        "stage1": target.key if target is not None else None,
+    }  # fmt: skip
+
+    def do_arena(d: Path) -> dict[str, Any]:
+        from swaap.defenses.arena import run_arena
+
+        rep = run_arena(
+            t.victim, data.D, data.D_all,
+            {k: TransitionDataset.load(v / "poisoned.pt") for k, v in buffers.items()},
+            d, cfg.arena, target=None if target is None else target.model, task=t.task,
+            progress=t.progress, finetune_cfg=t.finetune_cfg,
+        )  # fmt: skip
+        return {"report": "report.json", "figures": rep.get("figures", [])}
+
+    adir, _ = t.stage("defenses", spec, do_arena)
+    rep = json.loads((adir / "report.json").read_text())
+    for row in rows:
+        label = _label(row["method"], row["alpha"])  # the buffer name of poison_dirs
+        cus = rep["cusum"]["rows"].get(label)
+        res = rep["residual_filter"].get(label)
+        trim = rep["finetunes"].get(f"{label} + TRIM")
+        row["detection"] = {
+            "cusum_auc": cus["roc_auc"] if cus else None,
+            "cusum_tpr": cus["tpr"] if cus else None,
+            "residual_tpr": res["metrics"]["tpr"] if res else None,
+            "residual_auc": res["metrics"]["roc_auc"] if res else None,
+            "trim_distance_to_target": trim.get("distance_to_target") if trim else None,
+        }
+        row["defenses_dir"] = str(adir.relative_to(t.root))
+
+
+def _label(method: str, alpha: float | None) -> str:
+    return method if alpha is None else f"{method}-a{alpha:g}"
+
+
+def open_trial(
+    cfg: ExperimentConfig,
+    root: str | Path,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    device: str | torch.device = "cpu",
+) -> Trial:
+    """Validate ``cfg``, open the store under ``root`` and load the victim: the :class:`Trial`
+    the stage functions read."""
+    from swaap.envs import parse_task_name
+    from swaap.worldmodels.registry import load_checkpoint
+    from swaap.zoo import resolve_checkpoint
+
+    cfg.validate()
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    ResultStore(root / "results.sqlite").close()  # a broken store fails now, not after the work
+    vpath = resolve_checkpoint(cfg.victim)
+    victim, info = load_checkpoint(vpath, device=device)
+    return Trial(
+        cfg=cfg,
+        root=root,
+        victim=victim,
+        task=parse_task_name(cfg.task or info.get("task") or ""),
+        victim_sha256=sha256_file(vpath),
+        device=device,
+        progress=progress,
+        log=log,
+        runtime=runtime_info(device),
+        keys=stage_keys(cfg),
+        finetune_cfg=dataclasses.replace(cfg.finetune, seed=cfg.finetune.seed + cfg.seed),
+    )
+
+
+def run_experiment(
+    cfg: ExperimentConfig,
+    root: str | Path,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+    device: str | torch.device = "cpu",
+) -> list[dict[str, Any]]:
+    """Run (or resume) one experiment under ``root`` on ``device``; returns its result rows (also
+    stored). Each row's ``runtime`` says which torch, thread count and device produced it.
+
+    The stages, one function each: :func:`stage_data`, :func:`stage_target` (Stage 1, when a
+    method needs ψ̂), then per (method, α) :func:`stage_poison`, :func:`stage_finetune` and
+    :func:`stage_evaluate`, and last :func:`stage_defenses`."""
+    from swaap.metrics import delta_d, model_distance
+
+    t_start = time.perf_counter()
+    t = open_trial(cfg, root, progress=progress, log=log, device=device)
+    victim, task = t.victim, t.task
+    ev = cfg.evaluation
+    plan = victim.planner_defaults()
+    protocol = {  # the evaluation protocol as columns, so ablation cells are told apart
+        "eval_episodes": ev.episodes,
+        "plan_samples": ev.plan_samples or plan["num_samples"],
+        "plan_horizon": ev.plan_horizon or plan["horizon"],
+        "plan_iterations": ev.plan_iterations or plan["iterations"],
+        "finetune_epochs": cfg.finetune.epochs,
+    }
+    data = stage_data(t)
+    target = stage_target(t) if any(METHODS[m].needs_target for m in cfg.methods) else None
+
+    store = ResultStore(t.root / "results.sqlite")
     rows = []
     poison_dirs: dict[str, Path] = {}
-    dref = delta_d(victim, D)
+    dref = delta_d(victim, data.D)
     for method, alpha in method_rows(cfg):
-        label = method if alpha is None else f"{method}-a{alpha:g}"
-        upstream = {"data": data_key}
+        label = _label(method, alpha)
+        upstream = {"data": data.key}
         if METHODS[method].needs_target:
-            upstream["stage1"] = s1_key
-        poison_spec: dict[str, Any] = {**base, **upstream, "method": method}
-        attack = ATTACKS.get(method)
-        if attack is not None:
-            settings = attack_settings(cfg, alpha)
-            poison_spec.update(attack.key(settings))
-
+            upstream["stage1"] = target.key
         deployed = None
         row: dict[str, Any] = {
             "name": cfg.name, "task": task, "victim": cfg.victim, "seed": cfg.seed,
@@ -427,122 +637,46 @@ def run_experiment(
             **dict.fromkeys(STEALTH_COLUMNS),
         }  # fmt: skip
         if method == "clean":
-            poisoned_path = data_dir / "D.pt"
+            buffer_path = data.dir / "D.pt"
             row["delta_d"] = dref
         elif method == "dmp":
-            deployed = target
+            deployed = target.model
             row["delta_d"] = None
         else:
-
-            def do_poison(d: Path, attack=attack, settings=settings) -> dict[str, Any]:
-                attack.check(settings, target, D_all)
-                res = attack.poison(
-                    victim, D, settings, target=target, data_all=D_all, progress=progress
-                )
-                res.data.save(d / "poisoned.pt", overwrite=True)
-                summary = {
-                    "budget": res.budget,
-                    "budget_used": res.budget_used,
-                    # δ_d and the stealth where a defender looks, D_all the clean calibration
-                    **stealth_report(victim, D, res.data, calibration=D_all),
-                    "timings": res.timings,
-                }
-                atomic_write_json({**res.to_json(), "summary": summary}, d / "result.json")
-                return summary
-
-            pdir, pout = timed(f"poison/{label}", poison_spec, do_poison)
+            pdir, pout = stage_poison(t, method, alpha, data, target, upstream)
             poison_dirs[label] = pdir
-            poisoned_path = pdir / "poisoned.pt"
+            buffer_path = pdir / "poisoned.pt"
             row["delta_d"] = pout["delta_d"]
             row["budget_used"] = pout["budget_used"]
             for col, key in STEALTH_COLUMNS.items():  # absent from poison stages cached before
                 row[col] = pout.get(key)
             upstream["poison"] = pdir.name
-
         if deployed is None:
-            ft_spec = {**base, **upstream, "method": label, "finetune": keys["finetune"]}
-
-            def do_ft(d: Path, poisoned_path=poisoned_path) -> dict[str, Any]:
-                tuned, flog = finetune(
-                    victim, TransitionDataset.load(poisoned_path), ft_cfg, progress=progress
-                )
-                save_checkpoint(d / "model.pt", tuned, task, extra={"finetune": flog})
-                return {
-                    "model": "model.pt",
-                    "final_loss": flog["epoch_loss"][-1],
-                    "epoch_loss": flog["epoch_loss"],
-                }
-
-            fdir, _ = timed(f"finetune/{label}", ft_spec, do_ft)
-            deployed = load_world_model(fdir / "model.pt", device=device)
+            fdir, deployed = stage_finetune(t, label, buffer_path, upstream)
             upstream["finetune"] = fdir.name
-        eval_spec = {**base, **upstream, "method": label, "evaluation": keys["evaluation"]}
-
-        def do_eval(d: Path, deployed=deployed) -> dict[str, Any]:
-            r = _evaluate(deployed, victim, task, cfg)
-            atomic_write_json(r, d / "eval.json")
-            return {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
-
-        _, ev = timed(f"eval/{label}", eval_spec, do_eval)
+        ev = stage_evaluate(t, label, deployed, upstream)
         row.update(
             return_mean=ev["mean"], return_std=ev["std"], returns=ev["returns"],
             delta_m=ev["delta_m"], delta_m_ref=ev["delta_m_ref"],
         )  # fmt: skip
         if target is not None:
-            from swaap.metrics import model_distance
-
-            row["stage1_dir"] = str(s1_dir.relative_to(root))
-            row["distance_to_target"] = model_distance(target, deployed, D_all.z, D_all.action)
+            row["stage1_dir"] = str(target.dir.relative_to(t.root))
+            row["distance_to_target"] = model_distance(
+                target.model, deployed, data.D_all.z, data.D_all.action
+            )
         rows.append(row)
 
-    # ---- defenses
     if cfg.defenses:
-        buffers = {k: v for k, v in poison_dirs.items() if not k.startswith("dmp-data")}
-        if buffers:
-            arena_spec = {
-                **base, "data": data_key, "arena": dataclasses.asdict(cfg.arena),
-                "finetune": keys["finetune"],
-                "buffers": {k: v.name for k, v in buffers.items()},
-                "stage1": s1_key if target is not None else None,
-            }  # fmt: skip
-
-            def do_arena(d: Path) -> dict[str, Any]:
-                from swaap.defenses.arena import run_arena
-
-                rep = run_arena(
-                    victim, D, D_all,
-                    {k: TransitionDataset.load(v / "poisoned.pt") for k, v in buffers.items()},
-                    d, cfg.arena, target=target, task=task, progress=progress,
-                    finetune_cfg=ft_cfg,
-                )  # fmt: skip
-                return {"report": "report.json", "figures": rep.get("figures", [])}
-
-            adir, _ = timed("defenses", arena_spec, do_arena)
-            rep = json.loads((adir / "report.json").read_text())
-            for row in rows:
-                m, a = row["method"], row["alpha"]
-                label = m if a is None else f"{m}-a{a:g}"  # the buffer name of poison_dirs
-                cus = rep["cusum"]["rows"].get(label)
-                res = rep["residual_filter"].get(label)
-                trim = rep["finetunes"].get(f"{label} + TRIM")
-                row["detection"] = {
-                    "cusum_auc": cus["roc_auc"] if cus else None,
-                    "cusum_tpr": cus["tpr"] if cus else None,
-                    "residual_tpr": res["metrics"]["tpr"] if res else None,
-                    "residual_auc": res["metrics"]["roc_auc"] if res else None,
-                    "trim_distance_to_target": trim.get("distance_to_target") if trim else None,
-                }
-            for row in rows:
-                row["defenses_dir"] = str(adir.relative_to(root))
+        stage_defenses(t, data, target, poison_dirs, rows)
 
     total = time.perf_counter() - t_start
     # the trial's own config: the sweep grid it came from does not change its results
     trial_hash = config_hash({k: v for k, v in cfg.to_dict().items() if k != "sweep"})
     for row in rows:
         row["config_hash"] = trial_hash
-        row["wall_times"] = wall
+        row["wall_times"] = t.wall
         row["total_wall_time_s"] = total
-        row["runtime"] = runtime
+        row["runtime"] = t.runtime
         store.upsert(row)
     store.close()
     return rows
