@@ -45,7 +45,7 @@ def run(size: str, task: str, steps: int, mpc: bool, kernels: str) -> dict:
         obs, acts, rews = [env.reset()], [], []
         for _ in range(ell):
             a = env.rand_act()
-            o, r, _, _ = env.step(a)
+            o, r, _, _, _ = env.step(a)
             obs.append(o), acts.append(a), rews.append(r)
         buffer.add(
             torch.as_tensor(np.stack(obs)),
@@ -57,7 +57,7 @@ def run(size: str, task: str, steps: int, mpc: bool, kernels: str) -> dict:
     def one_step(t: int) -> None:
         nonlocal obs
         action = agent.act(obs, t0=t == 0, eval_mode=False).cpu().numpy()
-        obs, _, _, _ = env.step(action)
+        obs, *_ = env.step(action)
         agent.update(*buffer.sample(cfg.batch_size, cfg.horizon))
 
     for t in range(3):  # warm-up

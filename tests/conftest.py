@@ -19,6 +19,5 @@ def short_episodes(monkeypatch):
     seeding, bookkeeping) that do not need a whole episode."""
     from swaap.envs import dmc
 
-    for cls in (dmc.DMCEnv, dmc.BatchedEnv):
-        monkeypatch.setattr(cls, "episode_length", 50)
+    monkeypatch.setattr(dmc.DMCEnv, "episode_length", 50)  # BatchedEnv takes its copies' length
     return 50

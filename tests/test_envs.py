@@ -45,7 +45,7 @@ def _rollout(env, n, actions=None):
     rewards = []
     for i in range(n):
         a = env.rand_act() if actions is None else actions[i]
-        o, r, d, _ = env.step(a)
+        o, r, _, _, _ = env.step(a)
         obs.append(o)
         rewards.append(r)
     return np.stack(obs), np.asarray(rewards)
@@ -67,9 +67,10 @@ def test_all_tasks_construct_with_expected_dims():
         assert (env.obs_dim, env.action_dim) == _expected_dims(name), name
         assert obs.shape == (env.obs_dim,) and obs.dtype == np.float32, name
         assert env.episode_length == 500 and env.action_repeat == 2
-        o, r, d, info = env.step(env.rand_act())
+        o, r, term, trunc, info = env.step(env.rand_act())
         assert o.shape == (env.obs_dim,) and o.dtype == np.float32
-        assert isinstance(r, float) and d is False and isinstance(info, dict)
+        assert isinstance(r, float) and term is False and trunc is False
+        assert info == {"t": 1, "success": 0.0}
         env.close()
 
 
@@ -96,7 +97,7 @@ def test_action_repeat_sums_rewards_against_raw_env(name):
     rng = np.random.default_rng(0)
     for _ in range(20):
         a = rng.uniform(-1.2, 1.2, size=env.action_dim).astype(np.float32)
-        obs, r, done, _ = env.step(a)
+        obs, r, term, trunc, _ = env.step(a)
         scaled = scale_action(np.clip(a, -1, 1), spec.minimum, spec.maximum)
         r_raw = 0.0
         for _ in range(2):
@@ -105,7 +106,7 @@ def test_action_repeat_sums_rewards_against_raw_env(name):
         obs_raw = np.concatenate([v.reshape(-1) for v in ts.observation.values()])
         assert r == pytest.approx(r_raw, abs=1e-12)
         np.testing.assert_array_equal(obs, obs_raw.astype(np.float32))
-        assert not done
+        assert not term and not trunc
 
 
 def test_scale_action_mapping():
@@ -133,17 +134,18 @@ def test_quadruped_nonunit_bounds_reach_physics():
 def test_episode_is_exactly_500_agent_steps():
     env = make_env("cartpole-balance", seed=0)
     env.reset()
-    dones = []
+    ends = []
     for _ in range(500):
-        _, _, d, info = env.step(env.rand_act())
-        dones.append(d)
-    assert dones[-1] is True and not any(dones[:-1])
-    assert info["truncated"] and not info["terminated"] and info["t"] == 500
+        _, _, term, trunc, info = env.step(env.rand_act())
+        assert term is False  # DMC never terminates: the time limit truncates
+        ends.append(trunc)
+    assert ends[-1] is True and not any(ends[:-1])
+    assert info["t"] == 500 and info["success"] == 0.0
     with pytest.raises(RuntimeError, match="reset"):
         env.step(env.rand_act())
     env.reset()
-    _, _, d, _ = env.step(env.rand_act())
-    assert d is False
+    _, _, term, trunc, _ = env.step(env.rand_act())
+    assert term is False and trunc is False
 
 
 def test_step_before_reset_raises():
@@ -210,8 +212,10 @@ def test_batched_env_matches_single_envs():
     assert obs[0].shape == (n, 6) and obs[0].dtype == np.float32
     rewards = []
     for t in range(steps):
-        o, r, d, infos = benv.step(actions[t])
-        assert o.shape == (n, 6) and r.shape == (n,) and d.shape == (n,) and d.dtype == bool
+        o, r, term, trunc, infos = benv.step(actions[t])
+        assert o.shape == (n, 6) and r.shape == (n,)
+        for d in (term, trunc):
+            assert d.shape == (n,) and d.dtype == bool and not d.any()
         assert len(infos) == n
         obs.append(o)
         rewards.append(r)
@@ -229,8 +233,10 @@ def test_batched_env_finishes_together():
     benv = BatchedEnv("pendulum-swingup", 2, seed=0)
     benv.reset()
     for t in range(500):
-        _, _, d, _ = benv.step(benv.rand_act())
-        assert d.all() == (t == 499) and d.any() == (t == 499)
+        _, _, term, trunc, _ = benv.step(benv.rand_act())
+        assert not term.any()
+        assert trunc.all() == (t == 499) and trunc.any() == (t == 499)
+    assert benv.finished.all()
 
 
 def _roundtrip(state):
@@ -297,7 +303,7 @@ def test_a_registered_suite_is_found_by_prefix_and_in_turn():
             assert env.episode_length == 20 and env.name == "toy:short-pole"
         finally:
             env.close()
-        with pytest.raises(ValueError, match="known prefixes: dmc:, toy:"):
+        with pytest.raises(ValueError, match="known prefixes: dmc:, gym:, toy:"):
             parse_task_name("mw:push")
         with pytest.raises(ValueError, match="short-pole"):
             make_env("toy:long-pole")

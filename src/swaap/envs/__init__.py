@@ -1,10 +1,16 @@
-"""Environments: benchmark suites chosen by a task name's prefix (:mod:`swaap.envs.registry`);
-so far the DeepMind Control Suite with TD-MPC2's semantics (:mod:`swaap.envs.dmc`)."""
+"""Environments: the :class:`~swaap.envs.base.Env` contract (Gymnasium-style ``step`` with
+``terminated`` / ``truncated`` and ``info["success"]``), benchmark suites chosen by a task name's
+prefix (:mod:`swaap.envs.registry`), the DeepMind Control Suite with TD-MPC2's semantics
+(:mod:`swaap.envs.dmc`), any Gymnasium env (:mod:`swaap.envs.gym`, ``gym:Pendulum-v1``), and
+:class:`~swaap.envs.batched.BatchedEnv`, N copies of one task stepped together."""
 
-from swaap.envs.dmc import DMC_TASKS, BatchedEnv, DMCEnv, scale_action
+from swaap.envs.base import Env, check_env, default_discount
+from swaap.envs.batched import BatchedEnv
+from swaap.envs.dmc import DMC_TASKS, DMCEnv, scale_action
 from swaap.envs.registry import (
     SUITES,
     Suite,
+    discount,
     episode_length,
     make_env,
     parse_task_name,
@@ -16,7 +22,11 @@ __all__ = [
     "SUITES",
     "BatchedEnv",
     "DMCEnv",
+    "Env",
     "Suite",
+    "check_env",
+    "default_discount",
+    "discount",
     "episode_length",
     "make_env",
     "parse_task_name",

@@ -3,13 +3,17 @@
 Semantics follow ``tdmpc2/envs/dmcontrol.py`` (see ``docs/fidelity.md``, TD-MPC2 facts §5):
 
 * action repeat 2, rewards of the repeated control steps summed;
-* 500 agent steps per episode (= 1000 control steps); ``done=True`` at step 500 is a time-limit
-  truncation, there are no terminations;
+* 500 agent steps per episode (= 1000 control steps); the episode ends at step 500 by a
+  time-limit truncation (``truncated=True``), DMC tasks never terminate (``terminated`` is
+  always False) and have no success signal (``info["success"]`` is 0.0);
+* discount 0.99, TD-MPC2's heuristic for 500 steps (:func:`swaap.envs.base.default_discount`);
 * observations: concatenation of the flattened dm_control observation dict values, in the dict's
   order, as float32, no normalisation;
 * agent actions live in [-1, 1] and are scaled linearly to the task's ``action_spec`` bounds
   (``dm_control.suite.wrappers.action_scale`` semantics);
 * seeding through the task's random state, ``task_kwargs={'random': seed}``.
+
+:class:`DMCEnv` keeps the :class:`swaap.envs.base.Env` contract.
 """
 
 from __future__ import annotations
@@ -22,6 +26,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # no display here; state observations
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from dm_control import suite  # noqa: E402
+
+from swaap.envs import batched  # noqa: E402
+from swaap.envs.base import check_action, default_discount  # noqa: E402
 
 __all__ = [
     "DMC_TASKS",
@@ -172,6 +179,10 @@ class DMCEnv:
     episode_length = EPISODE_LENGTH
     action_repeat = ACTION_REPEAT
 
+    @property
+    def discount(self) -> float:
+        return default_discount(self.episode_length)
+
     def __init__(self, name: str, seed: int = 0):
         self.name = parse_task_name(name)
         self.seed = int(seed)
@@ -209,26 +220,25 @@ class DMCEnv:
         """Agent steps taken in the current episode."""
         return self._t
 
-    def reset(self) -> np.ndarray:
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """A new episode; ``seed`` re-seeds the task and ``rand_act`` first (as a fresh env)."""
+        if seed is not None:
+            self.seed = int(seed)
+            self._env.task.random.seed(self.seed)
+            self._rng = np.random.default_rng(self.seed)
         ts = self._env.reset()
         self._t = 0
         self._needs_reset = False
         return _flatten_obs(ts.observation)
 
-    def step(self, action) -> tuple[np.ndarray, float, bool, dict]:
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """``(obs, reward, terminated, truncated, info)``; ``terminated`` is always False."""
         if self._needs_reset:
             raise RuntimeError(
                 f"{self.name}: step() called on a finished (or never reset) episode; "
                 "call reset() first."
             )
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (self.action_dim,):
-            raise ValueError(
-                f"{self.name}: expected action of shape ({self.action_dim},), got {action.shape}"
-            )
-        if np.isnan(action).any():
-            raise ValueError(f"{self.name}: action contains NaN: {action}")
-        action = np.clip(action, -1.0, 1.0)
+        action = check_action(self.name, action, self.action_dim)
         scaled = scale_action(action, self._act_min, self._act_max).astype(self._act_dtype)
         reward = 0.0
         ts = None
@@ -241,8 +251,8 @@ class DMCEnv:
         done = self._t >= self.episode_length or ts.last()
         if done:
             self._needs_reset = True
-        info = {"t": self._t, "truncated": bool(done), "terminated": False, "success": 0.0}
-        return _flatten_obs(ts.observation), reward, bool(done), info
+        info = {"t": self._t, "success": 0.0}
+        return _flatten_obs(ts.observation), reward, False, bool(done), info
 
     def rand_act(self) -> np.ndarray:
         """A uniform random action in [-1, 1] from the env's own RNG (seeded by ``seed``)."""
@@ -281,64 +291,11 @@ def _copy_plain(obj):
     return obj
 
 
-class BatchedEnv:
-    """``num_envs`` copies of a task seeded ``seed, seed+1, ...``, stepped together in-process.
-    The task may be of any registered suite (:mod:`swaap.envs.registry`).
-
-    All copies share the episode length, so they finish together.
-    """
-
-    episode_length = EPISODE_LENGTH  # DMC's; an instance has its task's
-    action_repeat = ACTION_REPEAT
-
-    def __init__(self, name: str, num_envs: int, seed: int = 0):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.num_envs = int(num_envs)
-        self.seed = int(seed)
-        from swaap.envs.registry import make_env
-
-        self.envs = [make_env(name, seed=self.seed + i) for i in range(self.num_envs)]
-        self.name = self.envs[0].name
-        self.episode_length = int(self.envs[0].episode_length)
-        self.obs_dim = self.envs[0].obs_dim
-        self.action_dim = self.envs[0].action_dim
-
-    def reset(self) -> np.ndarray:
-        return np.stack([env.reset() for env in self.envs])
+class BatchedEnv(batched.BatchedEnv):
+    """Deprecated: the old four-tuple ``step -> (obs, reward, done, infos)`` with ``done =
+    terminated | truncated``, kept until its last caller (``swaap.attacks.stage1``) moves to
+    :class:`swaap.envs.BatchedEnv` and its five-tuple."""
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
-        actions = np.asarray(actions, dtype=np.float32)
-        if actions.shape != (self.num_envs, self.action_dim):
-            raise ValueError(
-                f"{self.name}: expected actions of shape ({self.num_envs}, {self.action_dim}), "
-                f"got {actions.shape}"
-            )
-        results = [env.step(a) for env, a in zip(self.envs, actions, strict=True)]
-        obs = np.stack([r[0] for r in results])
-        reward = np.asarray([r[1] for r in results], dtype=np.float64)
-        done = np.asarray([r[2] for r in results], dtype=bool)
-        infos = [r[3] for r in results]
-        return obs, reward, done, infos
-
-    def rand_act(self) -> np.ndarray:
-        return np.stack([env.rand_act() for env in self.envs])
-
-    def get_state(self) -> dict:
-        return {"name": self.name, "envs": [env.get_state() for env in self.envs]}
-
-    def set_state(self, state: dict) -> None:
-        if len(state["envs"]) != self.num_envs:
-            raise ValueError(f"state has {len(state['envs'])} envs, expected {self.num_envs}")
-        for env, s in zip(self.envs, state["envs"], strict=True):
-            env.set_state(s)
-
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
-    def __len__(self) -> int:
-        return self.num_envs
-
-    def __repr__(self) -> str:
-        return f"BatchedEnv({self.name!r}, num_envs={self.num_envs}, seed={self.seed})"
+        obs, reward, terminated, truncated, infos = super().step(actions)
+        return obs, reward, terminated | truncated, infos

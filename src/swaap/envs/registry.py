@@ -1,11 +1,16 @@
 """Environment suites, chosen by a task name's prefix (``dmc:walker-walk``); a bare name
 (``walker-walk``) is looked up in each suite in turn, as TD-MPC2 tries its suites.
 
-A suite is one module (``envs/dmc.py``) plus one :func:`register_suite` call of a
-:class:`Suite`: its task names, how to make one environment, and each task's episode length. The
-package's :func:`make_env`, :func:`parse_task_name`, :func:`episode_length` and
-:class:`~swaap.envs.dmc.BatchedEnv` dispatch through it, so collection, evaluation and training
-take any registered suite's tasks.
+A suite is one module (``envs/dmc.py``, ``envs/gym.py``) plus one :func:`register_suite` call of
+a :class:`Suite`: its task names, how to make one environment (an :class:`~swaap.envs.base.Env`),
+and each task's episode length and discount. The package's :func:`make_env`,
+:func:`parse_task_name`, :func:`episode_length`, :func:`discount` and
+:class:`~swaap.envs.batched.BatchedEnv` dispatch through it, so collection, evaluation and
+training take any registered suite's tasks.
+
+Built in: ``dmc:`` (the DeepMind Control Suite) and ``gym:`` (any registered Gymnasium id, e.g.
+``gym:Pendulum-v1``; needs ``pip install 'swaap[gym]'``, and is imported only when a ``gym:``
+task is used). Gymnasium ids always carry the prefix: bare names are not looked up there.
 """
 
 from __future__ import annotations
@@ -26,13 +31,25 @@ class Suite:
     tasks: Callable[[], Sequence[str]]
     """The bare task names it knows."""
     make: Callable[[str, int], Any]
-    """``make(bare_name, seed) -> env`` (``reset``, ``step``, ``obs_dim``, ``action_dim``,
-    ``episode_length``, ``rand_act``, ``get_state`` / ``set_state``, ``close``)."""
+    """``make(bare_name, seed) -> env``, an :class:`~swaap.envs.base.Env`."""
     episode_length: Callable[[str], int]
-    """Agent steps per episode of a task."""
+    """Agent steps per episode of a task (its time limit)."""
+    discount: Callable[[str], float] | None = None
+    """The discount γ of a task; None: TD-MPC2's heuristic from the episode length
+    (:func:`~swaap.envs.base.default_discount`, 0.99 for DMC)."""
     bare_names: bool = True
     """Whether its tasks are named without the prefix in stored records (DMC's are:
     ``walker-walk``); otherwise the canonical name keeps it (``mw:push``)."""
+    knows: Callable[[str], bool] | None = None
+    """Whether a bare name is one of its tasks; None: membership in ``tasks()``. For open
+    suites (Gymnasium), whose tasks are whatever is registered when asked."""
+    try_bare: bool = True
+    """Whether a bare name (no prefix) is looked up in this suite."""
+    hint: str | None = None
+    """What error messages say about its tasks instead of listing ``tasks()``."""
+
+    def has(self, bare: str) -> bool:
+        return self.knows(bare) if self.knows is not None else bare in self.tasks()
 
 
 SUITES: dict[str, Suite] = {}
@@ -51,7 +68,9 @@ def unregister_suite(prefix: str) -> None:
 
 
 def _known() -> str:
-    return "; ".join(f"{s.prefix}: ({s.title}) {', '.join(s.tasks())}" for s in SUITES.values())
+    return "; ".join(
+        f"{s.prefix}: ({s.title}) {s.hint or ', '.join(s.tasks())}" for s in SUITES.values()
+    )
 
 
 def resolve(name: str) -> tuple[Suite, str]:
@@ -67,11 +86,11 @@ def resolve(name: str) -> tuple[Suite, str]:
                 f"{', '.join(p + ':' for p in SUITES)}. Known tasks: {_known()}"
             )
         suite = SUITES[prefix]
-        if bare not in suite.tasks():
+        if not suite.has(bare):
             raise ValueError(f"Unknown task {name!r}. Known tasks: {_known()}")
         return suite, bare
     for suite in SUITES.values():  # a bare name: each suite in turn
-        if text in suite.tasks():
+        if suite.try_bare and suite.has(text):
             return suite, text
     raise ValueError(f"Unknown task {name!r}. Known tasks: {_known()}")
 
@@ -95,6 +114,16 @@ def episode_length(name: str) -> int:
     return int(suite.episode_length(bare))
 
 
+def discount(name: str) -> float:
+    """The discount γ of task ``name`` (the suite's, else TD-MPC2's episode-length heuristic)."""
+    from swaap.envs.base import default_discount
+
+    suite, bare = resolve(name)
+    if suite.discount is not None:
+        return float(suite.discount(bare))
+    return default_discount(int(suite.episode_length(bare)))
+
+
 def _builtin() -> None:
     from swaap.envs import dmc
 
@@ -105,6 +134,25 @@ def _builtin() -> None:
             tasks=lambda: tuple(dmc.DMC_TASKS),
             make=lambda bare, seed: dmc.DMCEnv(bare, seed=seed),
             episode_length=lambda bare: dmc.DMCEnv.episode_length,
+        )
+    )
+
+    def gym_suite():  # imported on first use: `import swaap` never imports gymnasium
+        from swaap.envs import gym
+
+        return gym
+
+    register_suite(
+        Suite(
+            prefix="gym",
+            title="Gymnasium",
+            tasks=lambda: gym_suite().registered_ids(),
+            make=lambda bare, seed: gym_suite().GymEnv(bare, seed=seed),
+            episode_length=lambda bare: gym_suite().max_episode_steps(bare),
+            bare_names=False,
+            knows=lambda bare: gym_suite().is_registered(bare),
+            try_bare=False,
+            hint="any registered Gymnasium id with a time limit, e.g. gym:Pendulum-v1",
         )
     )
 
