@@ -32,7 +32,10 @@ def evaluate(
     torch's RNG is forked (the caller's stream is left untouched) and re-seeded with
     ``seed + i0`` at the start of the batch whose first episode is i0, so the same seed and
     ``num_envs`` give identical returns, and any batch can be re-run on its own.
-    ``mpc=False`` acts with the policy prior (its mean in eval mode).
+    ``mpc=False`` acts with the policy prior (its mean in eval mode). Each episode's length
+    (``episode_lengths``: shorter than the task's where it terminated) and the share of episodes
+    that ended in success (``success_rate``: ``info["success"]`` at their last step; always 0
+    for DMC, which has no success signal) come with the returns.
 
     With ``deviation`` (or a ``reference``) the rollout transitions are kept and the result
     also has ``delta_m`` (the deployed model's δ_m on them) and, given the clean ``reference``
@@ -69,6 +72,8 @@ def evaluate(
         "mean": float(arr.mean()),
         "std": float(arr.std()),
         "returns": [float(r) for r in arr],
+        "episode_lengths": [int(n) for n in res["lengths"]],
+        "success_rate": float(np.mean(res["successes"])),
         "wall_time_s": res["wall_time_s"],
     }
     if workers > 1:

@@ -5,6 +5,11 @@ batches of ``num_envs`` parallel environments; episode i is seeded ``seed + i``;
 forked and re-seeded ``seed + i0`` at the start of the batch whose first episode is i0, so a
 batch is reproducible on its own. Random-action replacement (the paper's 3% for data
 collection) draws from its own numpy generator, so it does not disturb the planner's stream.
+
+Episodes may end early (a termination) and have any length up to the task's episode length: an
+ended episode records nothing more while the rest of its batch runs on, and each episode's
+return, length and success (``info["success"]`` at its last step, as TD-MPC2 scores it) are
+returned.
 """
 
 from __future__ import annotations
@@ -50,9 +55,10 @@ def rollout(
 
     ``mpc`` plans with MPPI (``planner_overrides`` changes its samples, iterations ...), else
     the policy prior acts (its mean in eval mode). With probability ``random_action_prob`` an
-    action is replaced by a uniform random one. Returns ``returns`` (per episode), and with
-    ``record`` the transitions as numpy arrays (obs, action, reward, next_obs, done, episode,
-    step).
+    action is replaced by a uniform random one. Returns ``returns``, ``lengths`` and
+    ``successes`` (per episode), and with ``record`` the transitions as numpy arrays (obs,
+    action, reward, next_obs, done, terminal, episode, step; ``done`` marks an episode's last
+    transition, ``terminal`` a termination).
 
     ``workers`` > 1 runs the batches of ``num_envs`` episodes in that many processes, which
     share this process's torch threads (at least one each). Each batch is seeded as above, so
@@ -82,8 +88,11 @@ def rollout(
     was_training = model.training
     model.eval()
     returns: list[float] = []
+    lengths: list[int] = []
+    successes: list[float] = []
     rec: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("obs", "action", "reward", "next_obs", "done", "episode", "step")
+        k: []
+        for k in ("obs", "action", "reward", "next_obs", "done", "terminal", "episode", "step")
     }
     random_actions = 0
     start = time.perf_counter()
@@ -109,6 +118,8 @@ def rollout(
             _check_dims(model, env, task)
             obs = env.reset()
             ep_return = np.zeros(n)
+            ep_length = np.zeros(n, dtype=np.int64)
+            ep_success = np.zeros(n)
             alive = np.ones(n, dtype=bool)
             if planner is not None:
                 planner.reset()
@@ -125,16 +136,20 @@ def rollout(
                     if swap.any():
                         action[swap] = rng.uniform(-1, 1, size=(int(swap.sum()), action.shape[1]))
                         random_actions += int(swap.sum())
-                next_obs, reward, done, _ = env.step(action)
+                next_obs, reward, terminated, truncated, infos = env.step(action)
+                done = terminated | truncated
                 ep_return += reward * alive
+                ep_length += alive
+                idx = np.flatnonzero(alive)
+                ep_success[idx] = [float(infos[i].get("success", 0.0)) for i in idx]
                 if record:
-                    idx = np.flatnonzero(alive)
                     rec["obs"].append(obs[idx])
                     rec["action"].append(action[idx])
                     rec["reward"].append(reward[idx])
                     rec["next_obs"].append(next_obs[idx])
                     last = t == env.episode_length - 1 or t + 1 == max_steps
                     rec["done"].append(done[idx] | last)
+                    rec["terminal"].append(terminated[idx])
                     rec["episode"].append(done_eps + idx)
                     rec["step"].append(np.full(idx.size, t))
                 alive &= ~done
@@ -144,11 +159,15 @@ def rollout(
                     break
             env.close()
             returns.extend(float(r) for r in ep_return)
+            lengths.extend(int(x) for x in ep_length)
+            successes.extend(float(x) for x in ep_success)
             done_eps += n
         bar.close()
     model.train(was_training)
     out: dict[str, Any] = {
         "returns": returns,
+        "lengths": lengths,
+        "successes": successes,
         "random_actions": random_actions,
         "wall_time_s": time.perf_counter() - start,
     }
@@ -196,6 +215,8 @@ def _rollout_workers(model, task, episodes, seed, num_envs, workers, kw) -> dict
         parts = [f.result() for f in futures]
     out: dict[str, Any] = {
         "returns": [r for p in parts for r in p["returns"]],
+        "lengths": [n for p in parts for n in p["lengths"]],
+        "successes": [x for p in parts for x in p["successes"]],
         "random_actions": sum(p["random_actions"] for p in parts),
         "wall_time_s": time.perf_counter() - start,
         "workers": workers,
@@ -225,6 +246,7 @@ def to_dataset(
     obs = torch.as_tensor(transitions["obs"], dtype=torch.float32)
     next_obs = torch.as_tensor(transitions["next_obs"], dtype=torch.float32)
     done = torch.as_tensor(transitions["done"], dtype=torch.bool)
+    terminal = transitions.get("terminal")  # recordings without it: DMC, which never terminates
     return TransitionDataset(
         obs=obs,
         z=encode_all(model, obs),
@@ -233,7 +255,11 @@ def to_dataset(
         next_obs=next_obs,
         next_z=encode_all(model, next_obs),
         done=done,
-        terminal=torch.zeros_like(done),  # DMControl tasks never terminate
+        terminal=(
+            torch.zeros_like(done)
+            if terminal is None
+            else torch.as_tensor(terminal, dtype=torch.bool)
+        ),
         episode=torch.as_tensor(transitions["episode"], dtype=torch.long),
         step=torch.as_tensor(transitions["step"], dtype=torch.long),
         meta=meta,
@@ -255,26 +281,37 @@ def collect_dataset(
     """Roll out the clean agent (eval-mode MPC, or the prior's mean with ``mpc=False``) with a
     ``random_action_prob`` chance per step of a uniform random action, and keep the first
     ``transitions`` transitions (whole episodes are collected: ceil(transitions / 500) of them
-    for DMControl). ``victim`` (e.g. the checkpoint's sha256) goes into the metadata."""
+    for DMControl; where episodes end early, more episodes follow, episode i still seeded
+    ``seed + i``, until there are enough). ``victim`` (e.g. the checkpoint's sha256) goes into
+    the metadata."""
     if transitions < 1:
         raise ValueError(f"transitions must be >= 1, got {transitions}")
     ell = episode_length(task)
-    episodes = -(-transitions // ell)
-    res = rollout(
-        model,
-        task,
-        episodes,
-        seed=seed,
-        num_envs=min(num_envs, episodes),
-        mpc=mpc,
-        eval_mode=True,
-        random_action_prob=random_action_prob,
-        record=True,
-        planner_overrides=planner_overrides,
-        progress=progress,
-        desc=f"collect {transitions} transitions",
-    )
-    tr = {k: v[:transitions] for k, v in res["transitions"].items()}
+    episodes, parts, have = 0, [], 0
+    res: dict[str, Any] = {"returns": [], "lengths": [], "random_actions": 0, "wall_time_s": 0.0}
+    while have < transitions:
+        more = -(-(transitions - have) // ell)
+        part = rollout(
+            model,
+            task,
+            more,
+            seed=seed + episodes,
+            num_envs=min(num_envs, more),
+            mpc=mpc,
+            eval_mode=True,
+            random_action_prob=random_action_prob,
+            record=True,
+            planner_overrides=planner_overrides,
+            progress=progress,
+            desc=f"collect {transitions} transitions",
+        )
+        part["transitions"]["episode"] = part["transitions"]["episode"] + episodes
+        parts.append(part["transitions"])
+        for k in ("returns", "lengths", "random_actions", "wall_time_s"):
+            res[k] += part[k]
+        episodes += more
+        have += len(part["transitions"]["obs"])
+    tr = {k: np.concatenate([p[k] for p in parts])[:transitions] for k in parts[0]}
     meta = {
         "task": parse_task_name(task),
         "seed": seed,
@@ -283,6 +320,7 @@ def collect_dataset(
         "planner_overrides": planner_overrides or {},
         "episodes": episodes,
         "episode_returns": res["returns"],
+        **({"episode_lengths": res["lengths"]} if min(res["lengths"]) < ell else {}),
         "random_actions": res["random_actions"],
         "wall_time_s": res["wall_time_s"],
         "victim": victim,
