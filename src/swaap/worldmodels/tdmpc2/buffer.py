@@ -1,8 +1,14 @@
 """Episode replay buffer with TD-MPC2's slice sampling (facts §3, "Batch").
 
-An episode is stored as ell+1 entries: entry 0 holds the reset observation, entry t holds
-(o_t, a_{t-1}, r_{t-1}). A sample is ``batch_size`` slices of H+1 consecutive entries, each inside
-one episode, returned as obs (H+1, B, O), action (H, B, A), reward (H, B, 1), terminated (H, B, 1).
+An episode of L <= ell steps is stored as L+1 entries (padded to ell+1): entry 0 holds the reset
+observation, entry t holds (o_t, a_{t-1}, r_{t-1}). A sample is ``batch_size`` slices of H+1
+consecutive entries, each inside one episode, returned as obs (H+1, B, O), action (H, B, A),
+reward (H, B, 1), terminated (H, B, 1).
+
+While every stored episode has the full ell steps (DMC) a slice is an episode drawn uniformly and
+a start drawn uniformly in [0, ell - H]. Once episodes end early (a termination) the episode is
+drawn uniformly among those with at least H steps and the start uniformly in [0, L - H], as
+TorchRL's ``SliceSampler`` (TD-MPC2's) does, so a slice never crosses an episode's end.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ import torch
 
 
 class EpisodeBuffer:
-    """Fixed-capacity FIFO of complete episodes, all of the same length."""
+    """Fixed-capacity FIFO of complete episodes of at most ``episode_length`` steps each."""
 
     def __init__(
         self,
@@ -34,6 +40,7 @@ class EpisodeBuffer:
         self.action = torch.zeros(0, ell, action_dim, device=self.device)
         self.reward = torch.zeros(0, ell, device=self.device)
         self.terminated = torch.zeros(0, ell, device=self.device)
+        self.length = torch.zeros(0, dtype=torch.long)  # steps of each stored episode (CPU)
         self.num_added = 0  # episodes ever added
 
     def _reserve(self, n: int) -> None:
@@ -46,6 +53,9 @@ class EpisodeBuffer:
             grown = torch.zeros(new, *old.shape[1:], device=self.device, dtype=old.dtype)
             grown[:have] = old
             setattr(self, name, grown)
+        grown = torch.zeros(new, dtype=torch.long)
+        grown[:have] = self.length
+        self.length = grown
 
     def __len__(self) -> int:
         """Number of stored episodes."""
@@ -53,7 +63,7 @@ class EpisodeBuffer:
 
     @property
     def num_transitions(self) -> int:
-        return len(self) * self.episode_length
+        return int(self.length[: len(self)].sum())
 
     def add(
         self,
@@ -62,30 +72,51 @@ class EpisodeBuffer:
         reward: torch.Tensor,
         terminated: torch.Tensor | None = None,
     ) -> None:
-        """Add one episode: obs (ell+1, O), action (ell, A), reward (ell,)."""
+        """Add one episode of L <= ell steps: obs (L+1, O), action (L, A), reward (L,) and
+        optionally terminated (L,) (1 at a termination; None: all 0)."""
         ell = self.episode_length
-        if obs.shape[0] != ell + 1 or action.shape[0] != ell or reward.shape[0] != ell:
+        n = action.shape[0]
+        if not 1 <= n <= ell or obs.shape[0] != n + 1 or reward.shape[0] != n:
             raise ValueError(
-                f"episode must have {ell + 1} observations and {ell} actions/rewards, got "
-                f"{obs.shape[0]}, {action.shape[0]}, {reward.shape[0]}"
+                f"episode must have L+1 observations and L actions/rewards with 1 <= L <= {ell}, "
+                f"got {obs.shape[0]}, {action.shape[0]}, {reward.shape[0]}"
             )
+        if terminated is not None and terminated.numel() != n:
+            raise ValueError(f"terminated must have {n} entries, got {terminated.numel()}")
         i = self.num_added % self.max_episodes
         self._reserve(i + 1)
-        self.obs[i] = obs.to(self.device)
-        self.action[i] = action.to(self.device)
-        self.reward[i] = reward.reshape(ell).to(self.device)
-        self.terminated[i] = 0 if terminated is None else terminated.reshape(ell).to(self.device)
+        if n < ell:  # clear a longer episode this slot held before
+            for name in ("obs", "action", "reward", "terminated"):
+                getattr(self, name)[i].zero_()
+        self.obs[i, : n + 1] = obs.to(self.device)
+        self.action[i, :n] = action.to(self.device)
+        self.reward[i, :n] = reward.reshape(n).to(self.device)
+        self.terminated[i, :n] = 0 if terminated is None else terminated.reshape(n).to(self.device)
+        self.length[i] = n
         self.num_added += 1
 
     def sample(
         self, batch_size: int, horizon: int, generator: torch.Generator | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Uniform slices of horizon+1 entries (episodes all have the same length)."""
+        """Uniform slices of horizon+1 entries, each inside one episode (module docstring)."""
         if len(self) == 0:
             raise RuntimeError("cannot sample from an empty buffer")
         ell = self.episode_length
-        ep = torch.randint(0, len(self), (batch_size,), generator=generator)
-        start = torch.randint(0, ell - horizon + 1, (batch_size,), generator=generator)
+        lengths = self.length[: len(self)]
+        if bool((lengths == ell).all()):  # complete episodes only (DMC): the fixed-length draw
+            ep = torch.randint(0, len(self), (batch_size,), generator=generator)
+            start = torch.randint(0, ell - horizon + 1, (batch_size,), generator=generator)
+        else:
+            ok = torch.nonzero(lengths >= horizon).squeeze(1)
+            if ok.numel() == 0:
+                raise RuntimeError(
+                    f"no stored episode has the {horizon} steps a slice of horizon {horizon} "
+                    f"needs (the longest has {int(lengths.max())})"
+                )
+            ep = ok[torch.randint(0, ok.numel(), (batch_size,), generator=generator)]
+            starts = (lengths[ep] - horizon + 1).double()
+            start = torch.rand(batch_size, generator=generator, dtype=torch.float64) * starts
+            start = start.long()
         ep, start = ep.to(self.device), start.to(self.device)
         steps = start.unsqueeze(0) + torch.arange(horizon + 1, device=self.device).unsqueeze(1)
         obs = self.obs[ep.unsqueeze(0), steps]  # (H+1, B, O)
@@ -105,6 +136,7 @@ class EpisodeBuffer:
             "action": self.action[:n].cpu(),
             "reward": self.reward[:n].cpu(),
             "terminated": self.terminated[:n].cpu(),
+            "length": self.length[:n].clone(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -123,4 +155,6 @@ class EpisodeBuffer:
         self.action[:n] = state["action"].to(self.device)
         self.reward[:n] = state["reward"].to(self.device)
         self.terminated[:n] = state["terminated"].to(self.device)
+        # states saved before episodes could end early hold complete episodes only
+        self.length[:n] = state.get("length", torch.full((n,), self.episode_length))
         self.num_added = int(state["num_added"])

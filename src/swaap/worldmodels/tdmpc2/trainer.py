@@ -4,6 +4,12 @@ Seed steps of uniform random actions, then ``seed_steps`` updates at once, then 
 environment step; evaluation every ``eval_every`` steps; a resume checkpoint (agent, optimisers,
 RunningScale, replay buffer, environment and torch RNG states) at episode boundaries every
 ``checkpoint_every`` steps, so a stopped run loses at most that many steps.
+
+Episodes end where the environment says (``terminated`` or ``truncated``), so they may be shorter
+than the task's episode length. Evaluation and checkpoints happen at the first episode boundary
+at or after each multiple of ``eval_every`` / ``checkpoint_every`` (TD-MPC2's schedule), which for
+DMC's fixed 500-step episodes is the multiple itself when it is one of 500. A termination needs
+an episodic agent (``agent_overrides={"episodic": True}``), as in TD-MPC2.
 """
 
 from __future__ import annotations
@@ -202,15 +208,22 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
     obs_ep: list[np.ndarray] = []
     act_ep: list[np.ndarray] = []
     rew_ep: list[float] = []
+    term_ep: list[float] = []
     update_rows: list[dict[str, float]] = []
     obs = None
+    done, t, last_boundary = True, 0, step  # the loop starts (or resumes) at a boundary
+
+    def crossed(every: int) -> bool:  # a multiple of `every` in (last_boundary, step]
+        return step // every > last_boundary // every
+
     while True:
-        if step % ell == 0:  # episode boundary
+        if done:  # episode boundary
             if obs_ep:
                 buffer.add(
                     torch.as_tensor(np.stack(obs_ep)),
                     torch.as_tensor(np.stack(act_ep)),
                     torch.as_tensor(np.asarray(rew_ep, dtype=np.float32)),
+                    torch.as_tensor(np.asarray(term_ep, dtype=np.float32)),
                 )
                 logger.log(
                     {
@@ -222,35 +235,42 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
                     step,
                 )
                 bar.set_postfix(ret=f"{np.sum(rew_ep):.1f}")
-                obs_ep, act_ep, rew_ep, update_rows = [], [], [], []
+                obs_ep, act_ep, rew_ep, term_ep, update_rows = [], [], [], [], []
             resumed_here = step == resume_step  # eval and checkpoint were done before the stop
-            if cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
+            if cfg.eval_every and (step == 0 or crossed(cfg.eval_every)) and step < cfg.steps:
                 if not resumed_here:
                     last_eval = run_eval(step)
-            if step > 0 and (step % checkpoint_every == 0 or step >= cfg.steps):
+            if step > 0 and (crossed(checkpoint_every) or step >= cfg.steps):
                 if not resumed_here:
                     save_state(step)
             if step >= cfg.steps:
                 break
             obs = env.reset()
-            obs_ep = [obs]
-        t = step % ell
+            obs_ep, done, t, last_boundary = [obs], False, 0, step
         if step <= seed_steps:
             action = env.rand_act()
         else:
             action = agent.act(obs, t0=t == 0, eval_mode=False).cpu().numpy()
-        obs, reward, done, _ = env.step(action)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        if terminated and not agent_cfg.episodic:
+            raise ValueError(
+                f"{env.name} terminated an episode at step {t + 1}, but the agent is not "
+                'episodic: pass agent_overrides={"episodic": True} (TD-MPC2\'s episodic=true)'
+            )
+        done = terminated or truncated
+        t += 1
         obs_ep.append(obs)
         act_ep.append(action.astype(np.float32))
         rew_ep.append(reward)
+        term_ep.append(float(terminated))
         if step >= seed_steps:
             for _ in range(seed_steps if step == seed_steps else 1):
                 batch = buffer.sample(agent_cfg.batch_size, agent_cfg.horizon)
                 update_rows.append(agent.update(*batch))
         step += 1
         bar.update(1)
-        if done and step % ell != 0:
-            raise RuntimeError("environment ended off an episode boundary")
+        if t >= ell and not done:
+            raise RuntimeError(f"{env.name} ran past its episode_length ({ell}) without ending")
     bar.close()
 
     final = run_eval(step)

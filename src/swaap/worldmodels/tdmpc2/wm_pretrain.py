@@ -15,6 +15,10 @@ Resumable at every stage: the buffer is written in chunks of ``chunk_episodes`` 
 checksummed file), and training saves agent, optimisers, RunningScale and RNG states every
 ``checkpoint_every`` updates. The result is a pretrain-style run directory (config.json,
 summary.json, models/final.pt) that ``swaap zoo add`` turns into a zoo entry.
+
+It collects ceil(transitions / episode_length) episodes; in a task whose episodes can end early
+(a termination) the buffer then holds fewer than ``transitions`` transitions (the summary's
+``buffer_transitions`` says how many).
 """
 
 from __future__ import annotations
@@ -107,17 +111,27 @@ def chunk_is_mpc(k: int, share: float) -> bool:
 
 
 def _episodes(transitions: dict[str, np.ndarray], ell: int) -> dict[str, torch.Tensor]:
-    """Episode-major recorded transitions -> obs (E, ell+1, O), action (E, ell, A), reward."""
-    n = transitions["obs"].shape[0]
-    if n % ell:
-        raise RuntimeError(f"{n} transitions are not whole episodes of {ell} steps")
-    e = n // ell
-    obs = transitions["obs"].reshape(e, ell, -1)
-    last = transitions["next_obs"].reshape(e, ell, -1)[:, -1:]
+    """Episode-major recorded transitions -> obs (E, ell+1, O), action (E, ell, A), reward,
+    terminated (E, ell) and length (E,): an episode of L < ell steps is zero-padded after L."""
+    ids, starts, counts = np.unique(transitions["episode"], return_index=True, return_counts=True)
+    e, obs_dim = ids.size, transitions["obs"].shape[1]
+    out = {
+        "obs": np.zeros((e, ell + 1, obs_dim), dtype=np.float32),
+        "action": np.zeros((e, ell, transitions["action"].shape[1]), dtype=np.float32),
+        "reward": np.zeros((e, ell), dtype=np.float32),
+        "terminated": np.zeros((e, ell), dtype=np.float32),
+    }
+    for i, (s, n) in enumerate(zip(starts, counts, strict=True)):
+        if n > ell or not transitions["done"][s + n - 1]:
+            raise RuntimeError(f"episode {ids[i]} has {n} transitions, not a whole episode")
+        out["obs"][i, :n] = transitions["obs"][s : s + n]
+        out["obs"][i, n] = transitions["next_obs"][s + n - 1]
+        out["action"][i, :n] = transitions["action"][s : s + n]
+        out["reward"][i, :n] = transitions["reward"][s : s + n]
+        out["terminated"][i, :n] = transitions["terminal"][s : s + n]
     return {
-        "obs": torch.as_tensor(np.concatenate([obs, last], axis=1), dtype=torch.float32),
-        "action": torch.as_tensor(transitions["action"].reshape(e, ell, -1), dtype=torch.float32),
-        "reward": torch.as_tensor(transitions["reward"].reshape(e, ell), dtype=torch.float32),
+        **{k: torch.as_tensor(v) for k, v in out.items()},
+        "length": torch.as_tensor(counts, dtype=torch.long),
     }
 
 
@@ -174,8 +188,14 @@ def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: b
             }
             atomic_torch_save(chunk, path)
         stats["returns"].extend(chunk["returns"])
+        # chunks written before episodes could end early hold whole ell-step episodes only
+        lengths = chunk.get("length", torch.full((n_ep,), ell))
         for i in range(n_ep):
-            buffer.add(chunk["obs"][i], chunk["action"][i], chunk["reward"][i])
+            n = int(lengths[i])
+            term = chunk["terminated"][i, :n] if "terminated" in chunk else None
+            buffer.add(
+                chunk["obs"][i, : n + 1], chunk["action"][i, :n], chunk["reward"][i, :n], term
+            )
     return buffer, stats
 
 
@@ -319,13 +339,13 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     summary = {
         "run_dir": str(run_dir),
         "model": str(run_dir / "models" / "final.pt"),
-        "steps": int(base.get("env_steps", 0)) + stats["episodes"] * buffer.episode_length,
+        "steps": int(base.get("env_steps", 0)) + buffer.num_transitions,
         "wall_time_s": float(base.get("train_wall_time_s", 0.0)) + wall,
         "pretrain_wm": {
             "base": str(cfg.victim),
             "base_sha256": vsha,
             "base_env_steps": int(base.get("env_steps", 0)),
-            "buffer_transitions": stats["episodes"] * buffer.episode_length,
+            "buffer_transitions": buffer.num_transitions,
             "buffer_episodes": stats["episodes"],
             "mpc_chunks": stats["mpc_chunks"],
             "chunks": stats["chunks"],
