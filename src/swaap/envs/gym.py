@@ -31,16 +31,20 @@ import numpy as np
 from swaap.envs.base import check_action, default_discount
 from swaap.envs.dmc import scale_action
 
-__all__ = ["GymEnv", "is_registered", "max_episode_steps", "registered_ids"]
+__all__ = ["GymEnv", "GymnasiumMissing", "is_registered", "max_episode_steps", "registered_ids"]
 
-_INSTALL = "the gym: suite needs Gymnasium: pip install 'swaap[gym]'"
+
+class GymnasiumMissing(ImportError, ValueError):
+    """Gymnasium is not installed (a ValueError too: the CLI reports it in one line)."""
 
 
 def _gymnasium():
     try:
         import gymnasium
     except ImportError as e:
-        raise ImportError(_INSTALL) from e
+        raise GymnasiumMissing(
+            "gym: tasks need Gymnasium, which is not installed: pip install 'swaap[gym]'"
+        ) from e
     return gymnasium
 
 
