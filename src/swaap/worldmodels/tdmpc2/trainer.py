@@ -7,9 +7,10 @@ RunningScale, replay buffer, environment and torch RNG states) at episode bounda
 
 Episodes end where the environment says (``terminated`` or ``truncated``), so they may be shorter
 than the task's episode length. Evaluation and checkpoints happen at the first episode boundary
-at or after each multiple of ``eval_every`` / ``checkpoint_every`` (TD-MPC2's schedule), which for
-DMC's fixed 500-step episodes is the multiple itself when it is one of 500. A termination needs
-an episodic agent (``agent_overrides={"episodic": True}``), as in TD-MPC2.
+at or after each multiple of ``eval_every`` / ``checkpoint_every`` (TD-MPC2's schedule). With
+DMC's fixed 500-step episodes that is the multiple itself whenever it is a multiple of 500, as
+the defaults are. A termination needs an episodic agent (``agent_overrides={"episodic": True}``),
+as in TD-MPC2.
 """
 
 from __future__ import annotations
