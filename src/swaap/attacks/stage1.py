@@ -370,7 +370,7 @@ def real_rollouts(model, task: str, steps: int, num_envs: int, seed: int, cfg: S
     """The agent (θ planning with ψ, or its prior) in the real environment from fresh resets:
     ``num_envs`` environments for ``steps`` steps each (an early episode end stops that one).
     Returns flat z, action, reward (real), next_z (encoded real next states)."""
-    from swaap.envs.dmc import BatchedEnv
+    from swaap.envs import BatchedEnv
 
     planner = _planner(model, cfg) if cfg.actor == "mpc" else None
     env = BatchedEnv(task, num_envs, seed=seed)
@@ -382,14 +382,14 @@ def real_rollouts(model, task: str, steps: int, num_envs: int, seed: int, cfg: S
         for t in range(steps):
             z = model.encode(torch.as_tensor(obs, dtype=torch.float32, device=dev))
             a = _act(model, planner, z, t == 0)
-            next_obs, reward, done, _ = env.step(a.float().cpu().numpy())
+            next_obs, reward, terminated, truncated, _ = env.step(a.float().cpu().numpy())
             nz = model.encode(torch.as_tensor(next_obs, dtype=torch.float32, device=dev))
             idx = torch.as_tensor(np.flatnonzero(alive), device=dev)
             rows["z"].append(z[idx])
             rows["action"].append(a[idx])
             rows["reward"].append(torch.as_tensor(reward, dtype=torch.float32, device=dev)[idx])
             rows["next_z"].append(nz[idx])
-            alive &= ~done
+            alive &= ~(terminated | truncated)
             obs = next_obs
             if not alive.any():
                 break

@@ -27,13 +27,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from dm_control import suite  # noqa: E402
 
-from swaap.envs import batched  # noqa: E402
 from swaap.envs.base import check_action, default_discount  # noqa: E402
 
 __all__ = [
     "DMC_TASKS",
     "DMCEnv",
-    "BatchedEnv",
     "parse_task_name",
     "scale_action",
 ]
@@ -289,13 +287,3 @@ def _copy_plain(obj):
     if isinstance(obj, np.integer):
         return int(obj)
     return obj
-
-
-class BatchedEnv(batched.BatchedEnv):
-    """Deprecated: the old four-tuple ``step -> (obs, reward, done, infos)`` with ``done =
-    terminated | truncated``, kept until its last caller (``swaap.attacks.stage1``) moves to
-    :class:`swaap.envs.BatchedEnv` and its five-tuple."""
-
-    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
-        obs, reward, terminated, truncated, infos = super().step(actions)
-        return obs, reward, terminated | truncated, infos
