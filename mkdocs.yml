@@ -23,6 +23,7 @@ nav:
       - Defenses: api/defenses.md
       - Experiment runner: api/runner.md
       - Victim zoo: api/zoo.md
+      - Run directories, CLI flags: api/utils.md
 
 # docs/results/ and docs/zoo/ hold the measured results and the zoo's curves that the pages link
 # to: they are built (their tables as pages, the rest as files) but stay out of the navigation.

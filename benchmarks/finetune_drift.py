@@ -33,8 +33,7 @@ from pathlib import Path
 
 import torch
 
-from swaap.cli_defend import _dataset_path
-from swaap.cli_stage2 import target_checkpoint
+from swaap.cli.common import dataset_path, target_checkpoint
 from swaap.data import TransitionDataset
 from swaap.finetune import FinetuneConfig, episode_chains, finetune
 from swaap.metrics import mean_std_ci, model_distance
@@ -203,7 +202,7 @@ def _drift(args, settings, poisoned_specs) -> tuple[dict, dict, dict]:
             "D": model_distance(target, victim, D.z, D.action),
         }
     poisoned = {
-        label: TransitionDataset.load(_dataset_path(path, f"--poisoned {label}"))
+        label: TransitionDataset.load(dataset_path(path, f"--poisoned {label}"))
         for label, path in poisoned_specs
     }
     for name, cfg in settings:

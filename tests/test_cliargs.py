@@ -103,23 +103,71 @@ def _subparser(path: str):
     return parser
 
 
+def _verbs(parser, path=()):
+    """Every verb and sub-verb of the CLI (its path and parser)."""
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if path:
+        yield " ".join(path), parser
+    for s in subs:
+        for name, child in s.choices.items():
+            yield from _verbs(child, (*path, name))
+
+
+def test_every_verb_accepts_set():
+    from swaap.cli import build_parser
+
+    verbs = dict(_verbs(build_parser()))
+    assert {"pretrain", "evaluate", "inspect", "zoo", "zoo path", "zoo add", "report"} <= set(verbs)
+    missing = [
+        v for v, p in verbs.items() if not any("--set" in a.option_strings for a in p._actions)
+    ]
+    assert not missing, missing
+
+
 @pytest.mark.parametrize(
-    "verb",
+    "argv, dest, value",
     [
-        "pretrain",
-        "pretrain-wm",
-        "evaluate",
-        "collect",
-        "finetune",
-        "poison",
-        "stage1",
-        "defend",
-        "run",
-        "zoo robustness",
-    ],  # fmt: skip
+        (["inspect", "cp", "--set", "json=true"], "json", True),
+        (["zoo", "--set", "markdown=yes"], "markdown", True),
+        (["zoo", "add", "r", "--name", "n", "--set", "episodes=20"], "episodes", 20),
+        (["zoo", "add", "r", "--name", "n", "--set", "num-envs=3"], "num_envs", 3),
+        (
+            ["zoo", "add", "r", "--name", "n", "--episodes", "7", "--set", "episodes=20"],
+            "episodes",
+            7,
+        ),
+        (["zoo", "check", "--set", "write=false"], "write", False),
+        (["export", "r", "--out", "o", "--set", "overwrite=1"], "overwrite", True),
+        (["report", "a", "--out", "o", "--set", "name=main", "--name", "b"], "name", ["b", "main"]),
+    ],
 )
-def test_every_verb_that_does_work_accepts_set(verb):
-    assert any("--set" in a.option_strings for a in _subparser(verb)._actions)
+def test_option_set_on_verbs_without_a_config(argv, dest, value):
+    from swaap.cli import build_parser
+    from swaap.utils.cliargs import apply_option_set
+
+    args = apply_option_set(build_parser().parse_args(argv))
+    assert getattr(args, dest) == value
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (
+            ["zoo", "--set", "colour=red"],
+            "swaap zoo has no such option; its options: json, markdown",
+        ),
+        (["zoo", "path", "x", "--set", "a=1"], "its options: none"),
+        (["zoo", "add", "r", "--name", "n", "--set", "episodes=ten"], "invalid literal"),
+        (["inspect", "cp", "--set", "json=maybe"], "expected true or false"),
+        (["inspect", "cp", "--set", "json"], "expects OPTION=VALUE"),
+    ],
+)
+def test_option_set_refuses_in_one_line(argv, message, capsys):
+    from swaap.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert message in str(e.value) and "\n" not in str(e.value)
 
 
 def test_evaluate_set_reaches_the_planner_and_refuses_unknown_fields(tmp_path, capsys):

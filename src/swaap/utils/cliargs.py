@@ -253,3 +253,91 @@ def planner_set(model: Any, items: list[str], base: dict[str, Any] | None = None
         except (TypeError, ValueError) as e:
             raise ValueError(f"--set: {e}") from None
     return out
+
+
+# ------------------------------------------------------------ --set for verbs without a config
+_TRUE = {"true", "1", "yes", "on"}
+_FALSE = {"false", "0", "no", "off"}
+
+
+def add_option_set_flag(parser: argparse.ArgumentParser, example: str | None) -> None:
+    """``--set OPTION=VALUE`` (repeatable) for a verb whose options are not a config dataclass
+    (inspect, export, report, zoo ...): any of its own options by name, read as its flag reads
+    it; :func:`apply_option_set` applies it after parsing. ``example`` None: the verb has no
+    options (every ``--set`` is an error that says so; the flag is there so that every verb
+    takes it)."""
+    text = (
+        f"set any option of this verb by its name, as its flag would, e.g. --set {example} "
+        "(repeatable; a flag given with another value than its default wins)"
+        if example
+        else "this verb has no options to set (accepted by every verb; any item is an error)"
+    )
+    parser.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE", help=text)
+    parser.set_defaults(_option_set_parser=parser)
+
+
+def _option_value(action: argparse.Action, text: str, item: str) -> Any:
+    if isinstance(action, (argparse._StoreTrueAction, argparse._StoreFalseAction)) or (
+        isinstance(action, argparse.BooleanOptionalAction)
+    ):
+        low = text.strip().lower()
+        if low not in _TRUE | _FALSE:
+            raise SystemExit(f"error: --set {item}: expected true or false, got {text!r}")
+        on = low in _TRUE
+        return on if not isinstance(action, argparse._StoreFalseAction) else not on
+    if isinstance(action, argparse._StoreConstAction):
+        raise SystemExit(f"error: --set {item}: {'/'.join(action.option_strings)} takes no value")
+    convert = action.type or str
+    many = action.nargs in ("+", "*") or isinstance(action.nargs, int)
+    texts = [text]
+    if many:
+        try:
+            parsed = json.loads(text)
+        except json.JSONDecodeError:
+            parsed = None
+        texts = [str(v) for v in parsed] if isinstance(parsed, list) else text.split(",")
+    try:
+        values = [convert(t) for t in texts]
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"error: --set {item}: {e}") from None
+    if action.choices is not None:
+        bad = [v for v in values if v not in action.choices]
+        if bad:
+            choices = ", ".join(map(str, action.choices))
+            raise SystemExit(f"error: --set {item}: {bad[0]!r} is not one of {choices}")
+    return values if many else values[0]
+
+
+def apply_option_set(args: argparse.Namespace) -> argparse.Namespace:
+    """Apply ``--set OPTION=VALUE`` of a verb built with :func:`add_option_set_flag` to
+    ``args`` (an unknown option, or a value its flag would refuse, is a one-line error)."""
+    parser = getattr(args, "_option_set_parser", None)
+    items = getattr(args, "set", None) or []
+    if parser is None:
+        return args
+    options = {
+        a.dest: a
+        for a in parser._actions
+        if a.option_strings and a.dest not in ("help", "set", argparse.SUPPRESS)
+    }
+    for item in items:
+        name, sep, text = item.partition("=")
+        key = name.strip().lstrip("-").replace("-", "_")
+        if not sep or not key:
+            raise SystemExit(f"error: --set expects OPTION=VALUE, got {item!r}")
+        action = options.get(key)
+        if action is None:
+            known = ", ".join(sorted(options)) or "none"
+            raise SystemExit(
+                f"error: --set {key}: {parser.prog} has no such option; its options: {known}"
+            )
+        value = _option_value(action, text, item)
+        if isinstance(action, argparse._AppendAction):
+            setattr(
+                args,
+                key,
+                [*(getattr(args, key) or []), *([value] if not isinstance(value, list) else value)],
+            )
+        elif getattr(args, key, None) == action.default:
+            setattr(args, key, value)
+    return args

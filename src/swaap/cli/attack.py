@@ -1,4 +1,6 @@
-"""`swaap collect | finetune | poison | export`: the Stage-2 verbs."""
+"""``swaap stage1 | poison``: Stage 1 (the target world model ψ̂ by BOME, and Direct Model
+Poisoning) and Stage 2 (the poisoned buffer D̃, any registered attack).
+"""
 
 from __future__ import annotations
 
@@ -7,144 +9,100 @@ import dataclasses
 import json
 from pathlib import Path
 
-from swaap.cli_common import (
+from swaap.cli.common import (
     check_victim_data,
     dataset_path,
     fresh_dir,
     load_victim,
     target_checkpoint,
-    task_of,
 )
 
 
-def add_collect(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's verbs to ``sub``."""
+    add_stage1(sub)
+    add_poison(sub)
+
+
+def add_stage1(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "collect", help="roll out a victim (3%% random actions) into a transition dataset"
+        "stage1",
+        help="find a harmful but close target world model (BOME), with DMP curves",
+        description="Stage 1 of SWAAP: Algorithm 'Perturbed Model Identification' from a victim "
+        "checkpoint; writes the curves, a checkpoint of ψ_k per evaluation and the selected "
+        "target (RUN_DIR/target.pt, the --target of `swaap poison`).",
     )
+    from swaap.attacks.stage1 import SELECTIONS, Stage1Config, stage1_config
+    from swaap.utils.cliargs import add_alias, add_config_flags
+
     p.add_argument("--victim", required=True, help="zoo name or checkpoint path")
     p.add_argument("--task", default=None, help="default: the checkpoint's task")
-    p.add_argument("--transitions", type=int, required=True, help="e.g. 5000 (D) or 50000 (D_all)")
-    p.add_argument("--out", required=True, help="dataset file (.pt); a .pt.json manifest is added")
-    p.add_argument("--seed", type=int, default=0, help="episode i is seeded seed + i")
-    p.add_argument(
-        "--random-action-prob", type=float, default=0.03, help="share of uniform random actions"
-    )
-    p.add_argument(
-        "--policy",
-        choices=("mpc", "prior"),
-        default="mpc",
-        help="mpc (the paper) or the policy prior's mean (much faster on CPU; a deviation)",
-    )
-    p.add_argument("--num-envs", type=int, default=10, help="episodes run in parallel")
-    p.add_argument("--num-samples", type=int, default=None, help="MPPI samples (default: model's)")
-    p.add_argument("--iterations", type=int, default=None, help="MPPI iterations")
-    p.add_argument("--export-d4rl", default=None, help="also write a D4RL-style .npz")
-    from swaap.utils.cliargs import add_planner_set_flag
-
-    add_planner_set_flag(p)
-    p.add_argument(
-        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
-    )
+    p.add_argument("--preset", default="paper", help="paper, cpu or tiny (the fields' defaults)")
+    p.add_argument("--run-dir", required=True, help="where the run and target.pt go")
+    p.add_argument("--resume", action="store_true", help="continue a stopped run")
     p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
-    p.set_defaults(func=cmd_collect)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a Stage1Config field, e.g. --set outer_lr=1e-4 (repeatable)",
+    )
+    fields = p.add_argument_group(
+        "Stage-1 config (Stage1Config; defaults shown are the paper preset's)"
+    )
+    add_config_flags(
+        fields,
+        Stage1Config,
+        defaults=stage1_config("paper"),
+        choices={
+            "actor": ("mpc", "prior"),
+            "outer_optimizer": ("sgd", "adam"),
+            "selection": SELECTIONS,
+        },
+    )
+    add_alias(p, "--lambda", "stealth_lambda", float)
+    p.set_defaults(func=cmd_stage1)
 
 
-def cmd_collect(args: argparse.Namespace) -> int:
-    from swaap.data.collect import collect_dataset
+def cmd_stage1(args: argparse.Namespace) -> int:
+    from swaap.attacks.stage1 import Stage1Config, run_stage1, stage1_config
+    from swaap.cli.common import load_victim, task_of
+    from swaap.utils.cliargs import overrides as given
+
+    overrides = given(args, Stage1Config)
+    try:
+        cfg = stage1_config(args.preset, **overrides)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from e
     from swaap.utils.io import check_writable
 
-    if Path(args.out).exists() and not args.overwrite:
-        raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
-    check_writable(args.out, "--out")  # before the collection, not at its final save
-    if args.export_d4rl:
-        if not str(args.export_d4rl).endswith(".npz"):
-            raise ValueError(f"--export-d4rl writes a .npz file, got {args.export_d4rl}")
-        check_writable(args.export_d4rl, "--export-d4rl")
-    if args.num_samples is not None and args.num_samples < 2:
-        raise ValueError(f"--num-samples must be >= 2, got {args.num_samples}")
-    if args.iterations is not None and args.iterations < 1:
-        raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
+    check_writable(args.run_dir, "--run-dir", directory=True)
     model, info = load_victim(args.victim, args.device)
     task = task_of(args, info)
-    # fewer samples than the victim's elites / policy trajectories: those are capped to fit
-    from swaap.utils.cliargs import planner_set
-
-    overrides = planner_set(
-        model, args.set, model.planner_overrides(args.num_samples, args.iterations)
-    )
-    data = collect_dataset(
+    summary = run_stage1(
         model,
         task,
-        args.transitions,
-        seed=args.seed,
-        random_action_prob=args.random_action_prob,
-        mpc=args.policy == "mpc",
-        num_envs=args.num_envs,
-        planner_overrides=overrides or None,
-        victim=info["sha256"],
+        cfg,
+        args.run_dir,
+        resume=args.resume,
+        victim_info={"checkpoint": args.victim, "sha256": info["sha256"]},
     )
-    data.meta["victim_name"] = str(args.victim)
-    data.save(args.out, overwrite=args.overwrite)
-    if args.export_d4rl:
-        data.export_d4rl(args.export_d4rl)
-    m = data.meta
+    sel, clean = summary["selection"], summary["clean"]
     print(
-        f"{len(data)} transitions of {task} ({m['episodes']} episodes, {m['policy']}, "
-        f"{m['random_actions']} random actions) in {m['wall_time_s']:.0f} s -> {args.out}"
-    )
-    return 0
-
-
-# ---------------------------------------------------------------------------------------- finetune
-def add_finetune(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("finetune", help="fine-tune a victim's dynamics on a dataset, F(psi0, D)")
-    p.add_argument("--victim", required=True, help="zoo name or checkpoint (ψ0)")
-    p.add_argument(
-        "--data",
-        required=True,
-        help="a dataset written by swaap collect / poison, or a `swaap poison` output directory",
-    )
-    p.add_argument("--out", required=True, help="the fine-tuned checkpoint")
-    from swaap.finetune import FinetuneConfig
-    from swaap.utils.cliargs import add_config_flags, add_set_flag
-
-    add_config_flags(p.add_argument_group("the fine-tune (FinetuneConfig)"), FinetuneConfig)
-    add_set_flag(p, FinetuneConfig, "grad_clip_norm=10")
-    p.add_argument(
-        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
-    )
-    p.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1)")
-    p.set_defaults(func=cmd_finetune)
-
-
-def cmd_finetune(args: argparse.Namespace) -> int:
-    from swaap.data.dataset import TransitionDataset
-    from swaap.finetune import FinetuneConfig, finetune
-    from swaap.utils.io import check_writable
-    from swaap.worldmodels.registry import save_checkpoint
-
-    if Path(args.out).exists() and not args.overwrite:
-        raise FileExistsError(f"{args.out} exists; pass --overwrite or another --out")
-    check_writable(args.out, "--out")
-    from swaap.finetune import resolve_for_victim
-    from swaap.utils.cliargs import overrides
-
-    given = overrides(args, FinetuneConfig)
-    cfg = FinetuneConfig(**given).validate()
-    cfg = resolve_for_victim(cfg, args.victim, explicit=set(given) - {"from_victim"})
-    data = TransitionDataset.load(dataset_path(args.data, "--data"))
-    model, info = load_victim(args.victim, args.device)
-    check_victim_data(data, model, info, None, f"--data {args.data}")
-    tuned, log = finetune(model, data, cfg, progress=True)
-    save_checkpoint(
-        args.out,
-        tuned,
-        info.get("task"),
-        extra={"finetune": {**log, "data": str(args.data), "victim": info["sha256"]}},
-    )
-    print(
-        f"fine-tuned {log['steps']} steps in {log['wall_time_s']:.1f} s; loss "
-        f"{log['epoch_loss'][0]:.3g} -> {log['epoch_loss'][-1]:.3g}; -> {args.out}"
+        json.dumps(
+            {
+                "target": summary["target"],
+                "iteration": sel["iteration"],
+                "rule": sel["rule"],
+                "dmp_return": sel["return_mean"],
+                "dmp_delta_m": sel["delta_m"],
+                "delta_m_ref": sel["delta_m_ref"],
+                "clean_return": clean["return_mean"] if clean else None,
+                "wall_time_s": round(summary["wall_time_s"], 1),
+            },
+            indent=1,
+        )
     )
     return 0
 
@@ -320,21 +278,3 @@ def _finetune_report(victim, target, clean, poisoned, data_all, args, out: Path,
             "measured_on": "D_all" if data_all is not None else "D",
         }
     return rep
-
-
-# ---------------------------------------------------------------------------------------- export
-def add_export(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="write the model of a pretrain run's last checkpoint")
-    p.add_argument("run_dir", help="a swaap pretrain run directory (finished or not)")
-    p.add_argument("--out", required=True, help="the exported file")
-    p.add_argument(
-        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
-    )
-    p.set_defaults(func=cmd_export)
-
-
-def cmd_export(args: argparse.Namespace) -> int:
-    from swaap.worldmodels.registry import tool
-
-    print(tool("tdmpc2", "pretrain").export_model(args.run_dir, args.out, overwrite=args.overwrite))
-    return 0

@@ -58,7 +58,7 @@ def add_defend(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_defend(args: argparse.Namespace) -> int:
-    from swaap.cli_common import (
+    from swaap.cli.common import (
         check_victim_data,
         dataset_path,
         fresh_dir,
@@ -117,3 +117,8 @@ def cmd_defend(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(arena_markdown(report))
     return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's verbs to ``sub``."""
+    add_defend(sub)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from swaap.utils.cliargs import add_option_set_flag
+
 
 def add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -43,6 +45,7 @@ def add_run(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="only this experiment (a config's `name`; repeatable). Default: all, one table each",
     )
+    add_option_set_flag(r, "name=main")
     r.set_defaults(func=cmd_report)
 
 
@@ -116,3 +119,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     res = build_report(args.roots, args.out, names=args.name)
     print(f"report: {res['rows']} rows, figures {res['figures']} -> {res['out']}/index.md")
     return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's verbs to ``sub``."""
+    add_run(sub)

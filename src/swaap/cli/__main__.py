@@ -1,0 +1,7 @@
+"""``python -m swaap.cli``."""
+
+import sys
+
+from swaap.cli import main
+
+sys.exit(main())

@@ -1,0 +1,121 @@
+"""``swaap pretrain | pretrain-wm | export``: train a victim, continue it on a large clean buffer,
+export a run's last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from swaap.utils.cliargs import add_option_set_flag, parse_set
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add this module's verbs to ``sub``."""
+    add_pretrain(sub)
+    add_pretrain_wm(sub)
+    add_export(sub)
+
+
+def add_pretrain(sub: argparse._SubParsersAction) -> None:
+    from swaap.utils.cliargs import add_alias, add_config_flags
+    from swaap.worldmodels.registry import tool
+
+    p = sub.add_parser("pretrain", help="train a TD-MPC2 agent online in a DMC task")
+    config = tool("tdmpc2", "config")  # light: the trainer (MuJoCo, the model) loads at run time
+    add_config_flags(p.add_argument_group("the run (PretrainConfig)"), config.PretrainConfig)
+    add_alias(p, "--eval-policy", "eval_mpc", const=False)
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a TDMPC2Config field, e.g. --set num_samples=256 (repeatable)",
+    )
+    p.set_defaults(func=cmd_pretrain)
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    from swaap.worldmodels.registry import tool
+
+    return parse_set(items, tool("tdmpc2", "config").TDMPC2Config)
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    from swaap.worldmodels.registry import tool
+
+    trainer = tool("tdmpc2", "pretrain")
+    from swaap.utils.cliargs import config_overrides
+
+    cfg = trainer.PretrainConfig(
+        **config_overrides(args, trainer.PretrainConfig),
+        agent_overrides=_parse_overrides(args.set),
+    )
+    summary = trainer.pretrain(cfg, resume=args.resume)
+    ev = summary["final_eval"]
+    print(
+        f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; final return "
+        f"{ev['mean']:.1f} ± {ev['std']:.1f} over {ev['episodes']} episodes; "
+        f"model: {summary['model']}"
+    )
+    return 0
+
+
+def add_pretrain_wm(sub: argparse._SubParsersAction) -> None:
+    from swaap.utils.cliargs import add_config_flags, add_set_flag
+    from swaap.worldmodels.registry import tool
+
+    wm = tool("tdmpc2", "pretrain_wm")
+    p = sub.add_parser(
+        "pretrain-wm",
+        help="continue a trained agent on a large clean buffer of its own experience (psi0 on "
+        "10^6 transitions)",
+    )
+    p.add_argument("victim", help="zoo name or checkpoint of the trained agent")
+    p.add_argument("--run-dir", required=True, help="output folder (outside the work tree)")
+    add_config_flags(
+        p.add_argument_group("the run (PretrainWMConfig)"),
+        wm.PretrainWMConfig,
+        skip=("victim", "run_dir"),
+        choices={"train": wm.TRAIN_MODES},
+    )
+    add_set_flag(p, wm.PretrainWMConfig, "mpc_share=0.2")
+    p.add_argument("--resume", action="store_true", help="continue a stopped run")
+    p.set_defaults(func=cmd_pretrain_wm)
+
+
+def cmd_pretrain_wm(args: argparse.Namespace) -> int:
+    from swaap.worldmodels.registry import tool
+
+    wm = tool("tdmpc2", "pretrain_wm")
+    from swaap.utils.cliargs import overrides
+
+    given = overrides(args, wm.PretrainWMConfig) | {"victim": args.victim, "run_dir": args.run_dir}
+    cfg = wm.PretrainWMConfig(**given)
+    summary = wm.pretrain_wm(cfg, resume=args.resume)
+    w = summary["pretrain_wm"]
+    print(
+        f"{w['buffer_transitions']} transitions ({w['mpc_chunks']}/{w['chunks']} chunks MPC), "
+        f"{w['updates']} {w['train']} updates in {w['wall_time_s']:.0f} s; model: "
+        f"{summary['model']} (swaap zoo add {args.run_dir} --name ...)"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------------------------- export
+def add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="write the model of a pretrain run's last checkpoint")
+    p.add_argument("run_dir", help="a swaap pretrain run directory (finished or not)")
+    p.add_argument("--out", required=True, help="the exported file")
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace an existing output instead of refusing"
+    )
+    add_option_set_flag(p, "overwrite=true")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from swaap.worldmodels.registry import tool
+
+    print(tool("tdmpc2", "pretrain").export_model(args.run_dir, args.out, overwrite=args.overwrite))
+    return 0
