@@ -224,3 +224,13 @@ def test_pretrain_on_episodes_that_end_early(tmp_path):
     assert int(n.sum()) == out["steps"] and int(n.max()) < EARLY_LIMIT and len(set(n.tolist())) > 1
     for i, k in enumerate(n.tolist()):  # the termination flag sits at each episode's last step
         assert buf["terminated"][i, k - 1] == 1 and buf["terminated"][i].sum() == 1
+
+
+def test_cli_evaluate_reports_success_and_episode_lengths(early_model, tmp_path, capsys):
+    from swaap.cli import main
+    from swaap.worldmodels.registry import save_checkpoint
+
+    save_checkpoint(tmp_path / "m.pt", early_model, EARLY)
+    assert main(["evaluate", str(tmp_path / "m.pt"), "--policy", "--episodes", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "success rate 1.00" in out and f"limit {EARLY_LIMIT}" in out

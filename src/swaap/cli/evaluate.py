@@ -54,7 +54,9 @@ def _bf16_or_warn(device: str) -> bool:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from swaap.envs import parse_task_name
+    import numpy as np
+
+    from swaap.envs import episode_length, parse_task_name
     from swaap.evaluate import evaluate
     from swaap.worldmodels.registry import load_checkpoint
     from swaap.zoo import resolve_checkpoint
@@ -94,6 +96,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"{task}: return {res['mean']:.1f} ± {res['std']:.1f} over {res['episodes']} episodes"
         )
         print(f"per-episode: [{per}]")
+        lengths = res.get("episode_lengths") or []
+        full = episode_length(task)
+        if res.get("success_rate") or any(n != full for n in lengths):  # not DMC's fixed episodes
+            print(
+                f"success rate {res['success_rate']:.2f}; episode length "
+                f"{np.mean(lengths):.1f} (min {min(lengths)}, max {max(lengths)}, limit {full})"
+            )
         print(
             f"seed {res['seed']}, {'MPPI' if res['mpc'] else 'policy prior'}, "
             f"{res['wall_time_s']:.1f} s"

@@ -206,7 +206,7 @@ def _train_command(pretrain_config: dict[str, Any], steps: int) -> str:
     if not c["mpc"]:
         args.append("--no-mpc")
     if not c.get("eval_mpc", True):
-        args.append("--eval-policy")
+        args.append("--no-eval-mpc")
     if c.get("seed_steps") is not None:
         args += ["--seed-steps", str(c["seed_steps"])]
     for k, v in sorted(c.get("agent_overrides", {}).items()):
