@@ -2,7 +2,20 @@
 
 Each trial is one :func:`swaap.runner.pipeline.run_experiment`; finished stages are shared and
 skipped, so a re-run redoes only what failed or never ran. A failed trial is retried up to
-``sweep.max_retries`` times and reported, the others go on.
+``sweep.max_retries`` times and reported, the others go on; a trial whose worker process or node
+dies is resubmitted by Ray (up to 3 times) and then counts as a failed attempt. Results are
+collected as trials finish, not in grid order.
+
+A cluster on one machine (tests, a workstation) must keep its traffic on loopback: start every
+node with ``--node-ip-address 127.0.0.1``::
+
+    python -m swaap.runner.ray_node start --head --port 6390 --num-cpus 2
+    python -m swaap.runner.ray_node start --address 127.0.0.1:6390 --num-cpus 2   # more nodes
+    swaap run configs/main-cpu.yaml --sweep --address 127.0.0.1:6390 --root ~/swaap-work/main
+    ray stop
+
+(:mod:`swaap.runner.ray_node`: plain ``ray start`` moves a 127.0.0.1 node to the machine's
+network address and listens on every interface). Across machines, use ``ray start``.
 """
 
 from __future__ import annotations
@@ -72,7 +85,8 @@ def run_sweep(
 ) -> dict[str, Any]:
     """Run every trial of ``cfg.sweep`` on Ray; returns {"trials", "ok", "failed": [...]}.
     On a cuda ``device`` each trial asks Ray for one GPU (Ray sets CUDA_VISIBLE_DEVICES)."""
-    if not address:  # read by Ray at import: see _local_cluster_on_loopback
+    on_loopback = not address or _is_loopback(address)
+    if on_loopback:  # read by Ray at import: see _local_cluster_on_loopback
         os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     import ray
 
@@ -85,6 +99,7 @@ def run_sweep(
         init_kw["address"] = address
     else:
         init_kw["num_cpus"] = num_cpus
+    if on_loopback:  # this driver too listens on 127.0.0.1 only (swaap.runner.ray_node)
         _local_cluster_on_loopback()
     started_here = not ray.is_initialized()
     if started_here:
@@ -93,34 +108,37 @@ def run_sweep(
         ray.init(**init_kw)
     try:
         gpus = 1 if str(device).startswith("cuda") else 0
-        remote = ray.remote(num_cpus=cpus_per_trial, num_gpus=gpus)(_run_one)
-        pending = {i: 0 for i in range(len(grid))}
-        results: dict[int, dict[str, Any]] = {}
+        # a worker process or node that dies mid-trial: Ray resubmits the task itself (up to
+        # max_retries system failures), and the trial resumes from its finished stages
+        remote = ray.remote(num_cpus=cpus_per_trial, num_gpus=gpus, max_retries=3)(_run_one)
         fast = acceleration()
-        while pending:
-            refs = {
-                remote.remote(
-                    grid[i].to_dict(),
-                    root,
-                    cpus_per_trial,
-                    device,
-                    fast.get("compiled_planner", False),
-                    fast.get("fused_kernels", False),
-                ): i  # fmt: skip
-                for i in pending
-            }
-            for ref, i in refs.items():
-                res = ray.get(ref)
-                if res["ok"]:
-                    results[i] = res
-                    pending.pop(i)
-                    log(f"trial {i} (seed {grid[i].seed}, {grid[i].victim}) done")
-                else:
-                    pending[i] += 1
-                    log(f"trial {i} failed ({res['error']}), attempt {pending[i]}")
-                    if pending[i] > cfg.sweep.max_retries:
-                        results[i] = res
-                        pending.pop(i)
+        attempts = {i: 0 for i in range(len(grid))}
+        results: dict[int, dict[str, Any]] = {}
+
+        def submit(i: int):
+            return remote.remote(
+                grid[i].to_dict(), root, cpus_per_trial, device,
+                fast.get("compiled_planner", False), fast.get("fused_kernels", False),
+            )  # fmt: skip
+
+        running = {submit(i): i for i in range(len(grid))}
+        while running:
+            done, _ = ray.wait(list(running), num_returns=1)
+            i = running.pop(done[0])
+            try:
+                res = ray.get(done[0])
+            except ray.exceptions.RayError as e:  # the task's worker died past Ray's retries
+                res = {"ok": False, "error": f"{type(e).__name__}: {' '.join(str(e).split())}"}
+            if res["ok"]:
+                results[i] = res
+                log(f"trial {i} (seed {grid[i].seed}, {grid[i].victim}) done")
+                continue
+            attempts[i] += 1
+            log(f"trial {i} failed ({res['error'][:300]}), attempt {attempts[i]}")
+            if attempts[i] > cfg.sweep.max_retries:
+                results[i] = res
+            else:
+                running[submit(i)] = i
         failed = [
             {"trial": i, "seed": grid[i].seed, "victim": grid[i].victim, **results[i]}
             for i in sorted(results)
@@ -130,6 +148,13 @@ def run_sweep(
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _is_loopback(address: str) -> bool:
+    """Whether a cluster address (``host:port``, ``ray://host:port``) is on this machine's
+    loopback interface."""
+    host = address.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1") or host.startswith("127.")
 
 
 def _local_cluster_on_loopback() -> None:
