@@ -282,3 +282,37 @@ def test_a_registered_data_filter_joins_the_arena_table():
     md = arena_markdown({"config": {"target_fpr": 0.05}, "residual_filter": {},
                          "cusum": {"rows": {}}, "detectors": table, "finetunes": {}})  # fmt: skip
     assert "| Step filter | transition | bad |" in md
+
+
+def test_a_registered_robust_trainer_fine_tunes_in_the_arena(tmp_path):
+    """A toy robust trainer (keeps a minibatch's first half) is one Defense entry: the arena
+    fine-tunes every buffer with it next to TRIM and lists it in the TRIM table."""
+    import torch
+
+    from swaap.data.collect import collect_dataset
+    from swaap.defenses.arena import ArenaConfig, run_arena
+    from swaap.defenses.registry import Defense, register_defense, unregister_defense
+
+    class FirstHalf:
+        def __call__(self, model, z, action, next_z, index):
+            keep = torch.zeros(len(z), dtype=torch.bool)
+            keep[: max(1, len(z) // 2)] = True
+            return keep
+
+    victim = _tiny(registry.get("tdmpc2"))
+    clean = collect_dataset(victim, TASK, 60, mpc=False, num_envs=2, progress=False)
+    cal = collect_dataset(victim, TASK, 120, seed=7, mpc=False, num_envs=2, progress=False)
+    bad = clean.clone()
+    bad.next_z[:6] = bad.z[:6].roll(1, dims=-1)
+    bad.poisoned[:6] = True
+    register_defense(Defense("half", "First half", "robust_trainer", lambda v, c: FirstHalf()))
+    try:
+        cfg = ArenaConfig(eval_episodes=0, pca=False, finetune_epochs=1)
+        rep = run_arena(victim, clean, cal, {"bad": bad}, tmp_path, cfg, task=TASK,
+                        progress=False)  # fmt: skip
+    finally:
+        unregister_defense("half")
+    runs = rep["finetunes"]
+    assert {"no-attack + First half", "bad + First half", "bad + TRIM"} <= set(runs)
+    assert 0.4 < runs["bad + First half"]["kept_fraction"] <= 0.6
+    assert "| bad + First half |" in (tmp_path / "report.md").read_text()

@@ -26,11 +26,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from swaap.data.dataset import TransitionDataset
 from swaap.defenses.pca import plot_latent_pca
 from swaap.defenses.plots import plot_roc
 from swaap.defenses.registry import DEFENSES, defenses, fitted_filter
-from swaap.defenses.trim import TRIM
 from swaap.utils.io import atomic_write_json, atomic_write_text, safe_name
 
 __all__ = ["ArenaConfig", "run_arena", "arena_markdown"]
@@ -239,15 +240,21 @@ def run_arena(
     runs: dict[str, dict[str, Any]] = {}
     models: dict[str, Any] = {}
 
-    def tune(key: str, data: TransitionDataset, robust=None) -> None:
+    def tune(key: str, data: TransitionDataset, trainer=None) -> None:
+        robust = None
+        if trainer is not None:  # a registered robust trainer, told the truth to count drops
+            robust = trainer.make(victim, cfg)
+            if hasattr(robust, "ground_truth"):
+                truth = torch.as_tensor(data.poisoned, dtype=torch.bool)
+                robust.ground_truth = truth.flatten().cpu()
         model, log = finetune(victim, data, ft_cfg, robust=robust, progress=progress)
         entry: dict[str, Any] = {
             "kept_fraction": log["kept_fraction"],
             "final_loss": log["epoch_loss"][-1],
             "wall_time_s": log["wall_time_s"],
         }
-        if robust is not None:
-            entry["trim"] = robust.summary()
+        if robust is not None and hasattr(robust, "summary"):
+            entry[trainer.name] = robust.summary()
         if target is not None:
             entry["distance_to_target"] = model_distance(
                 target, model, calibration.z, calibration.action
@@ -255,11 +262,14 @@ def run_arena(
         runs[key] = entry
         models[key] = model
 
+    trainers = defenses("robust_trainer")  # TRIM, and any registered robust trainer
     tune("no-attack", clean)
-    tune("no-attack + TRIM", clean, TRIM(cfg.trim_beta, ground_truth=clean.poisoned))
+    for rt in trainers:
+        tune(f"no-attack + {rt.title}", clean, rt)
     for name, d in poisoned.items():
         tune(name, d)
-        tune(f"{name} + TRIM", d, TRIM(cfg.trim_beta, ground_truth=d.poisoned))
+        for rt in trainers:
+            tune(f"{name} + {rt.title}", d, rt)
         if bool(d.poisoned.any()):
             tune(f"{name} + perfect filter", d.subset(~d.poisoned))
     if target is not None:
@@ -354,7 +364,7 @@ def arena_markdown(report: dict[str, Any]) -> str:
         sep += "---|---|---|"
     lines += [head, sep]
     for key, r in report["finetunes"].items():
-        trim = r.get("trim") or {}
+        trim = next((r[d.name] for d in defenses("robust_trainer") if d.name in r), {})
         row = (
             f"| {key} | {_f(r['kept_fraction'])} | {_f(trim.get('poisoned_dropped_fraction'))} | "
             f"{_f(r.get('distance_to_target'), '.4f')} |"
