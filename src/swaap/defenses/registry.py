@@ -69,6 +69,7 @@ def _builtin() -> None:
     from swaap.defenses.cusum import CUSUMDetector
     from swaap.defenses.monitor import TestTimeMonitor
     from swaap.defenses.residual import ResidualFilter
+    from swaap.defenses.spectral import SpectralSignatureFilter
     from swaap.defenses.trim import TRIM
 
     register_defense(
@@ -84,6 +85,12 @@ def _builtin() -> None:
                 victim, target_fpr=cfg.target_fpr, c_kappa=cfg.c_kappa
             ),
             fit=lambda det, calibration, clean: det.fit(calibration, heldout=clean),
+        )
+    )  # fmt: skip
+    register_defense(
+        Defense(
+            "spectral", "Spectral signature (dynamics gradients)", "data_filter",
+            lambda victim, cfg: SpectralSignatureFilter(victim, target_fpr=cfg.target_fpr),
         )
     )  # fmt: skip
     register_defense(

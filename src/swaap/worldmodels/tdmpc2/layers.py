@@ -25,7 +25,9 @@ def _mish_grad(grad: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 class _FastMish(torch.autograd.Function):
     """mish(x) = x * tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1): the same function with one
     exp instead of exp, log1p and tanh (about 3x faster on CPU). The backward is PyTorch's own;
-    forward-mode (jvp) and torch.func transforms are supported too."""
+    forward-mode (jvp) and torch.func transforms (grad, jvp, vmap) are supported too."""
+
+    generate_vmap_rule = True  # forward and backward are plain torch ops (eager path)
 
     @staticmethod
     def forward(x: torch.Tensor) -> torch.Tensor:
