@@ -17,7 +17,8 @@ FILES = sorted(
 
 @pytest.mark.parametrize("path", FILES, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_imports(path, monkeypatch):
-    monkeypatch.syspath_prepend(str(path.parent))
+    monkeypatch.syspath_prepend(str(path.parent))  # scripts import their neighbours
+    monkeypatch.syspath_prepend(str(ROOT))  # benchmarks run as `python -m benchmarks.X`
     spec = importlib.util.spec_from_file_location(f"_check_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, spec.name, module)
