@@ -2,7 +2,8 @@
 Poisoning"): pre-training detection (residual filter, residual CUSUM, latent PCA), robust
 fine-tuning (TRIM) and test-time monitoring (windowed δ_m), under one detector contract with
 standard detection metrics, and :func:`stealth_report`: a poisoned buffer's stealth where a
-defender looks."""
+defender looks. Beyond the paper: spectral signatures of the per-transition dynamics-loss
+gradients (:class:`SpectralSignatureFilter`)."""
 
 from swaap.defenses.base import (
     Detector,
@@ -18,6 +19,7 @@ from swaap.defenses.monitor import TestTimeMonitor
 from swaap.defenses.pca import fit_pca, latent_pca_panels, plot_latent_pca, project
 from swaap.defenses.plots import plot_roc, save_figure
 from swaap.defenses.residual import OracleFilter, ResidualFilter
+from swaap.defenses.spectral import SpectralSignatureFilter, dynamics_gradient_sketch
 from swaap.defenses.stealth import stealth_report
 from swaap.defenses.trim import TRIM
 
@@ -27,10 +29,12 @@ __all__ = [
     "NotFittedError",
     "OracleFilter",
     "ResidualFilter",
+    "SpectralSignatureFilter",
     "TRIM",
     "TestTimeMonitor",
     "calibrate_threshold",
     "cusum_statistic",
+    "dynamics_gradient_sketch",
     "evaluate_detection",
     "fit_pca",
     "latent_pca_panels",
