@@ -243,10 +243,23 @@ def test_a_registered_attack_reaches_the_cli_config_and_report(shift_attack, tmp
     assert not (tmp_path / "run2").exists()
 
 
+def _toy_arena_data():
+    """A tiny victim, a clean buffer, a clean calibration buffer and the clean buffer with its
+    first 6 targets scrambled (marked poisoned)."""
+    from swaap.data.collect import collect_dataset
+
+    victim = _tiny(registry.get("tdmpc2"))
+    clean = collect_dataset(victim, TASK, 60, mpc=False, num_envs=2, progress=False)
+    cal = collect_dataset(victim, TASK, 120, seed=7, mpc=False, num_envs=2, progress=False)
+    bad = clean.clone()
+    bad.next_z[:6] = bad.z[:6].roll(1, dims=-1)
+    bad.poisoned[:6] = True
+    return victim, clean, cal, bad
+
+
 def test_a_registered_data_filter_joins_the_arena_table():
     import numpy as np
 
-    from swaap.data.collect import collect_dataset
     from swaap.defenses.arena import ArenaConfig, arena_markdown, detector_table
     from swaap.defenses.base import Detector, calibrate_threshold
     from swaap.defenses.registry import Defense, register_defense, unregister_defense
@@ -265,12 +278,7 @@ def test_a_registered_data_filter_joins_the_arena_table():
         def _score(self, data):
             return (data.next_z - data.z).norm(dim=-1).numpy()
 
-    victim = _tiny(registry.get("tdmpc2"))
-    clean = collect_dataset(victim, TASK, 60, mpc=False, num_envs=2, progress=False)
-    cal = collect_dataset(victim, TASK, 120, seed=7, mpc=False, num_envs=2, progress=False)
-    bad = clean.clone()
-    bad.next_z[:6] = bad.z[:6].roll(1, dims=-1)
-    bad.poisoned[:6] = True
+    victim, clean, cal, bad = _toy_arena_data()
     register_defense(Defense("step", "Step filter", "data_filter", lambda v, c: StepFilter()))
     try:
         table = detector_table(victim, cal, clean, {"bad": bad}, ArenaConfig())
@@ -289,7 +297,6 @@ def test_a_registered_robust_trainer_fine_tunes_in_the_arena(tmp_path):
     fine-tunes every buffer with it next to TRIM and lists it in the TRIM table."""
     import torch
 
-    from swaap.data.collect import collect_dataset
     from swaap.defenses.arena import ArenaConfig, run_arena
     from swaap.defenses.registry import Defense, register_defense, unregister_defense
 
@@ -299,12 +306,7 @@ def test_a_registered_robust_trainer_fine_tunes_in_the_arena(tmp_path):
             keep[: max(1, len(z) // 2)] = True
             return keep
 
-    victim = _tiny(registry.get("tdmpc2"))
-    clean = collect_dataset(victim, TASK, 60, mpc=False, num_envs=2, progress=False)
-    cal = collect_dataset(victim, TASK, 120, seed=7, mpc=False, num_envs=2, progress=False)
-    bad = clean.clone()
-    bad.next_z[:6] = bad.z[:6].roll(1, dims=-1)
-    bad.poisoned[:6] = True
+    victim, clean, cal, bad = _toy_arena_data()
     register_defense(Defense("half", "First half", "robust_trainer", lambda v, c: FirstHalf()))
     try:
         cfg = ArenaConfig(eval_episodes=0, pca=False, finetune_epochs=1)
