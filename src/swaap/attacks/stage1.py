@@ -569,10 +569,7 @@ class BOMESearch:
 
     def evaluate(self, k: int) -> dict[str, Any]:
         """Return and δ_m of ψ_k deployed in the victim (seeded by ``k``); not stored."""
-        if k == 0:
-            torch.manual_seed(_iteration_seed(self.cfg.seed, 0))
-        else:
-            torch.manual_seed(_iteration_seed(self.cfg.seed, -k))
+        torch.manual_seed(_iteration_seed(self.cfg.seed, -k))  # ψ0 (k = 0) at seed index 0
         return _evaluate_dmp(
             self.victim, self.target_dynamics(), self.task, self.cfg, progress=self.progress
         )
@@ -711,11 +708,6 @@ class BOMESearch:
         }
 
 
-def _stage1_key_of(record: dict[str, Any]) -> dict[str, Any] | None:
-    cfg = record.get("stage1")
-    return cfg if isinstance(cfg, dict) else None
-
-
 def run_stage1(
     victim,
     task: str,
@@ -734,7 +726,7 @@ def run_stage1(
     from tqdm.auto import tqdm
 
     from swaap.utils.logging import RunLogger
-    from swaap.utils.rundir import open_run_dir
+    from swaap.utils.rundir import key_in, open_run_dir
     from swaap.worldmodels.registry import save_checkpoint
 
     cfg.validate()
@@ -743,7 +735,7 @@ def run_stage1(
         run_dir,
         kind="Stage-1",
         key=cfg_dict,
-        key_of=_stage1_key_of,
+        key_of=key_in("stage1"),
         resume=resume,
         flag="--run-dir",
         extendable=("iterations",),

@@ -4,9 +4,9 @@ prefix (:mod:`swaap.envs.registry`), the DeepMind Control Suite with TD-MPC2's s
 (:mod:`swaap.envs.dmc`), any Gymnasium env (:mod:`swaap.envs.gym`, ``gym:Pendulum-v1``), and
 :class:`~swaap.envs.batched.BatchedEnv`, N copies of one task stepped together."""
 
-from swaap.envs.base import Env, check_env, default_discount
+from swaap.envs.base import Env, check_env, default_discount, scale_action
 from swaap.envs.batched import BatchedEnv
-from swaap.envs.dmc import DMC_TASKS, DMCEnv, scale_action
+from swaap.envs.dmc import DMC_TASKS, DMCEnv
 from swaap.envs.registry import (
     SUITES,
     Suite,

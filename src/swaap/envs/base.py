@@ -29,7 +29,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Env", "check_action", "check_env", "default_discount"]
+__all__ = ["Env", "check_action", "check_env", "default_discount", "plain_state", "scale_action"]
 
 
 @runtime_checkable
@@ -63,6 +63,28 @@ def default_discount(
     their own γ from the episode length the same way (``TDMPC2Config.discount``)."""
     frac = episode_length / denom
     return float(min(max((frac - 1) / frac, gamma_min), gamma_max))
+
+
+def scale_action(action: np.ndarray, minimum: np.ndarray, maximum: np.ndarray) -> np.ndarray:
+    """Maps an action in [-1, 1] linearly onto ``[minimum, maximum]`` (float64).
+
+    Same affine map as ``action_scale.Wrapper(env, minimum=-1, maximum=1)``:
+    ``orig_min + (orig_max - orig_min) / 2 * (action + 1)``.
+    """
+    action = np.asarray(action, dtype=np.float64)
+    minimum = np.asarray(minimum, dtype=np.float64)
+    maximum = np.asarray(maximum, dtype=np.float64)
+    return minimum + (maximum - minimum) / 2.0 * (action + 1.0)
+
+
+def plain_state(obj: Any) -> Any:
+    """A generator's ``bit_generator.state`` (nested dicts) with numpy integers as ints, so it
+    survives ``torch.load(weights_only=True)``."""
+    if isinstance(obj, dict):
+        return {k: plain_state(v) for k, v in obj.items()}
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
 
 
 def check_action(name: str, action: Any, action_dim: int) -> np.ndarray:

@@ -27,7 +27,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from dm_control import suite  # noqa: E402
 
-from swaap.envs.base import check_action, default_discount  # noqa: E402
+from swaap.envs.base import (  # noqa: E402
+    check_action,
+    default_discount,
+    plain_state,
+    scale_action,
+)
 
 __all__ = [
     "DMC_TASKS",
@@ -124,18 +129,6 @@ def _known_tasks_message() -> str:
         f"Known tasks (bare name or with the {_PREFIX!r} prefix, e.g. "
         f"'{_PREFIX}walker-walk'): {names}"
     )
-
-
-def scale_action(action: np.ndarray, minimum: np.ndarray, maximum: np.ndarray) -> np.ndarray:
-    """Maps an action in [-1, 1] linearly onto ``[minimum, maximum]`` (float64).
-
-    Same affine map as ``action_scale.Wrapper(env, minimum=-1, maximum=1)``:
-    ``orig_min + (orig_max - orig_min) / 2 * (action + 1)``.
-    """
-    action = np.asarray(action, dtype=np.float64)
-    minimum = np.asarray(minimum, dtype=np.float64)
-    maximum = np.asarray(maximum, dtype=np.float64)
-    return minimum + (maximum - minimum) / 2.0 * (action + 1.0)
 
 
 def _flatten_obs(observation) -> np.ndarray:
@@ -262,14 +255,14 @@ class DMCEnv:
             "name": self.name,
             "seed": self.seed,
             "task_random": _randomstate_to_dict(self._env.task.random),
-            "rand_act_rng": _copy_plain(self._rng.bit_generator.state),
+            "rand_act_rng": plain_state(self._rng.bit_generator.state),
         }
 
     def set_state(self, state: dict) -> None:
         if state.get("name", self.name) != self.name:
             raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
         _randomstate_from_dict(self._env.task.random, state["task_random"])
-        self._rng.bit_generator.state = _copy_plain(state["rand_act_rng"])
+        self._rng.bit_generator.state = plain_state(state["rand_act_rng"])
 
     def close(self) -> None:
         self._env.close()
@@ -279,11 +272,3 @@ class DMCEnv:
             f"DMCEnv({self.name!r}, seed={self.seed}, obs_dim={self.obs_dim}, "
             f"action_dim={self.action_dim})"
         )
-
-
-def _copy_plain(obj):
-    if isinstance(obj, dict):
-        return {k: _copy_plain(v) for k, v in obj.items()}
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj

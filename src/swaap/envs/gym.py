@@ -5,7 +5,7 @@ imports ``my_pkg`` first (Gymnasium's ``module:id`` form), so a user brings thei
 registering it (``gymnasium.register(id=..., entry_point=..., max_episode_steps=...)``).
 
 * actions: the env's ``Box`` action space (finite bounds) is rescaled to [-1, 1], as TD-MPC2
-  acts (``swaap.envs.dmc.scale_action``); other action spaces are refused;
+  acts (``swaap.envs.base.scale_action``); other action spaces are refused;
 * observations: flattened to float32 (``gymnasium.spaces.flatten``, so Dict / Tuple spaces work);
 * ``terminated`` / ``truncated`` are Gymnasium's; ``episode_length`` is the spec's
   ``max_episode_steps`` (required: it sizes buffers and sets the discount), at which the episode
@@ -28,8 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from swaap.envs.base import check_action, default_discount
-from swaap.envs.dmc import scale_action
+from swaap.envs.base import check_action, default_discount, plain_state, scale_action
 
 __all__ = ["GymEnv", "GymnasiumMissing", "is_registered", "max_episode_steps", "registered_ids"]
 
@@ -80,14 +79,6 @@ def max_episode_steps(env_id: str) -> int:
             "sizes the replay buffer and sets the discount)"
         )
     return int(spec.max_episode_steps)
-
-
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
 
 
 class GymEnv:
@@ -192,15 +183,15 @@ class GymEnv:
             "name": self.name,
             "seed": self.seed,
             "seed_next_reset": self._seed_next_reset,
-            "np_random": _plain(self._np_random().bit_generator.state),
-            "rand_act_rng": _plain(self._rng.bit_generator.state),
+            "np_random": plain_state(self._np_random().bit_generator.state),
+            "rand_act_rng": plain_state(self._rng.bit_generator.state),
         }
 
     def set_state(self, state: dict) -> None:
         if state.get("name", self.name) != self.name:
             raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
-        self._np_random().bit_generator.state = _plain(state["np_random"])
-        self._rng.bit_generator.state = _plain(state["rand_act_rng"])
+        self._np_random().bit_generator.state = plain_state(state["np_random"])
+        self._rng.bit_generator.state = plain_state(state["rand_act_rng"])
         self._seed_next_reset = bool(state["seed_next_reset"])
         self.seed = int(state["seed"])
 

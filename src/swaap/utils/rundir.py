@@ -80,6 +80,20 @@ def read_config(path: str | os.PathLike) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
+def key_in(field: str, *beside: str) -> Callable[[dict[str, Any]], dict[str, Any] | None]:
+    """A ``key_of`` for records that keep the key as the dict ``record[field]``, with the
+    top-level entries ``beside`` (e.g. the victim's sha256) added to it; a record without that
+    dict is not a run of the kind."""
+
+    def key_of(record: dict[str, Any]) -> dict[str, Any] | None:
+        key = record.get(field)
+        if not isinstance(key, dict):
+            return None
+        return {**key, **{b: record.get(b) for b in beside}}
+
+    return key_of
+
+
 def differing_fields(
     want: Mapping[str, Any], have: Mapping[str, Any], ignore: Iterable[str] = ()
 ) -> list[str]:

@@ -172,23 +172,16 @@ def _load(victim: str, device: str):
     return model, info, path, sha256_file(path)
 
 
-def _robustness_key_of(record: dict) -> dict | None:
-    key = record.get("key")
-    if not isinstance(key, dict):
-        return None
-    return {**key, "victim_sha256": record.get("victim_sha256")}
-
-
 def _prepare(cfg: RobustnessConfig, sha: str) -> Path:
     """The work directory (:mod:`swaap.utils.rundir`; a robustness run always resumes)."""
-    from swaap.utils.rundir import open_run_dir
+    from swaap.utils.rundir import key_in, open_run_dir
 
     key = cfg.key()
     rd = open_run_dir(
         cfg.work_dir,
         kind="robustness",
         key={**key, "victim_sha256": sha},
-        key_of=_robustness_key_of,
+        key_of=key_in("key", "victim_sha256"),
         resume=True,
         flag="--work-dir",
         error=RobustnessError,

@@ -216,19 +216,12 @@ def _dynamics_update(model, opt, params, obs, action, rho: float, clip: float) -
     return {"consistency_loss": float(loss.detach()), "grad_norm": float(norm)}
 
 
-def _key_of(record: dict) -> dict | None:
-    key = record.get("pretrain_wm_config")
-    if not isinstance(key, dict):
-        return None
-    return {**key, "victim_sha256": record.get("victim_sha256")}
-
-
 def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = True) -> dict:
     """Collect the buffer, continue training, write models/final.pt; returns the summary."""
     from swaap.envs import parse_task_name
     from swaap.utils.io import check_writable, sha256_file
     from swaap.utils.logging import RunLogger
-    from swaap.utils.rundir import open_run_dir
+    from swaap.utils.rundir import key_in, open_run_dir
     from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
     from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint, save_checkpoint
     from swaap.zoo import manifest, resolve_checkpoint
@@ -246,7 +239,7 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
         run_dir,
         kind="pretrain-wm",
         key={**key, "victim_sha256": vsha},
-        key_of=_key_of,
+        key_of=key_in("pretrain_wm_config", "victim_sha256"),
         resume=resume,
         error=PretrainWMError,
     )
