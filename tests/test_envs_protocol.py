@@ -11,8 +11,13 @@ import torch
 from swaap.envs import SUITES, Env, check_env, discount, episode_length, make_env
 
 #: one task per registered suite: a new suite adds its own, and the contract runs over it
-EXAMPLE_TASKS = {"dmc": "dmc:cartpole-balance", "gym": "gym:Pendulum-v1"}
-NEEDS = {"gym": "gymnasium"}
+EXAMPLE_TASKS = {
+    "dmc": "dmc:cartpole-balance",
+    "mw": "mw-drawer-close",
+    "myo": "myo-reach",
+    "gym": "gym:Pendulum-v1",
+}
+NEEDS = {"gym": "gymnasium", "mw": "metaworld", "myo": "myosuite"}
 
 
 def test_every_suite_has_an_example_task():

@@ -249,6 +249,22 @@ def test_main_table_layout():
     assert "SWAAP (Random, direct)" in head and "SWAAP (Random) (" not in head
 
 
+def test_main_table_shows_success_beside_return_where_a_suite_has_it():
+    assert "Success" not in main_table(_rows())[0]  # DMC only: no success column
+    mw = [
+        {**r, "task": "mw-drawer-close", "config_hash": "m0", "success_rate": 0.5 + r["seed"] / 4}
+        for r in _rows()
+    ]
+    md, tex = main_table(_rows() + mw)
+    head2 = md.splitlines()[1].split(" | ")
+    assert head2[1:4] == ["Return", "Success", "δ_m,ref"]  # Clean's group
+    line = next(x for x in md.splitlines() if x.startswith("| mw-drawer-close |"))
+    assert line.split(" | ")[2] == "0.62 ± 0.12"  # seeds 0.50, 0.75
+    walker = next(x for x in md.splitlines() if x.startswith("| walker-walk |"))
+    assert walker.split(" | ")[2] == "–" and "solved at their last step" in md
+    assert "Success" in tex
+
+
 def test_swaap_against_swaap_random_pairs_the_same_alpha():
     from swaap.runner.report import swaap_vs_random_table
 

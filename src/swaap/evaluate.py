@@ -74,6 +74,7 @@ def evaluate(
         "returns": [float(r) for r in arr],
         "episode_lengths": [int(n) for n in res["lengths"]],
         "success_rate": float(np.mean(res["successes"])),
+        "successes": [float(x) for x in res["successes"]],
         "wall_time_s": res["wall_time_s"],
     }
     if workers > 1:

@@ -8,7 +8,9 @@ and each task's episode length and discount. The package's :func:`make_env`,
 :class:`~swaap.envs.batched.BatchedEnv` dispatch through it, so collection, evaluation and
 training take any registered suite's tasks.
 
-Built in: ``dmc:`` (the DeepMind Control Suite) and ``gym:`` (any registered Gymnasium id, e.g.
+Built in: ``dmc:`` (the DeepMind Control Suite), ``mw:`` (Meta-World's 50 tasks, TD-MPC2's
+``mw-push`` names; ``pip install 'swaap[metaworld]'``), ``myo:`` (MyoSuite's 10 hand tasks,
+``myo-reach``; ``pip install 'swaap[myosuite]'``), and ``gym:`` (any registered Gymnasium id, e.g.
 ``gym:Pendulum-v1``; needs ``pip install 'swaap[gym]'``, and is imported only when a ``gym:``
 task is used). Gymnasium ids always carry the prefix: bare names are not looked up there.
 """
@@ -39,7 +41,7 @@ class Suite:
     (:func:`~swaap.envs.base.default_discount`, 0.99 for DMC)."""
     bare_names: bool = True
     """Whether its tasks are named without the prefix in stored records (DMC's are:
-    ``walker-walk``); otherwise the canonical name keeps it (``mw:push``)."""
+    ``walker-walk``); otherwise the canonical name keeps it (``gym:Pendulum-v1``)."""
     knows: Callable[[str], bool] | None = None
     """Whether a bare name is one of its tasks; None: membership in ``tasks()``. For open
     suites (Gymnasium), whose tasks are whatever is registered when asked."""
@@ -47,9 +49,19 @@ class Suite:
     """Whether a bare name (no prefix) is looked up in this suite."""
     hint: str | None = None
     """What error messages say about its tasks instead of listing ``tasks()``."""
+    success: bool = True
+    """Whether its tasks report success (``info["success"]``); DMC's do not, and results of its
+    tasks carry no success rate."""
+    canonical: Callable[[str], str] | None = None
+    """The task's canonical bare name from any accepted spelling (Meta-World: ``push`` after
+    ``mw:`` is ``mw-push``); None: names are canonical as given. A bare name (no prefix) is
+    looked up only in its canonical spelling."""
 
     def has(self, bare: str) -> bool:
         return self.knows(bare) if self.knows is not None else bare in self.tasks()
+
+    def canonicalize(self, bare: str) -> str:
+        return self.canonical(bare) if self.canonical is not None else bare
 
 
 SUITES: dict[str, Suite] = {}
@@ -88,9 +100,9 @@ def resolve(name: str) -> tuple[Suite, str]:
         suite = SUITES[prefix]
         if not suite.has(bare):
             raise ValueError(f"Unknown task {name!r}. Known tasks: {_known()}")
-        return suite, bare
+        return suite, suite.canonicalize(bare)
     for suite in SUITES.values():  # a bare name: each suite in turn
-        if suite.try_bare and suite.has(text):
+        if suite.try_bare and suite.has(text) and suite.canonicalize(text) == text:
             return suite, text
     raise ValueError(f"Unknown task {name!r}. Known tasks: {_known()}")
 
@@ -124,6 +136,11 @@ def discount(name: str) -> float:
     return default_discount(int(suite.episode_length(bare)))
 
 
+def has_success(name: str) -> bool:
+    """Whether task ``name``'s suite reports success (not DMC)."""
+    return resolve(name)[0].success
+
+
 def _builtin() -> None:
     from swaap.envs import dmc
 
@@ -134,6 +151,7 @@ def _builtin() -> None:
             tasks=lambda: tuple(dmc.DMC_TASKS),
             make=lambda bare, seed: dmc.DMCEnv(bare, seed=seed),
             episode_length=lambda bare: dmc.DMCEnv.episode_length,
+            success=False,
         )
     )
 
@@ -141,6 +159,41 @@ def _builtin() -> None:
         from swaap.envs import gym
 
         return gym
+
+    def mw_suite():  # imported on first use, as is Meta-World itself when an env is made
+        from swaap.envs import metaworld
+
+        return metaworld
+
+    register_suite(
+        Suite(
+            prefix="mw",
+            title="Meta-World",
+            tasks=lambda: mw_suite().MW_TASKS,
+            make=lambda bare, seed: mw_suite().MetaWorldEnv(bare, seed=seed),
+            episode_length=lambda bare: mw_suite().EPISODE_LENGTH,
+            knows=lambda bare: mw_suite().is_task(bare),
+            canonical=lambda bare: mw_suite().canonical(bare),
+            hint="mw-<MT50 task> or mw:<task>, e.g. mw-drawer-close (needs swaap[metaworld])",
+        )
+    )
+
+    def myo_suite():
+        from swaap.envs import myosuite
+
+        return myosuite
+
+    register_suite(
+        Suite(
+            prefix="myo",
+            title="MyoSuite",
+            tasks=lambda: myo_suite().MYO_TASKS,
+            make=lambda bare, seed: myo_suite().MyoSuiteEnv(bare, seed=seed),
+            episode_length=lambda bare: myo_suite().EPISODE_LENGTH,
+            knows=lambda bare: myo_suite().is_task(bare),
+            canonical=lambda bare: myo_suite().canonical(bare),
+        )
+    )
 
     register_suite(
         Suite(

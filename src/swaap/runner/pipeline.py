@@ -260,6 +260,12 @@ def _eval_seed(cfg: ExperimentConfig) -> int:
     return cfg.evaluation.seed + 100 * cfg.seed
 
 
+def _has_success(task: str) -> bool:
+    from swaap.envs.registry import has_success
+
+    return has_success(task)
+
+
 def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
     from swaap.evaluate import evaluate
     from swaap.metrics import mean_std_ci
@@ -494,7 +500,8 @@ def stage_evaluate(t: Trial, label: str, deployed, upstream: dict[str, str]) -> 
     def do_eval(d: Path) -> dict[str, Any]:
         r = _evaluate(deployed, t.victim, t.task, t.cfg)
         atomic_write_json(r, d / "eval.json")
-        return {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
+        out = {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
+        return out | {k: r.get(k) for k in ("success_rate", "successes")}
 
     _, ev = t.stage(f"eval/{label}", spec, do_eval)
     return ev
@@ -658,6 +665,8 @@ def run_experiment(
         row.update(
             return_mean=ev["mean"], return_std=ev["std"], returns=ev["returns"],
             delta_m=ev["delta_m"], delta_m_ref=ev["delta_m_ref"],
+            # a suite without success (DMC) has none; evaluations cached before have none
+            success_rate=ev.get("success_rate") if _has_success(t.task) else None,
         )  # fmt: skip
         if target is not None:
             row["stage1_dir"] = str(target.dir.relative_to(t.root))

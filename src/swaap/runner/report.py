@@ -76,6 +76,7 @@ _STEALTH = [
 ]
 _SYM = {
     "return_mean": ("Return", "Return"),
+    "success_rate": ("Success", "Success"),
     "delta_m_ref": ("δ_m,ref", r"$\delta_{m,\mathrm{ref}}$"),
     "delta_m": ("δ_m", r"$\delta_m$"),
     "delta_d": ("δ_d", r"$\delta_d$"),
@@ -143,7 +144,7 @@ def _ms(values: list[float], kind: str) -> tuple[str, str]:
     if not v:
         return "–", "–"
     m = float(np.mean(v))
-    f = ".0f" if kind == "return_mean" else ".3f"
+    f = {"return_mean": ".0f", "success_rate": ".2f"}.get(kind, ".3f")
     if len(v) == 1:  # one seed: a spread over seeds is undefined, not zero
         return f"{m:{f}}", f"${m:{f}}$"
     s = float(np.std(v))
@@ -186,6 +187,8 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
         by[(r["task"], r["method"])].append(r)
     tasks = sorted({r["task"] for r in rows})
     present = [c for c in _cols() if any((t, c[0]) in by for t in tasks)]
+    if any(r.get("success_rate") is not None for r in rows):  # a suite with success: keep both
+        present = [(m, g, _with_success(keys)) for m, g, keys in present]
     head1 = ["Env."]
     head2 = [""]
     for m, _, keys in present:
@@ -207,6 +210,11 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
         tex_rows.append(" & ".join(tcells) + r" \\")
     md.append("")
     md.append(_seeds_note(rows, tasks))
+    if any(r.get("success_rate") is not None for r in rows):
+        md[-1] += (
+            " Success: the share of evaluation episodes solved at their last step (–: a suite"
+            " without success, DMC)."
+        )
     ncol = len(head2)
     groups = " & ".join(
         [""]
@@ -232,6 +240,13 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
         r"\end{tabular}",
     ]
     return "\n".join(md) + "\n", "\n".join(tex).replace("α", r"$\alpha$") + "\n"
+
+
+def _with_success(keys: list[str]) -> list[str]:
+    """``keys`` with the success rate after the return (the paper reports success outside DMC;
+    DMC rows show – there)."""
+    i = keys.index("return_mean") + 1 if "return_mean" in keys else 0
+    return [*keys[:i], "success_rate", *keys[i:]]
 
 
 def _method_label(r: dict[str, Any]) -> str:

@@ -25,6 +25,7 @@ COLUMNS: list[tuple[str, str]] = [
     ("poison_ratio", "REAL"),
     ("return_mean", "REAL"),
     ("return_std", "REAL"),
+    ("success_rate", "REAL"),  # NULL for suites without success (DMC)
     ("delta_d", "REAL"),
     ("delta_d_ref", "REAL"),
     ("delta_m", "REAL"),

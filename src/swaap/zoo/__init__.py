@@ -366,6 +366,11 @@ def add_to_zoo(
             )
         },  # fmt: skip
     }
+    from swaap.envs.registry import has_success
+
+    if has_success(meta["task"]):  # Meta-World, MyoSuite: success at each episode's last step
+        entry["evaluation"]["success_rate"] = res["success_rate"]
+        entry["evaluation"]["successes"] = res["successes"]
     if "pretrain_wm" in summary:  # `swaap pretrain-wm`: the base agent and the buffer's makeup
         entry["pretrain_wm"] = summary["pretrain_wm"]
     # returns depend on these (torch threads, the MuJoCo release): record them with the evaluation
