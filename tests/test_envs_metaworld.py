@@ -113,7 +113,6 @@ def test_a_tiny_victim_runs_the_pipeline_and_reports_success(tmp_path):
     import json
 
     from helpers import tiny_zoo_entry
-
     from swaap.runner.config import experiment_config
     from swaap.runner.pipeline import run_experiment
     from swaap.runner.report import main_table
@@ -132,3 +131,22 @@ def test_a_tiny_victim_runs_the_pipeline_and_reports_success(tmp_path):
         assert r["task"] == TASK and r["success_rate"] in (0.0, 1.0)  # one tiny episode
     md, _ = main_table(rows)
     assert "Return | Success" in md.splitlines()[1]
+
+
+def test_the_paper_preset_takes_the_suites_protocol(tmp_path):
+    """App. "Hyperparameters": num_step 100 and train_epochs 500 outside DMControl (MyoSuite's lr
+    0.01); DMControl keeps 500 / 100; explicit values and section presets win."""
+    from swaap.runner.config import experiment_config
+
+    cfg = experiment_config("paper", {"task": "mw-push"})
+    assert (cfg.stage1.rollout_length, cfg.finetune.epochs, cfg.finetune.lr) == (100, 500, 1e-4)
+    cfg = experiment_config("paper", {"task": "myo-reach"})
+    assert (cfg.stage1.rollout_length, cfg.finetune.epochs, cfg.finetune.lr) == (100, 500, 0.01)
+    cfg = experiment_config("paper", {"task": "walker-walk"})
+    assert (cfg.stage1.rollout_length, cfg.finetune.epochs) == (500, 100)
+    cfg = experiment_config("paper", {"task": "mw-push"}, ["finetune.epochs=7"])
+    assert (cfg.stage1.rollout_length, cfg.finetune.epochs) == (100, 7)
+    cfg = experiment_config("paper", {"task": "mw-push", "finetune": "cpu"})
+    assert cfg.finetune.epochs == 1
+    cfg = experiment_config("cpu", {"task": "mw-push"})  # other presets are left alone
+    assert cfg.finetune.epochs != 500

@@ -356,6 +356,62 @@ def _merge(a: dict, b: dict) -> dict:
     return out
 
 
+#: The paper's settings that depend on the suite (App. "Hyperparameters"): num_step (Stage 1's
+#: rollout length) 500 for DMControl and 100 for the others, train_epochs 100 / 500, the fine-tune
+#: lr 1e-4, and 0.01 for MyoSuite. DMControl's are the config defaults; these are the others'.
+SUITE_PROTOCOL: dict[str, dict[str, dict[str, Any]]] = {
+    "mw": {"stage1": {"rollout_length": 100}, "finetune": {"epochs": 500}},
+    "myo": {"stage1": {"rollout_length": 100}, "finetune": {"epochs": 500, "lr": 0.01}},
+}
+
+
+def victim_task(victim: str, task: str | None = None) -> str | None:
+    """The canonical task of an experiment: ``task``, else the victim's (its zoo manifest's or
+    its checkpoint's); None when neither can be read."""
+    from swaap.envs.registry import parse_task_name
+
+    if task:
+        return parse_task_name(task)
+    try:
+        from swaap.zoo import manifest
+
+        entry = manifest(str(victim))
+        if entry and entry.get("task"):
+            return parse_task_name(entry["task"])
+    except (OSError, ValueError):
+        pass
+    try:
+        from swaap.worldmodels.registry import inspect_checkpoint
+
+        found = inspect_checkpoint(victim).get("task")
+        return parse_task_name(found) if found else None
+    except (OSError, ValueError, RuntimeError):
+        return None
+
+
+def _suite_protocol(merged: dict[str, Any]) -> dict[str, Any]:
+    """``merged`` (the paper preset's values) with the suite's settings of
+    :data:`SUITE_PROTOCOL` in place of the fields it does not set itself."""
+    task = victim_task(merged.get("victim", ExperimentConfig.victim), merged.get("task"))
+    if task is None:
+        return merged
+    from swaap.envs.registry import resolve
+
+    protocol = SUITE_PROTOCOL.get(resolve(task)[0].prefix)
+    if not protocol:
+        return merged
+    out = dict(merged)
+    for section, fields in protocol.items():
+        cur = out.get(section)
+        node = {"preset": cur} if isinstance(cur, str) else dict(cur or {})
+        if node.get("preset", "paper") != "paper":  # a section preset chosen: its values win
+            continue
+        for k, v in fields.items():
+            node.setdefault(k, v)
+        out[section] = node
+    return out
+
+
 def experiment_config(
     preset: str = "paper", values: dict[str, Any] | None = None, overrides: list[str] = ()
 ) -> ExperimentConfig:
@@ -381,6 +437,8 @@ def experiment_config(
             node[p] = dict(cur) if isinstance(cur, dict) else {}
             node = node[p]
         node[parts[-1]] = value
+    if preset == "paper":  # Meta-World and MyoSuite: the paper's rollout length and fine-tune
+        merged = _suite_protocol(merged)
     cfg = _build(ExperimentConfig, "", merged)
     if cfg.finetune.from_victim:
         from swaap.finetune import resolve_for_victim
