@@ -3,6 +3,7 @@ terminates) through BatchedEnv, collection, evaluation, the replay buffer and on
 
 from __future__ import annotations
 
+import copy
 import sys
 
 import numpy as np
@@ -144,6 +145,36 @@ def test_collect_and_evaluate_episodes_that_end_early(early_model):
     assert r["transitions"] == sum(r["episode_lengths"])
     again = evaluate(early_model, EARLY, episodes=5, seed=0, mpc=False, num_envs=3)
     assert again["returns"] == r["returns"]
+
+
+def test_stage1_rollouts_and_trajectory_consistent_poisoning_on_episodes_that_end_early(
+    early_model,
+):
+    """Stage 1's real rollouts stop each env at its episode's end; trajectory-consistent Stage 2
+    never selects an episode's last transition and keeps s_{t+1} shared by t and t + 1."""
+    from swaap.attacks.stage1 import real_rollouts, stage1_config
+    from swaap.attacks.stage2 import poison, stage2_config
+    from swaap.data.collect import collect_dataset
+
+    cfg = stage1_config("tiny", actor="prior")
+    rows = real_rollouts(early_model, EARLY, EARLY_LIMIT, 4, seed=2, cfg=cfg)
+    n = len(rows["z"])
+    assert 4 * 3 <= n <= 4 * 8 < 4 * EARLY_LIMIT  # each env's episode ends after 3..8 steps
+    assert all(len(v) == n for v in rows.values())
+
+    D = collect_dataset(early_model, EARLY, 60, seed=1, mpc=False, num_envs=4, progress=False)
+    Dall = collect_dataset(early_model, EARLY, 60, seed=5, mpc=False, num_envs=4, progress=False)
+    target = copy.deepcopy(early_model)
+    with torch.no_grad():
+        for p in target.dynamics_parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    scfg = stage2_config("tiny", poison_ratio=0.2, trajectory_consistent=True, poison_steps=10)
+    r = poison(early_model, target, D, Dall, scfg)
+    succ = D.successor_index()
+    assert not bool(D.done[r.indices].any())  # an episode's last transition has no successor
+    has = succ >= 0
+    assert torch.equal(r.data.next_z[has], r.data.z[succ[has]])
+    assert int(r.data.poisoned.sum()) == r.budget_used <= r.budget
 
 
 # ------------------------------------------------------------------------- the replay buffer
