@@ -288,6 +288,35 @@ def test_main_table_with_one_seed_shows_no_spread_and_names_seeds_per_task():
     assert "value alone" in md and "$900$" in tex
 
 
+def test_sweep_grid_varies_any_field_and_names_each_cell():
+    from swaap.runner.config import ConfigError
+    from swaap.runner.sweep import trials
+
+    grid = {"evaluation.plan_samples": [8, 16], "stage2.poison_steps": [2]}
+    cfg = experiment_config("tiny", {"name": "mpc", "sweep": {"seeds": [0, 1], "grid": grid}})
+    ts = trials(cfg)
+    assert len(ts) == 4 and sorted(t.seed for t in ts) == [0, 0, 1, 1]
+    assert sorted({t.name for t in ts}) == [
+        "mpc[evaluation.plan_samples=16, stage2.poison_steps=2]",
+        "mpc[evaluation.plan_samples=8, stage2.poison_steps=2]",
+    ]
+    for t in ts:
+        named = int(t.name.split("plan_samples=")[1].split(",")[0])
+        assert t.stage2.poison_steps == 2 and t.evaluation.plan_samples == named
+    assert trials(experiment_config("tiny"))[0].name == experiment_config("tiny").name  # no grid
+    # the --set form arrives nested
+    cfg = experiment_config("tiny", overrides=["sweep.grid.evaluation.plan_samples=[8,16]"])
+    assert cfg.sweep.grid == {"evaluation.plan_samples": [8, 16]}
+    for bad, match in (
+        ({"evaluation.plan_sample": [8]}, "unknown field evaluation.plan_sample"),
+        ({"evaluation.plan_samples": ["many"]}, "expected an integer"),
+        ({"evaluation.plan_samples": []}, "non-empty list"),
+        ({"sweep.seeds": [[1]]}, "cannot vary sweep"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            experiment_config("tiny", {"sweep": {"grid": bad}})
+
+
 # ------------------------------------------------------------------------------ end to end
 @pytest.fixture(scope="module")
 def sweep_root(tmp_path_factory):

@@ -143,12 +143,36 @@ class SweepConfig:
     """r_p values (empty: the experiment's)."""
     max_retries: int = 1
     """Times a failed trial is retried."""
+    grid: dict[str, list[Any]] = dataclasses.field(default_factory=dict)
+    """Any other fields to vary, by dotted path: ``{"evaluation.plan_samples": [256, 512],
+    "stage1.wc": [0.1, 0.3]}``. Every combination is one experiment per victim, seed, α and r_p,
+    named ``NAME[field=value, ...]`` so the report keeps each cell's rows apart; stages the cells
+    share (the data, Stage 1 when only the evaluation varies) run once."""
+
+    def __post_init__(self) -> None:
+        # `--set sweep.grid.evaluation.plan_samples=[256,512]` arrives nested: flatten it
+        def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+            out: dict[str, Any] = {}
+            for k, v in d.items():
+                out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k: v})
+            return out
+
+        if not isinstance(self.grid, dict):
+            raise ConfigError(f"sweep.grid: expected a mapping field: [values], got {self.grid!r}")
+        self.grid = flat(self.grid)
 
     def validate(self) -> SweepConfig:
         if not self.seeds:
             raise ConfigError("sweep.seeds must not be empty")
         if self.max_retries < 0:
             raise ConfigError(f"sweep.max_retries must be >= 0, got {self.max_retries}")
+        for path, values in self.grid.items():
+            if not isinstance(values, list) or not values:
+                raise ConfigError(
+                    f"sweep.grid.{path}: expected a non-empty list of values, got {values!r}"
+                )
+            if path.split(".")[0] in ("sweep", "name"):
+                raise ConfigError(f"sweep.grid.{path}: the grid cannot vary {path.split('.')[0]}")
         return self
 
 
@@ -218,6 +242,12 @@ class ExperimentConfig:
             except ValueError as e:
                 raise ConfigError(f"{section}: {e}") from e
         self.sweep.validate()
+        for path, values in self.sweep.grid.items():  # every grid value is a valid field value
+            for v in values:
+                try:
+                    _set_fields(self, {path: v})
+                except ConfigError as e:
+                    raise ConfigError(f"sweep.grid: {e}") from e
         if self.stage2.selection == "alignment":  # ranks by G_target: Stage-2 methods only
             bad = [
                 m for m in self.methods if m in ATTACKS and "alignment" not in ATTACKS[m].selections
@@ -363,6 +393,28 @@ SUITE_PROTOCOL: dict[str, dict[str, dict[str, Any]]] = {
     "mw": {"stage1": {"rollout_length": 100}, "finetune": {"epochs": 500}},
     "myo": {"stage1": {"rollout_length": 100}, "finetune": {"epochs": 500, "lr": 0.01}},
 }
+
+
+def with_fields(cfg: ExperimentConfig, values: dict[str, Any]) -> ExperimentConfig:
+    """``cfg`` with the fields at dotted paths (``evaluation.plan_samples``) set to ``values``,
+    type-checked and validated (an unknown path is a ConfigError naming it)."""
+    return _set_fields(cfg, values).validate()
+
+
+def _set_fields(cfg: ExperimentConfig, values: dict[str, Any]) -> ExperimentConfig:
+    d = cfg.to_dict()
+    for path, value in values.items():
+        node = d
+        parts = path.split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"unknown field {path}: {p!r} is not a config section")
+            node[p] = dict(node[p])
+            node = node[p]
+        if parts[-1] not in node:
+            raise ConfigError(f"unknown field {path}; its section has {sorted(node)}")
+        node[parts[-1]] = value
+    return _build(ExperimentConfig, "", d)
 
 
 def victim_task(victim: str, task: str | None = None) -> str | None:

@@ -1,4 +1,5 @@
-"""Sweeps over victims × seeds × α × r_p as Ray tasks (local by default, or an existing cluster).
+"""Sweeps over victims × seeds × α × r_p × any fields (``sweep.grid``) as Ray tasks (local by
+default, or an existing cluster).
 
 Each trial is one :func:`swaap.runner.pipeline.run_experiment`; finished stages are shared and
 skipped, so a re-run redoes only what failed or never ran. A failed trial is retried up to
@@ -27,20 +28,30 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from swaap.runner.config import ExperimentConfig
+from swaap.runner.config import ExperimentConfig, with_fields
 
 __all__ = ["trials", "run_sweep"]
 
 
 def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
-    """The grid of ``cfg.sweep`` as experiment configs (empty axes keep the experiment's value)."""
+    """The grid of ``cfg.sweep`` as experiment configs (empty axes keep the experiment's value;
+    each combination of ``sweep.grid`` is its own experiment name)."""
     sw = cfg.sweep
     victims = sw.victims or [cfg.victim]
     alphas = [[a] for a in sw.alphas] if sw.alphas else [cfg.alphas]
     ratios = sw.poison_ratios or [cfg.poison_ratio]
+    paths = list(sw.grid)
+    cells = [dict(zip(paths, c, strict=True)) for c in itertools.product(*sw.grid.values())]
     out = []
-    for v, s, a, r in itertools.product(victims, sw.seeds, alphas, ratios):
-        out.append(dataclasses.replace(cfg, victim=v, seed=s, alphas=a, poison_ratio=r).validate())
+    for fields in cells:
+        base = cfg
+        if fields:
+            label = ", ".join(f"{k}={v}" for k, v in fields.items())
+            base = with_fields(dataclasses.replace(cfg, name=f"{cfg.name}[{label}]"), fields)
+        for v, s, a, r in itertools.product(victims, sw.seeds, alphas, ratios):
+            out.append(
+                dataclasses.replace(base, victim=v, seed=s, alphas=a, poison_ratio=r).validate()
+            )
     return out
 
 
