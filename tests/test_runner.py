@@ -317,6 +317,40 @@ def test_sweep_grid_varies_any_field_and_names_each_cell():
             experiment_config("tiny", {"sweep": {"grid": bad}})
 
 
+def test_report_draws_one_table_per_grid():
+    from swaap.runner.report import grid_tables
+
+    rows = []
+    for samples in (512, 64):
+        for horizon in (3, 9):
+            grid = {"evaluation.plan_samples": samples, "evaluation.plan_horizon": horizon}
+            for r in _rows():
+                if r["method"] in ("clean", "swaap"):
+                    rows.append(
+                        {**r, "name": f"mpc[s={samples}, h={horizon}]", "grid": grid,
+                         "config_hash": f"{samples}-{horizon}-{r['seed']}",
+                         "return_mean": r["return_mean"] - horizon - samples / 64}
+                    )  # fmt: skip
+    md = grid_tables(rows)
+    lines = md.splitlines()
+    assert (
+        lines[0] == "#### `mpc` on walker-walk: evaluation.plan_samples × evaluation.plan_horizon"
+    )
+    head = lines[2]
+    assert head.startswith("| evaluation.plan_samples | evaluation.plan_horizon | Clean Return |")
+    assert "SWAAP (α = 0.9) Return" in head
+    body = [x for x in lines if x.startswith("| 64") or x.startswith("| 512")]
+    assert [x.split(" | ")[:2] for x in body] == [
+        ["| 64", "3"],
+        ["| 64", "9"],
+        ["| 512", "3"],
+        ["| 512", "9"],
+    ]
+    assert body[0].split(" | ")[2] == "896 ± 0"  # clean 900 on both seeds, - 3 - 1
+    assert "seeds [0, 1]" in md
+    assert grid_tables(_rows()) == ""
+
+
 # ------------------------------------------------------------------------------ end to end
 @pytest.fixture(scope="module")
 def sweep_root(tmp_path_factory):

@@ -260,6 +260,14 @@ def _eval_seed(cfg: ExperimentConfig) -> int:
     return cfg.evaluation.seed + 100 * cfg.seed
 
 
+def _field(cfg: ExperimentConfig, path: str) -> Any:
+    """The value at a dotted path of ``cfg`` (``evaluation.plan_samples``)."""
+    node: Any = cfg
+    for p in path.split("."):
+        node = getattr(node, p)
+    return node
+
+
 def _has_success(task: str) -> bool:
     from swaap.envs.registry import has_success
 
@@ -643,6 +651,8 @@ def run_experiment(
             **protocol,
             **dict.fromkeys(STEALTH_COLUMNS),
         }  # fmt: skip
+        if cfg.sweep.grid:  # a cell of a sweep grid: the values it was run with
+            row["grid"] = {p: _field(cfg, p) for p in cfg.sweep.grid}
         if method == "clean":
             buffer_path = data.dir / "D.pt"
             row["delta_d"] = dref

@@ -249,6 +249,59 @@ def _with_success(keys: list[str]) -> list[str]:
     return [*keys[:i], "success_rate", *keys[i:]]
 
 
+def grid_tables(rows: list[dict[str, Any]]) -> str:
+    """One table per sweep grid (``sweep.grid``; rows carry their cell's values in ``grid``):
+    each cell a row, each method's return (and success where there is one) and δ_m as
+    mean ± std over seeds (each seed: the mean over its evaluation episodes), per task. Empty
+    when no row comes from a grid."""
+    rows = _normalise(rows)
+    fams: dict[tuple[str, str, tuple[str, ...]], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        g = r.get("grid")
+        if isinstance(g, dict) and g:
+            family = str(r.get("name", "")).split("[", 1)[0]
+            fams[(family, str(r.get("task")), tuple(g))].append(r)
+    main_alpha = _main_alpha(rows)
+    out = []
+    for (family, task, paths), rs in sorted(fams.items()):
+        methods = [m.name for m in METHODS.values() if any(r["method"] == m.name for r in rs)]
+        keys = ["return_mean", "delta_m"]
+        if any(r.get("success_rate") is not None for r in rs):
+            keys.insert(1, "success_rate")
+        head = [*paths] + [
+            f"{_titles()[m]}{f' (α = {main_alpha:g})' if m in _alpha_methods() else ''} "
+            f"{_SYM[k][0]}"
+            for m in methods
+            for k in keys
+        ]
+        lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+        cells: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+        for r in rs:
+            if r["method"] in _alpha_methods() and r.get("alpha") != main_alpha:
+                continue
+            cells[tuple(r["grid"][p] for p in paths)].append(r)
+        seeds: set = set()
+
+        def order(c: tuple) -> tuple:
+            return tuple(
+                (0, float(x), "") if isinstance(x, int | float) else (1, 0.0, str(x)) for x in c
+            )
+
+        for cell in sorted(cells, key=order):
+            line = [str(v) for v in cell]
+            for m in methods:
+                mine = [r for r in cells[cell] if r["method"] == m]
+                seeds |= {r.get("seed") for r in mine}
+                line += [_ms([r.get(k) for r in mine], k)[0] for k in keys]
+            lines.append("| " + " | ".join(line) + " |")
+        out.append(
+            f"#### `{family}` on {task}: {' × '.join(paths)}\n\n" + "\n".join(lines) + "\n\n"
+            f"Mean ± std over seeds {sorted(s for s in seeds if s is not None)} (each seed: the "
+            "mean over its evaluation episodes); a cell from one seed shows its value alone.\n"
+        )
+    return "\n".join(out)
+
+
 def _method_label(r: dict[str, Any]) -> str:
     title = _titles().get(r["method"], r["method"])
     return title + (f" (α = {r['alpha']:g})" if r.get("alpha") is not None else "")
@@ -602,6 +655,9 @@ def build_report(
     )
     if stealth:
         atomic_write_text(stealth, out / "stealth.md")
+    grids = grid_tables(rows)
+    if grids:
+        atomic_write_text(grids, out / "grids.md")
     figures = []
     # the α sweep: the experiment with the most α values
     sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
@@ -635,6 +691,8 @@ def build_report(
     index += ["## Each method against Clean, paired", "", paired]
     if stealth:
         index += ["## Stealth where a defender looks (against ψ0)", "", stealth]
+    if grids:
+        index += ["## Ablation grids (`sweep.grid`)", "", grids]
     index += ["## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
