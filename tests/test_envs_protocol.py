@@ -15,9 +15,10 @@ EXAMPLE_TASKS = {
     "dmc": "dmc:cartpole-balance",
     "mw": "mw-drawer-close",
     "myo": "myo-reach",
+    "ms": "ms:push-cube",
     "gym": "gym:Pendulum-v1",
 }
-NEEDS = {"gym": "gymnasium", "mw": "metaworld", "myo": "myosuite"}
+NEEDS = {"gym": "gymnasium", "mw": "metaworld", "myo": "myosuite", "ms": "mani_skill"}
 
 
 def test_every_suite_has_an_example_task():

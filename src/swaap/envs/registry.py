@@ -10,9 +10,11 @@ training take any registered suite's tasks.
 
 Built in: ``dmc:`` (the DeepMind Control Suite), ``mw:`` (Meta-World's 50 tasks, TD-MPC2's
 ``mw-push`` names; ``pip install 'swaap[metaworld]'``), ``myo:`` (MyoSuite's 10 hand tasks,
-``myo-reach``; ``pip install 'swaap[myosuite]'``), and ``gym:`` (any registered Gymnasium id, e.g.
-``gym:Pendulum-v1``; needs ``pip install 'swaap[gym]'``, and is imported only when a ``gym:``
-task is used). Gymnasium ids always carry the prefix: bare names are not looked up there.
+``myo-reach``; ``pip install 'swaap[myosuite]'``), ``ms:`` (ManiSkill3's cube tasks,
+``pick-cube``; ``pip install 'swaap[maniskill]'`` and a Vulkan device), and ``gym:`` (any
+registered Gymnasium id, e.g. ``gym:Pendulum-v1``; needs ``pip install 'swaap[gym]'``, and is
+imported only when a ``gym:`` task is used). Gymnasium ids always carry the prefix: bare names
+are not looked up there.
 """
 
 from __future__ import annotations
@@ -192,6 +194,24 @@ def _builtin() -> None:
             episode_length=lambda bare: myo_suite().EPISODE_LENGTH,
             knows=lambda bare: myo_suite().is_task(bare),
             canonical=lambda bare: myo_suite().canonical(bare),
+        )
+    )
+
+    def ms_suite():
+        from swaap.envs import maniskill
+
+        return maniskill
+
+    register_suite(
+        Suite(
+            prefix="ms",
+            title="ManiSkill3",
+            tasks=lambda: ms_suite().MS_TASKS,
+            make=lambda bare, seed: ms_suite().ManiSkillEnv(bare, seed=seed),
+            episode_length=lambda bare: ms_suite().EPISODE_LENGTH,
+            knows=lambda bare: ms_suite().is_task(bare),
+            hint="pick-cube, push-cube, stack-cube (ManiSkill3 has no lift-cube; needs "
+            "swaap[maniskill] and a Vulkan device)",
         )
     )
 
