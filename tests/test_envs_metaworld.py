@@ -118,6 +118,8 @@ def test_a_tiny_victim_runs_the_pipeline_and_reports_success(tmp_path):
     from swaap.runner.report import main_table
 
     directory = tiny_zoo_entry(tmp_path, "mw-tiny", TASK, seed=0, steps=600)
+    train_log = (tmp_path / "run" / "train.csv").read_text().splitlines()
+    assert "episode_success" in train_log[0].split(",")
     entry = json.loads((directory / "mw-tiny.json").read_text())
     assert entry["task"] == TASK and len(entry["evaluation"]["successes"]) == 1
     assert entry["evaluation"]["success_rate"] in (0.0, 1.0)

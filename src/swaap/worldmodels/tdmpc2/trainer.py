@@ -159,12 +159,17 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
             state_path,
         )
 
+    from swaap.envs.registry import has_success
+
+    with_success = has_success(cfg.task)  # Meta-World, MyoSuite, ManiSkill (not DMC)
+
     def run_eval(at_step: int) -> dict:
         res = evaluate(agent.model, cfg.task, cfg.eval_episodes, cfg.eval_seed, mpc=cfg.eval_mpc)
         logger.log(
             {
                 "eval/episode_return": res["mean"],
                 "eval/episode_return_std": res["std"],
+                **({"eval/success_rate": res["success_rate"]} if with_success else {}),
                 "eval/wall_time_s": res["wall_time_s"],
             },
             at_step,
@@ -187,6 +192,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
     term_ep: list[float] = []
     update_rows: list[dict[str, float]] = []
     obs = None
+    last_success = 0.0
     done, t, last_boundary = True, 0, step  # the loop starts (or resumes) at a boundary
 
     def crossed(every: int) -> bool:  # a multiple of `every` in (last_boundary, step]
@@ -204,6 +210,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
                 logger.log(
                     {
                         "train/episode_return": float(np.sum(rew_ep)),
+                        **({"train/episode_success": last_success} if with_success else {}),
                         "train/buffer_transitions": buffer.num_transitions,
                         "train/wall_time_s": wall_before + time.perf_counter() - t_start,
                         **_episode_metrics(update_rows),
@@ -227,7 +234,8 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
             action = env.rand_act()
         else:
             action = agent.act(obs, t0=t == 0, eval_mode=False).cpu().numpy()
-        obs, reward, terminated, truncated, _ = env.step(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        last_success = float(info.get("success", 0.0))
         if terminated and not agent_cfg.episodic:
             raise ValueError(
                 f"{env.name} terminated an episode at step {t + 1}, but the agent is not "
