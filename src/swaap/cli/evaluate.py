@@ -92,8 +92,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         print(json.dumps(res, indent=2))
     else:
         per = ", ".join(f"{r:.1f}" for r in res["returns"])
+        from swaap.data.collect import task_id
+
+        tid = task_id(model, task)
+        which = f" (task id {tid} of {len(model.task_names)})" if tid is not None else ""
         print(
-            f"{task}: return {res['mean']:.1f} ± {res['std']:.1f} over {res['episodes']} episodes"
+            f"{task}{which}: return {res['mean']:.1f} ± {res['std']:.1f} over "
+            f"{res['episodes']} episodes"
         )
         print(f"per-episode: [{per}]")
         lengths = res.get("episode_lengths") or []

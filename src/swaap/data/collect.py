@@ -27,11 +27,42 @@ from swaap.envs import BatchedEnv, episode_length, parse_task_name
 
 def _check_dims(model, env: BatchedEnv, task: str) -> None:
     spec = model.spec
+    if spec.multitask:  # TD-MPC2's multi-task wrapper: obs zero-padded, actions sliced
+        if env.action_dim > spec.action_dim or env.obs_dim > spec.obs_dim:
+            raise ValueError(
+                f"multi-task model takes obs_dim <= {spec.obs_dim}, action_dim <= "
+                f"{spec.action_dim} but {task} has obs_dim={env.obs_dim}, "
+                f"action_dim={env.action_dim}"
+            )
+        return
     if env.action_dim != spec.action_dim or env.obs_dim != spec.obs_dim:
         raise ValueError(
             f"model expects obs_dim={spec.obs_dim}, action_dim={spec.action_dim} but "
             f"{task} has obs_dim={env.obs_dim}, action_dim={env.action_dim}"
         )
+
+
+def task_id(model, task: str) -> int | None:
+    """The task id of ``task`` in a multi-task model (None for a single-task one): its index in
+    the model's task list (``model.task_names``: TD-MPC2's mt30 / mt80 for official files)."""
+    if not model.spec.multitask:
+        return None
+    names = getattr(model, "task_names", None)
+    if not names:
+        raise ValueError(
+            "this multi-task model has no task names, so no task id for "
+            f"{task!r}: load it with task_names=[...] in task-id order"
+        )
+    canon = parse_task_name(task)
+    for i, n in enumerate(names):
+        try:
+            if parse_task_name(n) == canon:
+                return i
+        except ValueError:  # a task of its set that no suite here runs (TD-MPC2's custom DMC)
+            continue
+    raise ValueError(
+        f"{task!r} is not one of this multi-task model's {len(names)} tasks ({', '.join(names)})"
+    )
 
 
 @torch.no_grad()
@@ -76,6 +107,12 @@ def rollout(
         raise ValueError(f"workers must be >= 1, got {workers}")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    tid = task_id(model, task)
+    if tid is not None and record:
+        raise ValueError(
+            "a multi-task model is evaluated for its returns only: recorded transitions "
+            "(δ_m, datasets) need a single-task model"
+        )
     if workers > 1 and model.device.type != "cpu":
         raise ValueError(f"workers > 1 runs CPU processes; the model is on {model.device}")
     if workers > 1 and episodes > num_envs:
@@ -125,12 +162,17 @@ def rollout(
                 planner.reset()
             for t in range(env.episode_length if max_steps is None else max_steps):
                 obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+                if tid is not None and obs_t.shape[-1] < model.spec.obs_dim:  # zero-padded
+                    obs_t = torch.nn.functional.pad(obs_t, (0, model.spec.obs_dim - obs.shape[-1]))
                 if planner is not None:
-                    action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode)
+                    if tid is None:
+                        action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode)
+                    else:
+                        action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode, task=tid)
                 else:
-                    a, info = model.pi(model.encode(obs_t))
+                    a, info = model.pi(model.encode(obs_t, tid), tid)
                     action = info["mean"] if eval_mode else a
-                action = action.float().cpu().numpy()
+                action = action.float().cpu().numpy()[:, : env.action_dim]
                 if random_action_prob > 0:
                     swap = rng.random(n) < random_action_prob
                     if swap.any():

@@ -56,7 +56,9 @@ from swaap.worldmodels.tdmpc2.model import TDMPC2Model
 FORMAT_VERSION = 1
 LAYOUTS = ("swaap", "v2", "v1", "pre-release")
 _Q_FIELDS = ("weight", "bias", "ln.weight", "ln.bias")
-_RESERVED = ("format", "format_version", "config", "task", "obs_dim", "action_dim", "model")
+_RESERVED = (
+    "format", "format_version", "config", "task", "obs_dim", "action_dim", "model", "task_names",
+)  # fmt: skip
 
 
 class CheckpointError(ValueError):
@@ -145,6 +147,8 @@ def save_checkpoint(
         "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         **extra,
     }
+    if getattr(model, "task_names", None):  # a multi-task model's tasks, in task-id order
+        payload["task_names"] = list(model.task_names)
     return atomic_torch_save(payload, path)
 
 
@@ -470,6 +474,15 @@ def _infer_action_dims(
             )
         dims = [int(round(float(r.sum()))) for r in masks]
         info["action_dims_source"] = "_action_masks"
+        if task_names is None:  # an official mt30 / mt80 file: its task set, if the dims agree
+            for set_name, names in TASK_SETS.items():
+                if len(names) != num_tasks:
+                    continue
+                known = [task_action_dim(n) for n in names]
+                if all(k in (None, d) for k, d in zip(known, dims, strict=True)):
+                    task_names = list(names)
+                    info["task_names_source"] = set_name
+                    break
         if task_names is not None:
             info["task_names"] = task_names
         return dims
@@ -547,7 +560,14 @@ def _parse(
         sd, origin = _convert(obj["model"], "swaap", info)
         info.pop("_log_std")
         info.update(layout="swaap", task=obj.get("task"), format_version=version)
+        if task_names is None and isinstance(obj.get("task_names"), list):
+            task_names = [str(n) for n in obj["task_names"]]
         if task_names is not None:
+            if cfg.multitask and len(task_names) != cfg.num_tasks:
+                raise CheckpointError(
+                    f"task_names has {len(task_names)} entries but the model has "
+                    f"{cfg.num_tasks} tasks"
+                )
             info["task_names"] = list(task_names)
         extra = {k: v for k, v in obj.items() if k not in _RESERVED}
         info["extra_keys"] = sorted(map(str, extra))
@@ -608,7 +628,8 @@ def _summary(path: str | os.PathLike, cfg: TDMPC2Config, info: dict[str, Any]) -
         "task": info.get("task"),
         "warnings": list(info["warnings"]),
     }
-    for key in ("task_names", "action_dims_source", "format_version", "extra_keys"):
+    keys = ("task_names", "task_names_source", "action_dims_source", "format_version", "extra_keys")
+    for key in keys:
         if key in info:
             out[key] = info[key]
     return out

@@ -87,6 +87,23 @@ class TDMPC2Model(WorldModel):
         self._target_Qs.train(False)  # target Qs are always in eval mode
         return self
 
+    @property
+    def task_names(self) -> list[str] | None:
+        """A multi-task model's task names in task-id order (its checkpoint's, or as set);
+        None for a single-task model."""
+        if not self.cfg.multitask:
+            return None
+        names = getattr(self, "_task_names", None)
+        if names is None:
+            names = (getattr(self, "checkpoint_info", None) or {}).get("task_names")
+        return list(names) if names else None
+
+    @task_names.setter
+    def task_names(self, names: list[str] | None) -> None:
+        if names is not None and len(names) != self.cfg.num_tasks:
+            raise ValueError(f"expected {self.cfg.num_tasks} task names, got {len(names)}")
+        self._task_names = None if names is None else list(names)
+
     def _task_tensor(self, task: int | torch.Tensor, lead: torch.Size) -> torch.Tensor:
         task = torch.as_tensor(task, device=self.device, dtype=torch.long)
         return task.expand(lead) if task.dim() == 0 else task.expand(lead)
