@@ -120,6 +120,10 @@ def test_a_tiny_victim_runs_the_pipeline_and_reports_success(tmp_path):
     directory = tiny_zoo_entry(tmp_path, "mw-tiny", TASK, seed=0, steps=600)
     train_log = (tmp_path / "run" / "train.csv").read_text().splitlines()
     assert "episode_success" in train_log[0].split(",")
+    from swaap.runner.config import suite_protocol
+
+    assert suite_protocol(str(directory / "mw-tiny.pt"))["finetune"] == {"epochs": 500}
+    assert suite_protocol("walker-walk-1") == {}
     entry = json.loads((directory / "mw-tiny.json").read_text())
     assert entry["task"] == TASK and len(entry["evaluation"]["successes"]) == 1
     assert entry["evaluation"]["success_rate"] in (0.0, 1.0)

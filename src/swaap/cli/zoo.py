@@ -91,6 +91,10 @@ def cmd_zoo_robustness(args: argparse.Namespace) -> int:
         "work_dir": args.work_dir,
         "extra": {"command": "swaap " + " ".join(sys.argv[1:])},  # with the global flags
     }
+    from swaap.runner.config import suite_protocol
+
+    for k, v in suite_protocol(args.victim).get("finetune", {}).items():
+        given.setdefault(k, v)  # Meta-World, MyoSuite: the paper's fine-tune unless told
     cfg = rb.RobustnessConfig(**given).validate()
     if args.write:
         zoo.manifest(args.victim)  # a zoo entry, before any work

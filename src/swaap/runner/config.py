@@ -441,15 +441,19 @@ def victim_task(victim: str, task: str | None = None) -> str | None:
         return None
 
 
+def suite_protocol(victim: str, task: str | None = None) -> dict[str, dict[str, Any]]:
+    """The :data:`SUITE_PROTOCOL` entry of the victim's suite (``{}`` for DMC, or when the task
+    cannot be read)."""
+    from swaap.envs.registry import resolve
+
+    found = victim_task(victim, task)
+    return SUITE_PROTOCOL.get(resolve(found)[0].prefix, {}) if found else {}
+
+
 def _suite_protocol(merged: dict[str, Any]) -> dict[str, Any]:
     """``merged`` (the paper preset's values) with the suite's settings of
     :data:`SUITE_PROTOCOL` in place of the fields it does not set itself."""
-    task = victim_task(merged.get("victim", ExperimentConfig.victim), merged.get("task"))
-    if task is None:
-        return merged
-    from swaap.envs.registry import resolve
-
-    protocol = SUITE_PROTOCOL.get(resolve(task)[0].prefix)
+    protocol = suite_protocol(merged.get("victim", ExperimentConfig.victim), merged.get("task"))
     if not protocol:
         return merged
     out = dict(merged)

@@ -67,9 +67,11 @@ class RobustnessConfig:
     work_dir: str = ""
     """Where the cells (data, evaluations) and the record go; resumable."""
     epochs: int = 100
-    """Fine-tune epochs (paper: 100 for DMControl)."""
+    """Fine-tune epochs (paper: 100 for DMControl, 500 for the others: ``swaap zoo robustness``
+    uses 500 on a Meta-World or MyoSuite victim unless told)."""
     lr: float = 1e-4
-    """Fine-tune Adam learning rate (paper: 1e-4)."""
+    """Fine-tune Adam learning rate (paper: 1e-4; 0.01 for MyoSuite, which ``swaap zoo
+    robustness`` uses there unless told)."""
     horizon: int = 1
     """Fine-tune loss horizon (1: the paper's one-step loss; >1 TD-MPC2's consistency loss)."""
     batch_size: int = 256
