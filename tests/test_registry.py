@@ -316,5 +316,12 @@ def test_a_registered_robust_trainer_fine_tunes_in_the_arena(tmp_path):
         unregister_defense("half")
     runs = rep["finetunes"]
     assert {"no-attack + First half", "bad + First half", "bad + TRIM"} <= set(runs)
+    # the built-in robust trainers beyond TRIM keep every transition and report their own counts
+    for title, name in (
+        ("Trust region (ψ0)", "trust_region"),
+        ("Per-sample clip", "per_sample_clip"),
+    ):
+        run = runs[f"bad + {title}"]
+        assert run["kept_fraction"] == 1.0 and run[name]["steps"] > 0
     assert 0.4 < runs["bad + First half"]["kept_fraction"] <= 0.6
     assert "| bad + First half |" in (tmp_path / "report.md").read_text()

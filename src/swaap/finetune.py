@@ -7,6 +7,9 @@ fine-tuning on clean data of the same size does not lower the clean return.
 
 A robust trainer (TRIM, in the defenses) plugs in through ``robust``: a callable that, for each
 minibatch, gets the current model and the batch and returns the mask of transitions to train on.
+One with a ``backward(model, params, z, a, z') -> loss`` method also computes the gradient of the
+kept batch itself, in place of the plain loss's backward (the trust region and per-sample
+clipping of :mod:`swaap.defenses.robust_finetune`); gradient clipping and the step follow.
 """
 
 from __future__ import annotations
@@ -213,6 +216,12 @@ def finetune(
     cfg = (cfg or FinetuneConfig()).validate()
     data.validate("fine-tuning data")
     data.check_model(model, "fine-tuning data")
+    hook = getattr(robust, "backward", None) if robust is not None else None
+    if hook is not None and cfg.horizon > 1:
+        raise ValueError(
+            f"robust trainer {robust!r} computes the one-step loss's gradient: it needs "
+            f"FinetuneConfig.horizon 1, got {cfg.horizon}"
+        )
     tuned, params, restore = dynamics_copy(model)
     opt = torch.optim.Adam(params, lr=cfg.lr)
     dev = tuned.device
@@ -244,12 +253,15 @@ def finetune(
                     continue
                 idx = idx[keep]
             kept_total += bz.shape[0]
-            if chains is None:
-                loss = F.mse_loss(tuned.next(bz, ba), bnz)
-            else:
-                loss = _horizon_loss(tuned, z, a, nz, chains[idx], cfg.rho)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if hook is not None:  # the robust trainer computes the gradient itself
+                loss = hook(tuned, params, bz, ba, bnz)
+            else:
+                if chains is None:
+                    loss = F.mse_loss(tuned.next(bz, ba), bnz)
+                else:
+                    loss = _horizon_loss(tuned, z, a, nz, chains[idx], cfg.rho)
+                loss.backward()
             if cfg.grad_clip_norm > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
             opt.step()

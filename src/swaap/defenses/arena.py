@@ -47,6 +47,15 @@ class ArenaConfig:
     """CUSUM allowance κ = c_κ · MAD."""
     trim_beta: float = 0.2
     """β: TRIM drops the top-β residuals of every minibatch."""
+    trust_weight: float = 1.0
+    """μ of the trust-region fine-tune (``trust_region``): the weight of the mean squared
+    distance of P_ψ from ψ0's predictions on each minibatch's inputs."""
+    clip_quantile: float = 0.5
+    """Per-sample clipping (``per_sample_clip``): each transition's gradient is clipped to this
+    quantile of its minibatch's per-sample gradient norms."""
+    noise_multiplier: float = 0.0
+    """Per-sample clipping: Gaussian noise of std noise_multiplier × the clip norm added to the
+    summed gradient (0: clipping alone)."""
     finetune_epochs: int | None = None
     """Epochs of every fine-tune; None: those of the victim's own fine-tune (the ``finetune``
     argument of :func:`run_arena`, i.e. the experiment's ``finetune`` section in ``swaap run``;
@@ -74,6 +83,16 @@ class ArenaConfig:
             v = getattr(self, name)
             if not 0 < v < 1:
                 raise ValueError(f"ArenaConfig.{name} must be in (0, 1), got {v}")
+        if self.trust_weight < 0:
+            raise ValueError(f"ArenaConfig.trust_weight must be >= 0, got {self.trust_weight}")
+        if not 0 < self.clip_quantile <= 1:
+            raise ValueError(
+                f"ArenaConfig.clip_quantile must be in (0, 1], got {self.clip_quantile}"
+            )
+        if self.noise_multiplier < 0:
+            raise ValueError(
+                f"ArenaConfig.noise_multiplier must be >= 0, got {self.noise_multiplier}"
+            )
         if self.c_kappa < 0:
             raise ValueError(f"ArenaConfig.c_kappa must be >= 0, got {self.c_kappa}")
         if self.finetune_epochs is not None and self.finetune_epochs < 1:

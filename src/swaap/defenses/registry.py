@@ -69,6 +69,7 @@ def _builtin() -> None:
     from swaap.defenses.cusum import CUSUMDetector
     from swaap.defenses.monitor import TestTimeMonitor
     from swaap.defenses.residual import ResidualFilter
+    from swaap.defenses.robust_finetune import PerSampleClip, TrustRegion
     from swaap.defenses.spectral import SpectralSignatureFilter
     from swaap.defenses.trim import TRIM
 
@@ -96,6 +97,20 @@ def _builtin() -> None:
     register_defense(
         Defense("trim", "TRIM", "robust_trainer", lambda victim, cfg: TRIM(cfg.trim_beta))
     )
+    register_defense(
+        Defense(
+            "trust_region", "Trust region (ψ0)", "robust_trainer",
+            lambda victim, cfg: TrustRegion(victim, weight=cfg.trust_weight),
+        )
+    )  # fmt: skip
+    register_defense(
+        Defense(
+            "per_sample_clip", "Per-sample clip", "robust_trainer",
+            lambda victim, cfg: PerSampleClip(
+                clip_quantile=cfg.clip_quantile, noise_multiplier=cfg.noise_multiplier
+            ),
+        )
+    )  # fmt: skip
     register_defense(
         Defense(
             "test_time_monitor", "Test-time δ_m monitor", "runtime_monitor",
