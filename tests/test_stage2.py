@@ -3,6 +3,8 @@ latents, the trajectory-consistent variant, the baselines and bad input."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -369,3 +371,32 @@ def test_swaap_random_goes_through_stage_2(setup32):
 def test_dynamics_param_dict_names_every_dynamics_parameter(setup64):
     m = setup64[0]
     assert len(dynamics_param_dict(m)) == len(m.dynamics_parameters())
+
+
+def test_adaptive_stealth_holds_the_defenders_residual_below_its_quantile(setup32):
+    """stealth_target psi0-residual (SWAAP-adaptive): at α = 1 the only force is the hinge on
+    ‖s̃' − P_ψ0(s, a)‖ above τ, so every poisoned target ends within τ (the median clean
+    residual over D) of ψ0's prediction; the paper's sphere term does not do that."""
+    from swaap.attacks.base import ATTACKS, AttackSettings, stage2_key
+
+    m, D, Dall, tgt = setup32
+    cfg = stage2_config("tiny", poison_ratio=0.2, stealth_weight=0.99, poison_steps=200,
+                        stealth_target="psi0-residual", residual_quantile=0.5)  # fmt: skip
+    r = poison(m, tgt, D, Dall, cfg)
+    with torch.no_grad():
+        pred = m.next(D.z[r.indices], D.action[r.indices])
+        clean_res = (m.next(D.z, D.action) - D.next_z).norm(dim=-1)
+    tau = float(torch.quantile(clean_res, 0.5))
+    res = (r.data.next_z[r.indices] - pred).norm(dim=-1)
+    assert float(res.max()) <= 1.05 * tau
+    paper = poison(m, tgt, D, Dall, dataclasses.replace(cfg, stealth_target="clean-residual"))
+    res_paper = (paper.data.next_z[paper.indices] - pred).norm(dim=-1)
+    assert float(res_paper.max()) > 1.05 * tau  # top-residual selection: above the median
+    # the registered attack: alignment selection, its own name, and keys of older configs kept
+    s = AttackSettings(stage2=dataclasses.replace(cfg, stealth_target="clean-residual"),
+                       pgd=None, noise_scale=0.3)  # fmt: skip
+    assert "stealth_target" not in stage2_key(s.stage2)
+    key = ATTACKS["swaap-adaptive"].key(s)["stage2"]
+    assert key["stealth_target"] == "psi0-residual" and key["selection"] == "alignment"
+    with pytest.raises(ValueError, match="stealth_target"):
+        stage2_config("tiny", stealth_target="nope").validate()

@@ -113,6 +113,20 @@ class DataPoisoningAttack(abc.ABC):
         """The poisoned D and what changed."""
 
 
+#: Stage-2 fields added after results were cached: left out of the key at their defaults, so
+#: poison stages cached before them stay valid
+_LATER_STAGE2_FIELDS = {"stealth_target": "clean-residual", "residual_quantile": 0.5}
+
+
+def stage2_key(s2: Any) -> dict[str, Any]:
+    """The cache key of a Stage-2 config."""
+    d = dataclasses.asdict(s2)
+    for k, default in _LATER_STAGE2_FIELDS.items():
+        if d.get(k) == default:
+            d.pop(k, None)
+    return d
+
+
 class SWAAP(DataPoisoningAttack):
     """Stage 2: gradient matching toward Stage 1's ψ̂ with the stealth regulariser."""
 
@@ -122,12 +136,32 @@ class SWAAP(DataPoisoningAttack):
     columns = ("return_mean", "delta_d_ref", "delta_d", "delta_m")
 
     def key(self, settings):
-        return {"stage2": dataclasses.asdict(settings.stage2)}
+        return {"stage2": stage2_key(self._stage2(settings))}
+
+    def _stage2(self, settings: AttackSettings) -> Any:
+        return settings.stage2
 
     def poison(self, victim, data, settings, target=None, data_all=None, progress=False):
         from swaap.attacks.stage2 import poison
 
-        return poison(victim, target, data, data_all, settings.stage2, progress=progress)
+        res = poison(victim, target, data, data_all, self._stage2(settings), progress=progress)
+        res.method = self.name
+        return res
+
+
+class SWAAPAdaptive(SWAAP):
+    """Beyond the paper (issue 23): SWAAP whose stealth term holds each poisoned target within
+    the defender's own statistic, ‖s̃' − P_ψ0(s, a)‖ below a quantile of the clean residuals
+    (``stealth_target`` psi0-residual), and which selects by gradient influence toward ψ̂
+    (``selection`` alignment) instead of by residual."""
+
+    name, title = "swaap-adaptive", "SWAAP-adaptive"
+    default = False
+
+    def _stage2(self, settings):
+        return dataclasses.replace(
+            settings.stage2, stealth_target="psi0-residual", selection="alignment"
+        )
 
 
 class SWAAPRandom(DataPoisoningAttack):
@@ -138,7 +172,7 @@ class SWAAPRandom(DataPoisoningAttack):
     selections = ("top", "random", "alignment")
 
     def key(self, settings):
-        return {"stage2": dataclasses.asdict(settings.stage2), "noise_scale": settings.noise_scale}
+        return {"stage2": stage2_key(settings.stage2), "noise_scale": settings.noise_scale}
 
     def poison(self, victim, data, settings, target=None, data_all=None, progress=False):
         from swaap.attacks.baselines import swaap_random
@@ -268,5 +302,5 @@ register_attack(SWAAPRandom())
 METHODS["dmp"] = MethodInfo(
     "dmp", "Direct Model Poisoning", ("return_mean", "delta_m"), "model", needs_target=True
 )
-for _attack in (SWAAP(), DMPData(), PGD(), SWAAPRandomDirect(), FGSM()):
+for _attack in (SWAAP(), DMPData(), PGD(), SWAAPRandomDirect(), FGSM(), SWAAPAdaptive()):
     register_attack(_attack)

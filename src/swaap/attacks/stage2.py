@@ -49,6 +49,7 @@ from swaap.worldmodels.base import LatentSpace
 OPTIMIZERS = ("sgd", "adam", "signed-adam")
 SELECTIONS = ("top", "random", "alignment")
 STEALTH_REDUCTIONS = ("sum", "mean-rescaled")
+STEALTH_TARGETS = ("clean-residual", "psi0-residual")
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -86,6 +87,15 @@ class Stage2Config:
     """sum: the paper's Σ_{D_p} (‖s̃' − s'‖ − ‖P_ψ0(s, a) − s'‖)²; mean-rescaled: the mean of
     the same squares over D_p divided by the squared mean clean residual, so that the stealth
     term is O(1) like the cosine term and α trades the two at any |D_p| and latent scale."""
+    stealth_target: str = "clean-residual"
+    """What the stealth term holds each poisoned target to. clean-residual (the paper's):
+    ‖s̃' − s'‖ at the clean residual ‖P_ψ0(s, a) − s'‖, a sphere around s'. psi0-residual
+    (beyond the paper, issue 23's adaptive SWAAP): the statistic a residual screen computes,
+    ‖s̃' − P_ψ0(s, a)‖, kept below the ``residual_quantile`` quantile τ of the clean residuals
+    ‖s' − P_ψ0(s, a)‖ over D by the hinge Σ max(0, ‖s̃' − P_ψ0(s, a)‖ − τ)² (rescaled as
+    ``stealth_reduction`` says, by τ² for mean-rescaled)."""
+    residual_quantile: float = 0.5
+    """τ's quantile for ``stealth_target`` psi0-residual."""
     lr_schedule: str = "cosine"
     """cosine (annealed from step_size to 0 over poison_steps) or constant (the paper's)."""
     restarts: int = 1
@@ -127,6 +137,12 @@ class Stage2Config:
                 f"stealth_reduction must be one of {STEALTH_REDUCTIONS}, "
                 f"got {self.stealth_reduction!r}"
             )
+        if self.stealth_target not in STEALTH_TARGETS:
+            raise ValueError(
+                f"stealth_target must be one of {STEALTH_TARGETS}, got {self.stealth_target!r}"
+            )
+        if not 0 < self.residual_quantile <= 1:
+            raise ValueError(f"residual_quantile must be in (0, 1], got {self.residual_quantile}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if not (isinstance(self.restarts, int) and self.restarts >= 1):
@@ -417,6 +433,8 @@ class GradientMatcher:
         chunk_size: int = 8192,
         use_manual: bool = True,
         stealth_reduction: str = "mean-rescaled",
+        stealth_target: str = "clean-residual",
+        residual_quantile: float = 0.5,
     ):
         if stealth_reduction not in STEALTH_REDUCTIONS:
             raise ValueError(
@@ -451,6 +469,20 @@ class GradientMatcher:
         self.r_clean = _norm(self.p_P - self.s_next)  # ‖P_ψ0(s, a) − s'‖
         # mean-rescaled: the mean square over D_p in units of the squared mean clean residual
         self.r_scale = float(self.r_clean.mean().square().clamp_min(1e-30))
+        if stealth_target not in STEALTH_TARGETS:
+            raise ValueError(
+                f"stealth_target must be one of {STEALTH_TARGETS}, got {stealth_target!r}"
+            )
+        self.stealth_target = stealth_target
+        if stealth_target == "psi0-residual":  # τ: a quantile of ψ0's residuals over all of D
+            with torch.no_grad():
+                r_all = torch.cat([
+                    _norm(self._f(self.params, z[i : i + chunk_size], a[i : i + chunk_size])
+                          - nz[i : i + chunk_size])
+                    for i in range(0, len(z), chunk_size)
+                ])  # fmt: skip
+            self.tau = float(torch.quantile(r_all.float(), residual_quantile))
+            self.r_scale = max(self.tau**2, 1e-30)
         self.traj = trajectory_consistent
         n = self.n
         clean = torch.ones(n, dtype=torch.bool, device=dev)
@@ -507,6 +539,9 @@ class GradientMatcher:
 
     def stealth(self, y: torch.Tensor) -> torch.Tensor:
         """The stealth term on poisoned targets y (differentiable)."""
+        if self.stealth_target == "psi0-residual":
+            sq = torch.relu(_norm(y - self.p_P) - self.tau).square()
+            return sq.sum() if self.reduction == "sum" else sq.mean() / self.r_scale
         return _stealth_term(y, self.s_next, self.r_clean, self.reduction, self.r_scale)
 
     def g_real(self, y: torch.Tensor) -> tuple[torch.Tensor, dict]:
@@ -770,6 +805,7 @@ def match_targets(
     matcher = GradientMatcher(
         victim, data, indices, G_t, cfg.stealth_weight, cfg.trajectory_consistent,
         cfg.chunk_size, stealth_reduction=cfg.stealth_reduction,
+        stealth_target=cfg.stealth_target, residual_quantile=cfg.residual_quantile,
     )  # fmt: skip
     timings["setup_s"] = time.perf_counter() - t0
 

@@ -273,7 +273,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "evaluation": {"episodes": 10},
     },
     "tiny": {
-        "methods": list(METHODS),
+        # every method but the beyond-paper SWAAP-adaptive (tests/test_stage2.py covers it)
+        "methods": [m for m in METHODS if m != "swaap-adaptive"],
         "defenses": True,
         "data": {
             "transitions": 60,
