@@ -312,6 +312,11 @@ def test_a_registered_robust_trainer_fine_tunes_in_the_arena(tmp_path):
         cfg = ArenaConfig(eval_episodes=0, pca=False, finetune_epochs=1)
         rep = run_arena(victim, clean, cal, {"bad": bad}, tmp_path, cfg, task=TASK,
                         progress=False)  # fmt: skip
+        assert not any("Per-sample clip" in k for k in rep["finetunes"])  # opt-in
+        cfg = ArenaConfig(eval_episodes=0, pca=False, finetune_epochs=1,
+                          extra_defenses=["per_sample_clip"])  # fmt: skip
+        rep = run_arena(victim, clean, cal, {"bad": bad}, tmp_path / "x", cfg, task=TASK,
+                        progress=False)  # fmt: skip
     finally:
         unregister_defense("half")
     runs = rep["finetunes"]

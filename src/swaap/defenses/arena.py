@@ -56,6 +56,10 @@ class ArenaConfig:
     noise_multiplier: float = 0.0
     """Per-sample clipping: Gaussian noise of std noise_multiplier × the clip norm added to the
     summed gradient (0: clipping alone)."""
+    extra_defenses: list[str] = dataclasses.field(default_factory=list)
+    """Opt-in registered defenses to run besides the default ones (``per_sample_clip``, whose
+    per-sample gradients cost ~10x a plain fine-tune: 6 s per epoch of 2,000 transitions on a
+    size-1 victim on one busy Zen-1 core, against ~0.3 s)."""
     finetune_epochs: int | None = None
     """Epochs of every fine-tune; None: those of the victim's own fine-tune (the ``finetune``
     argument of :func:`run_arena`, i.e. the experiment's ``finetune`` section in ``swaap run``;
@@ -83,6 +87,13 @@ class ArenaConfig:
             v = getattr(self, name)
             if not 0 < v < 1:
                 raise ValueError(f"ArenaConfig.{name} must be in (0, 1), got {v}")
+        from swaap.defenses.registry import DEFENSES
+
+        unknown = sorted(set(self.extra_defenses) - set(DEFENSES))
+        if unknown:
+            raise ValueError(
+                f"ArenaConfig.extra_defenses: unknown {unknown}; registered: {sorted(DEFENSES)}"
+            )
         if self.trust_weight < 0:
             raise ValueError(f"ArenaConfig.trust_weight must be >= 0, got {self.trust_weight}")
         if not 0 < self.clip_quantile <= 1:
@@ -160,7 +171,9 @@ def detector_table(
     on the clean calibration data (``fitted`` reuses ones already fitted), each buffer scored
     against its ground-truth poison mask (:data:`DETECTOR_METRICS`)."""
     out: dict[str, dict[str, Any]] = {}
-    for defense in defenses("data_filter"):
+    for defense in (
+        d for d in defenses("data_filter") if d.default or d.name in cfg.extra_defenses
+    ):
         det = (fitted or {}).get(defense.name)
         if det is None:
             det = fitted_filter(defense, victim, cfg, calibration, clean)
@@ -281,7 +294,8 @@ def run_arena(
         runs[key] = entry
         models[key] = model
 
-    trainers = defenses("robust_trainer")  # TRIM, and any registered robust trainer
+    # TRIM, the trust region and any registered robust trainer; opt-in ones when asked
+    trainers = [d for d in defenses("robust_trainer") if d.default or d.name in cfg.extra_defenses]
     tune("no-attack", clean)
     for rt in trainers:
         tune(f"no-attack + {rt.title}", clean, rt)

@@ -33,6 +33,9 @@ class Defense:
     fit: Callable[[Any, Any, Any], Any] | None = None
     """``fit(defense, calibration, clean) -> defense`` for data filters (default:
     ``defense.fit(calibration)``)."""
+    default: bool = True
+    """Whether the arena runs it unasked; an opt-in one (an expensive robust trainer) runs when
+    named in ``ArenaConfig.extra_defenses``."""
 
 
 DEFENSES: dict[str, Defense] = {}
@@ -109,6 +112,7 @@ def _builtin() -> None:
             lambda victim, cfg: PerSampleClip(
                 clip_quantile=cfg.clip_quantile, noise_multiplier=cfg.noise_multiplier
             ),
+            default=False,  # per-sample gradients: ~10x a plain fine-tune's time
         )
     )  # fmt: skip
     register_defense(
