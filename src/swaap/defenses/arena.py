@@ -58,8 +58,9 @@ class ArenaConfig:
     summed gradient (0: clipping alone)."""
     extra_defenses: list[str] = dataclasses.field(default_factory=list)
     """Opt-in registered defenses to run besides the default ones (``per_sample_clip``, whose
-    per-sample gradients cost ~10x a plain fine-tune: 6 s per epoch of 2,000 transitions on a
-    size-1 victim on one busy Zen-1 core, against ~0.3 s)."""
+    per-sample gradients cost ~25x a plain fine-tune: 686 s against 27 s for 100 epochs of 2,000
+    transitions on cartpole-swingup-1, one busy Zen-1 core;
+    docs/results/arena-adaptive-demo-cartpole)."""
     finetune_epochs: int | None = None
     """Epochs of every fine-tune; None: those of the victim's own fine-tune (the ``finetune``
     argument of :func:`run_arena`, i.e. the experiment's ``finetune`` section in ``swaap run``;

@@ -112,7 +112,7 @@ def _builtin() -> None:
             lambda victim, cfg: PerSampleClip(
                 clip_quantile=cfg.clip_quantile, noise_multiplier=cfg.noise_multiplier
             ),
-            default=False,  # per-sample gradients: ~10x a plain fine-tune's time
+            default=False,  # per-sample gradients: ~25x a plain fine-tune's time
         )
     )  # fmt: skip
     register_defense(
