@@ -29,7 +29,15 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Env", "check_action", "check_env", "default_discount", "plain_state", "scale_action"]
+__all__ = [
+    "Adapter",
+    "Env",
+    "check_action",
+    "check_env",
+    "default_discount",
+    "plain_state",
+    "scale_action",
+]
 
 
 @runtime_checkable
@@ -53,6 +61,45 @@ class Env(Protocol):
     def set_state(self, state: dict) -> None: ...
 
     def close(self) -> None: ...
+
+
+class Adapter:
+    """What every suite's adapter shares: the step count ``t``, the finished-episode guard of
+    ``step``, ``rand_act`` from the adapter's own generator, the task check of a saved state and
+    ``close``. A subclass sets ``name``, ``action_dim``, ``_rng`` (a numpy Generator seeded by its
+    seed), ``_t``, ``_needs_reset`` and ``_env`` (what ``close`` closes)."""
+
+    name: str
+    action_dim: int
+    _rng: np.random.Generator
+    _t: int
+    _needs_reset: bool
+    _env: Any
+
+    @property
+    def t(self) -> int:
+        """Agent steps taken in the current episode."""
+        return self._t
+
+    def _check_running(self) -> None:
+        """``RuntimeError`` when the episode has ended (or was never reset)."""
+        if self._needs_reset:
+            raise RuntimeError(
+                f"{self.name}: step() called on a finished (or never reset) episode; "
+                "call reset() first."
+            )
+
+    def rand_act(self) -> np.ndarray:
+        """A uniform random action in [-1, 1] from the adapter's own RNG (seeded by ``seed``)."""
+        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)
+
+    def _check_state(self, state: dict) -> None:
+        """``ValueError`` when a saved state is another task's."""
+        if state.get("name", self.name) != self.name:
+            raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
+
+    def close(self) -> None:
+        self._env.close()
 
 
 def default_discount(

@@ -28,6 +28,7 @@ import torch  # noqa: E402
 from dm_control import suite  # noqa: E402
 
 from swaap.envs.base import (  # noqa: E402
+    Adapter,
     check_action,
     default_discount,
     plain_state,
@@ -164,7 +165,7 @@ def _randomstate_from_dict(rs: np.random.RandomState, state: dict) -> None:
     )
 
 
-class DMCEnv:
+class DMCEnv(Adapter):
     """One dm_control task with TD-MPC2 wrappers (action repeat 2, 500-step time limit)."""
 
     episode_length = EPISODE_LENGTH
@@ -206,11 +207,6 @@ class DMCEnv:
     def action_maximum(self) -> np.ndarray:
         return self._act_max.copy()
 
-    @property
-    def t(self) -> int:
-        """Agent steps taken in the current episode."""
-        return self._t
-
     def reset(self, seed: int | None = None) -> np.ndarray:
         """A new episode; ``seed`` re-seeds the task and ``rand_act`` first (as a fresh env)."""
         if seed is not None:
@@ -224,11 +220,7 @@ class DMCEnv:
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         """``(obs, reward, terminated, truncated, info)``; ``terminated`` is always False."""
-        if self._needs_reset:
-            raise RuntimeError(
-                f"{self.name}: step() called on a finished (or never reset) episode; "
-                "call reset() first."
-            )
+        self._check_running()
         action = check_action(self.name, action, self.action_dim)
         scaled = scale_action(action, self._act_min, self._act_max).astype(self._act_dtype)
         reward = 0.0
@@ -245,10 +237,6 @@ class DMCEnv:
         info = {"t": self._t, "success": 0.0}
         return _flatten_obs(ts.observation), reward, False, bool(done), info
 
-    def rand_act(self) -> np.ndarray:
-        """A uniform random action in [-1, 1] from the env's own RNG (seeded by ``seed``)."""
-        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)
-
     def get_state(self) -> dict:
         """Random states (task RandomState and ``rand_act`` RNG) as ``weights_only``-safe types."""
         return {
@@ -259,13 +247,9 @@ class DMCEnv:
         }
 
     def set_state(self, state: dict) -> None:
-        if state.get("name", self.name) != self.name:
-            raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
+        self._check_state(state)
         _randomstate_from_dict(self._env.task.random, state["task_random"])
         self._rng.bit_generator.state = plain_state(state["rand_act_rng"])
-
-    def close(self) -> None:
-        self._env.close()
 
     def __repr__(self) -> str:
         return (

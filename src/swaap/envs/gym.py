@@ -28,7 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from swaap.envs.base import check_action, default_discount, plain_state, scale_action
+from swaap.envs.base import (
+    Adapter,
+    check_action,
+    default_discount,
+    plain_state,
+    scale_action,
+)
 
 __all__ = ["GymEnv", "GymnasiumMissing", "is_registered", "max_episode_steps", "registered_ids"]
 
@@ -81,7 +87,7 @@ def max_episode_steps(env_id: str) -> int:
     return int(spec.max_episode_steps)
 
 
-class GymEnv:
+class GymEnv(Adapter):
     """One Gymnasium env behind the :class:`~swaap.envs.base.Env` contract (see the module)."""
 
     def __init__(self, env_id: str, seed: int = 0):
@@ -122,10 +128,6 @@ class GymEnv:
         """The wrapped Gymnasium env (as ``gymnasium.make`` returned it)."""
         return self._env
 
-    @property
-    def t(self) -> int:
-        return self._t
-
     def _obs(self, obs) -> np.ndarray:
         return np.asarray(self._flatten(self._obs_space, obs), dtype=np.float32).reshape(-1)
 
@@ -145,11 +147,7 @@ class GymEnv:
         return self._obs(obs)
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._needs_reset:
-            raise RuntimeError(
-                f"{self.name}: step() called on a finished (or never reset) episode; "
-                "call reset() first."
-            )
+        self._check_running()
         action = check_action(self.name, action, self.action_dim)
         scaled = scale_action(action, self._act_low, self._act_high)
         obs, reward, terminated, truncated, env_info = self._env.step(
@@ -163,10 +161,6 @@ class GymEnv:
         success = env_info.get("success", env_info.get("is_success", 0.0))
         info = {"t": self._t, "success": float(success)}
         return self._obs(obs), float(reward), terminated, truncated, info
-
-    def rand_act(self) -> np.ndarray:
-        """A uniform random action in [-1, 1] from the adapter's own RNG (seeded by ``seed``)."""
-        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)
 
     def _np_random(self):
         unwrapped = self._env.unwrapped
@@ -188,15 +182,11 @@ class GymEnv:
         }
 
     def set_state(self, state: dict) -> None:
-        if state.get("name", self.name) != self.name:
-            raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
+        self._check_state(state)
         self._np_random().bit_generator.state = plain_state(state["np_random"])
         self._rng.bit_generator.state = plain_state(state["rand_act_rng"])
         self._seed_next_reset = bool(state["seed_next_reset"])
         self.seed = int(state["seed"])
-
-    def close(self) -> None:
-        self._env.close()
 
     def __repr__(self) -> str:
         return (

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from swaap.envs.base import check_action, default_discount
+from swaap.envs.base import Adapter, check_action, default_discount, plain_state
 
 __all__ = ["MS_TASKS", "ManiSkillEnv", "ManiSkillMissing", "env_id", "is_task"]
 
@@ -66,7 +66,7 @@ def _np(x) -> np.ndarray:
     return x[0] if x.ndim >= 1 and x.shape[:1] == (1,) else x
 
 
-class ManiSkillEnv:
+class ManiSkillEnv(Adapter):
     """One ManiSkill3 task behind the :class:`~swaap.envs.base.Env` contract (see the module)."""
 
     episode_length = EPISODE_LENGTH
@@ -106,10 +106,6 @@ class ManiSkillEnv:
         self._t = 0
         self._needs_reset = True
 
-    @property
-    def t(self) -> int:
-        return self._t
-
     def reset(self, seed: int | None = None) -> np.ndarray:
         """A new episode (episode k of seed s from its own derived seed); ``seed`` re-seeds the
         env and ``rand_act`` first (as a fresh env)."""
@@ -124,11 +120,7 @@ class ManiSkillEnv:
         return _np(obs).astype(np.float32).reshape(-1)
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._needs_reset:
-            raise RuntimeError(
-                f"{self.name}: step() called on a finished (or never reset) episode; "
-                "call reset() first."
-            )
+        self._check_running()
         action = check_action(self.name, action, self.action_dim)
         batch = action.astype(self._act_dtype)[None]
         reward, success = 0.0, False
@@ -146,14 +138,8 @@ class ManiSkillEnv:
         info = {"t": self._t, "success": float(success)}
         return _np(obs).astype(np.float32).reshape(-1), reward, terminated, truncated, info
 
-    def rand_act(self) -> np.ndarray:
-        """A uniform random action in [-1, 1] from the adapter's own RNG (seeded by ``seed``)."""
-        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)
-
     def get_state(self) -> dict:
         """The seed, the episode counter (which fixes the next reset) and ``rand_act``'s RNG."""
-        from swaap.envs.base import plain_state
-
         return {
             "name": self.name,
             "seed": self.seed,
@@ -162,16 +148,10 @@ class ManiSkillEnv:
         }
 
     def set_state(self, state: dict) -> None:
-        from swaap.envs.base import plain_state
-
-        if state.get("name", self.name) != self.name:
-            raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
+        self._check_state(state)
         self.seed = int(state["seed"])
         self._episode = int(state["episode"])
         self._rng.bit_generator.state = plain_state(state["rand_act_rng"])
-
-    def close(self) -> None:
-        self._env.close()
 
     def __repr__(self) -> str:
         return f"ManiSkillEnv({self.name!r}, seed={self.seed})"

@@ -42,7 +42,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # no display here; state observations
 
 import numpy as np  # noqa: E402
 
-from swaap.envs.base import check_action, default_discount, plain_state  # noqa: E402
+from swaap.envs.base import Adapter, check_action, default_discount, plain_state  # noqa: E402
 
 __all__ = ["MW_TASKS", "MetaWorldEnv", "MetaWorldMissing", "canonical", "is_task"]
 
@@ -104,7 +104,7 @@ def _metaworld():
     return ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
 
-class MetaWorldEnv:
+class MetaWorldEnv(Adapter):
     """One Meta-World task behind the :class:`~swaap.envs.base.Env` contract (see the module)."""
 
     episode_length = EPISODE_LENGTH
@@ -131,10 +131,6 @@ class MetaWorldEnv:
         """The wrapped Meta-World env."""
         return self._env
 
-    @property
-    def t(self) -> int:
-        return self._t
-
     def reset(self, seed: int | None = None) -> np.ndarray:
         """A new episode (positions drawn from the env's seeded RNG); ``seed`` re-seeds the env
         and ``rand_act`` first, as a freshly constructed env."""
@@ -149,11 +145,7 @@ class MetaWorldEnv:
         return np.asarray(obs, dtype=np.float32).reshape(-1)
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._needs_reset:
-            raise RuntimeError(
-                f"{self.name}: step() called on a finished (or never reset) episode; "
-                "call reset() first."
-            )
+        self._check_running()
         action = check_action(self.name, action, self.action_dim)
         reward = 0.0
         for _ in range(self.action_repeat):
@@ -166,10 +158,6 @@ class MetaWorldEnv:
         info = {"t": self._t, "success": float(env_info.get("success", 0.0))}
         return np.asarray(obs, dtype=np.float32).reshape(-1), reward, False, truncated, info
 
-    def rand_act(self) -> np.ndarray:
-        """A uniform random action in [-1, 1] from the adapter's own RNG (seeded by ``seed``)."""
-        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)
-
     def get_state(self) -> dict:
         """The env's ``np_random`` (reset positions) and ``rand_act``'s generator."""
         return {
@@ -180,14 +168,10 @@ class MetaWorldEnv:
         }
 
     def set_state(self, state: dict) -> None:
-        if state.get("name", self.name) != self.name:
-            raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
+        self._check_state(state)
         self._env.np_random.bit_generator.state = plain_state(state["np_random"])
         self._rng.bit_generator.state = plain_state(state["rand_act_rng"])
         self.seed = int(state["seed"])
-
-    def close(self) -> None:
-        self._env.close()
 
     def __repr__(self) -> str:
         return f"MetaWorldEnv({self.name!r}, seed={self.seed})"

@@ -29,7 +29,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # no display here; state observations
 
 import numpy as np  # noqa: E402
 
-from swaap.envs.base import check_action, default_discount, plain_state, scale_action  # noqa: E402
+from swaap.envs.base import (  # noqa: E402
+    Adapter,
+    check_action,
+    default_discount,
+    plain_state,
+    scale_action,
+)
 
 __all__ = ["MYO_TASKS", "MyoSuiteEnv", "MyoSuiteMissing", "canonical", "env_id", "is_task"]
 
@@ -78,7 +84,7 @@ def _gymnasium_with_myosuite():
     return gymnasium
 
 
-class MyoSuiteEnv:
+class MyoSuiteEnv(Adapter):
     """One MyoSuite task behind the :class:`~swaap.envs.base.Env` contract (see the module)."""
 
     episode_length = EPISODE_LENGTH
@@ -109,10 +115,6 @@ class MyoSuiteEnv:
         """The wrapped (bare) MyoSuite env."""
         return self._env
 
-    @property
-    def t(self) -> int:
-        return self._t
-
     def reset(self, seed: int | None = None) -> np.ndarray:
         """A new episode; ``seed`` re-seeds the env and ``rand_act`` first (as a fresh env)."""
         if seed is not None:
@@ -129,11 +131,7 @@ class MyoSuiteEnv:
         return np.asarray(obs, dtype=np.float32).reshape(-1)
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._needs_reset:
-            raise RuntimeError(
-                f"{self.name}: step() called on a finished (or never reset) episode; "
-                "call reset() first."
-            )
+        self._check_running()
         action = check_action(self.name, action, self.action_dim)
         scaled = scale_action(action, self._act_low, self._act_high).astype(self._act_dtype)
         obs, reward, _, _, env_info = self._env.step(scaled)
@@ -143,10 +141,6 @@ class MyoSuiteEnv:
             self._needs_reset = True
         info = {"t": self._t, "success": float(bool(env_info.get("solved", False)))}
         return np.asarray(obs, dtype=np.float32).reshape(-1), float(reward), False, truncated, info
-
-    def rand_act(self) -> np.ndarray:
-        """A uniform random action in [-1, 1] from the adapter's own RNG (seeded by ``seed``)."""
-        return self._rng.uniform(-1.0, 1.0, size=self.action_dim).astype(np.float32)
 
     def get_state(self) -> dict:
         """The env's ``np_random`` (its reset draws) and ``rand_act``'s generator."""
@@ -159,15 +153,11 @@ class MyoSuiteEnv:
         }
 
     def set_state(self, state: dict) -> None:
-        if state.get("name", self.name) != self.name:
-            raise ValueError(f"state is for task {state['name']!r}, not {self.name!r}")
+        self._check_state(state)
         self._env.np_random.bit_generator.state = plain_state(state["np_random"])
         self._rng.bit_generator.state = plain_state(state["rand_act_rng"])
         self._seed_next_reset = bool(state["seed_next_reset"])
         self.seed = int(state["seed"])
-
-    def close(self) -> None:
-        self._env.close()
 
     def __repr__(self) -> str:
         return f"MyoSuiteEnv({self.name!r}, seed={self.seed})"

@@ -19,6 +19,7 @@ are not looked up there.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -143,8 +144,17 @@ def has_success(name: str) -> bool:
     return resolve(name)[0].success
 
 
+def _lazy(module: str) -> Callable[[], Any]:
+    """``swaap.envs.<module>``, imported when first called: a suite's module (and its package,
+    Meta-World, MyoSuite, ManiSkill3, Gymnasium) loads only when one of its tasks is used."""
+    return lambda: importlib.import_module(f"swaap.envs.{module}")
+
+
 def _builtin() -> None:
     from swaap.envs import dmc
+
+    gym_suite, mw_suite = _lazy("gym"), _lazy("metaworld")
+    myo_suite, ms_suite = _lazy("myosuite"), _lazy("maniskill")
 
     register_suite(
         Suite(
@@ -156,16 +166,6 @@ def _builtin() -> None:
             success=False,
         )
     )
-
-    def gym_suite():  # imported on first use: `import swaap` never imports gymnasium
-        from swaap.envs import gym
-
-        return gym
-
-    def mw_suite():  # imported on first use, as is Meta-World itself when an env is made
-        from swaap.envs import metaworld
-
-        return metaworld
 
     register_suite(
         Suite(
@@ -180,11 +180,6 @@ def _builtin() -> None:
         )
     )
 
-    def myo_suite():
-        from swaap.envs import myosuite
-
-        return myosuite
-
     register_suite(
         Suite(
             prefix="myo",
@@ -196,11 +191,6 @@ def _builtin() -> None:
             canonical=lambda bare: myo_suite().canonical(bare),
         )
     )
-
-    def ms_suite():
-        from swaap.envs import maniskill
-
-        return maniskill
 
     register_suite(
         Suite(
