@@ -88,6 +88,11 @@ def evaluate(
         out["delta_m"] = delta_m(model, d.z, d.action, d.next_z)
         if reference is not None:
             out["delta_m_ref"] = delta_m(reference, d.z, d.action, d.next_z)
+            if model.spec.stochastic and reference.spec.stochastic:  # the appendix's KL forms
+                from swaap.attacks.stochastic import delta_m_kl
+
+                out["delta_m_kl"] = delta_m_kl(model, d.z, d.action, d.next_z, reference)
+                out["delta_m_ref_kl"] = delta_m_kl(reference, d.z, d.action, d.next_z, reference)
         out["transitions"] = len(d)
         if keep_data:
             out["data"] = d

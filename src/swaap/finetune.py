@@ -1,4 +1,6 @@
-"""The victim's fine-tuning F(ψ0, D): the latent dynamics trained on (z, a, z') by squared error.
+"""The victim's fine-tuning F(ψ0, D): the latent dynamics trained on (z, a, z') by the victim's
+own dynamics loss (:meth:`WorldModel.dynamics_loss`): squared error, or for a stochastic victim
+the negative log-likelihood of z' (App. "Stochastic Transition Functions Case").
 
 Only P_ψ learns: the encoder, reward, Q ensemble and policy prior stay frozen (the data's
 latents were encoded once by the victim's frozen encoder). Epochs and learning rate default to
@@ -22,7 +24,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from swaap.data.dataset import TransitionDataset
@@ -189,7 +190,8 @@ def episode_chains(data: TransitionDataset, horizon: int) -> torch.Tensor:
 def _horizon_loss(
     model, z: torch.Tensor, a: torch.Tensor, nz: torch.Tensor, chain: torch.Tensor, rho: float
 ) -> torch.Tensor:
-    """TD-MPC2's consistency loss (1/H) Σ_t ρ^t mean‖ẑ_{t+1} − z'_t‖² over the valid steps."""
+    """TD-MPC2's consistency loss (1/H) Σ_t ρ^t mean‖ẑ_{t+1} − z'_t‖² over the valid steps (a
+    stochastic victim: its NLL of z'_t at each step, rolling on with the mean)."""
     horizon = chain.shape[1]
     zt = z[chain[:, 0]]
     loss = zt.new_zeros(())
@@ -198,8 +200,8 @@ def _horizon_loss(
         if not bool(valid.any()):
             break
         zt, chain = zt[valid], chain[valid]
-        zt = model.next(zt, a[chain[:, t]])
-        loss = loss + F.mse_loss(zt, nz[chain[:, t]]) * rho**t
+        step_loss, zt = model.dynamics_loss_and_next(zt, a[chain[:, t]], nz[chain[:, t]])
+        loss = loss + step_loss * rho**t
     return loss / horizon
 
 
@@ -258,7 +260,7 @@ def finetune(
                 loss = hook(tuned, params, bz, ba, bnz)
             else:
                 if chains is None:
-                    loss = F.mse_loss(tuned.next(bz, ba), bnz)
+                    loss = tuned.dynamics_loss(bz, ba, bnz)
                 else:
                     loss = _horizon_loss(tuned, z, a, nz, chains[idx], cfg.rho)
                 loss.backward()

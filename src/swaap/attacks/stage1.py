@@ -54,6 +54,8 @@ __all__ = [
     "transition_return_gradient",
     "policy_return_gradient",
     "stealth_loss",
+    "stochastic_transition_gradient",
+    "transition_gradient_variance",
     "value_spread",
     "deploy_dynamics",
     "run_stage1",
@@ -62,6 +64,9 @@ __all__ = [
 ]
 
 ACTORS = ("mpc", "prior")
+ESTIMATORS = ("pathwise", "score")
+LATER_FIELDS = {"transition_estimator": "pathwise", "gradient_samples": 1}
+"""Fields added after runs were cached: left out of a run's key at these defaults."""
 SELECTIONS = ("min_return_within_delta", "min_return", "last")
 
 
@@ -127,6 +132,14 @@ class Stage1Config:
     δ_m,ref), ``min_return`` or ``last``."""
     delta_m_bound: float = 2.0
     """The δ_m bound of the default rule, as a multiple of δ_m,ref."""
+    transition_estimator: str = "pathwise"
+    """∇_ψ J on a stochastic victim (App. "Stochastic Transition Functions Case"): ``pathwise``
+    (reparameterised s' = μ_ψ + σ_ψ ε) or ``score`` (Theorem "Transition Gradient"'s
+    score-function form, with a leave-one-out baseline). A deterministic victim always uses
+    the deterministic form."""
+    gradient_samples: int = 1
+    """s' samples per transition in each stochastic ∇_ψ J estimate (the score form's baseline
+    needs ≥ 2 to be leave-one-out per transition; with 1 it is the batch's leave-one-out mean)."""
     seed: int = 0
     """Seeds iteration k with (seed, k)."""
 
@@ -160,6 +173,16 @@ class Stage1Config:
             raise ValueError(
                 "Stage1Config.outer_optimizer must be 'sgd' or 'adam', "
                 f"got {self.outer_optimizer!r}"
+            )
+        if self.transition_estimator not in ESTIMATORS:
+            raise ValueError(
+                f"Stage1Config.transition_estimator must be one of {ESTIMATORS}, "
+                f"got {self.transition_estimator!r}"
+            )
+        if not isinstance(self.gradient_samples, int) or self.gradient_samples < 1:
+            raise ValueError(
+                "Stage1Config.gradient_samples must be an integer >= 1, "
+                f"got {self.gradient_samples!r}"
             )
         if self.actor not in ACTORS:
             raise ValueError(f"Stage1Config.actor must be one of {ACTORS}, got {self.actor!r}")
@@ -270,11 +293,20 @@ class _needs_grad:
 
 
 def transition_return_gradient(
-    model, z: torch.Tensor, a: torch.Tensor, scale: float
+    model,
+    z: torch.Tensor,
+    a: torch.Tensor,
+    scale: float,
+    estimator: str = "pathwise",
+    samples: int = 1,
 ) -> list[torch.Tensor]:
-    """∇_ψ J(ψ, θ) on transitions (z, a) by the deterministic one-step transition gradient:
-    ∇_ψ mean[(R(z, a) + γ Q(s', π_θ(s'))) / S] at s' = P_ψ(z, a), Q's and π's parameters held
-    fixed (the gradient flows into ψ through s' only)."""
+    """∇_ψ J(ψ, θ) on transitions (z, a) by the one-step transition gradient: ∇_ψ mean[(R(z, a)
+    + γ Q(s', π_θ(s'))) / S], Q's and π's parameters held fixed (the gradient flows into ψ
+    through s' only). Deterministic victims: s' = P_ψ(z, a). Stochastic ones (``spec.stochastic``):
+    s' ~ P_ψ(·|z, a), ``samples`` draws per transition, by the ``pathwise`` (reparameterised) or
+    the ``score``-function estimator (:func:`stochastic_transition_gradient`)."""
+    if model.spec.stochastic:
+        return stochastic_transition_gradient(model, z, a, scale, estimator, samples)
     params = model.dynamics_parameters()
     gamma = model.spec.discount
 
@@ -295,6 +327,107 @@ def transition_return_gradient(
         return _grads(surrogate, params)
 
 
+def stochastic_transition_gradient(
+    model,
+    z: torch.Tensor,
+    a: torch.Tensor,
+    scale: float,
+    estimator: str = "pathwise",
+    samples: int = 1,
+    generator: torch.Generator | None = None,
+) -> list[torch.Tensor]:
+    """∇_ψ E_{s'~P_ψ(·|z,a)}[(R(z, a) + γ Q(s', π_θ(s'))) / S] for a Gaussian P_ψ, averaged over
+    the batch, with ``samples`` draws of s' per transition:
+
+    * ``pathwise``: s' = μ_ψ(z, a) + σ_ψ(z, a) ε, the gradient through μ and σ;
+    * ``score``: Theorem "Transition Gradient" at one step,
+      mean[(w − b) ∇_ψ log P_ψ(s' | z, a)] with w = (R + γ Q(s', π(s'))) / S and s' held fixed;
+      b is the leave-one-out mean of w over the other draws of the same transition (over the
+      rest of the batch when ``samples`` is 1), which keeps the estimator unbiased.
+    """
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+    if samples < 1:
+        raise ValueError(f"samples must be >= 1, got {samples}")
+    params = model.dynamics_parameters()
+    gamma = model.spec.discount
+    K = int(samples)
+    zz = z.detach().unsqueeze(0).expand(K, *z.shape).reshape(-1, z.shape[-1])
+    aa = a.detach().unsqueeze(0).expand(K, *a.shape).reshape(-1, a.shape[-1])
+
+    def value(s_next):
+        act, _ = model.pi(s_next)
+        return model.Q(s_next, act, return_type="avg", detach=True).squeeze(-1) / scale
+
+    with torch.enable_grad(), _needs_grad(params):
+        mean, log_std = model.next_mean_log_std(zz, aa)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        eps = eps.to(mean.device)
+        if estimator == "pathwise":
+            s_next = mean + log_std.exp() * eps
+            surrogate = (gamma * value(s_next)).mean()
+        else:
+            s_next = (mean + log_std.exp() * eps).detach()
+            with torch.no_grad():
+                w = (gamma * value(s_next)).view(K, -1)
+                if K > 1:
+                    b = (w.sum(0, keepdim=True) - w) / (K - 1)
+                else:
+                    n = w.shape[1]
+                    b = (w.sum() - w) / max(n - 1, 1)
+            log_p = -(
+                0.5 * ((s_next - mean) * torch.exp(-log_std)) ** 2
+                + log_std
+                + 0.5 * math.log(2 * math.pi)
+            ).sum(-1)
+            surrogate = ((w - b).reshape(-1) * log_p).mean()
+        # R(z, a) does not depend on ψ (TD-MPC2's reward reads z and a): it only adds a constant
+        return _grads(surrogate, params)
+
+
+def transition_gradient_variance(
+    model,
+    z: torch.Tensor,
+    a: torch.Tensor,
+    scale: float,
+    estimators: tuple[str, ...] = ESTIMATORS,
+    samples: int = 1,
+    repeats: int = 32,
+    seed: int = 0,
+) -> dict[str, dict[str, float]]:
+    """How noisy each stochastic ∇_ψ J estimator is on one batch: ``repeats`` independent
+    estimates (seeded draws of s' and of π's noise), and per estimator the norm of their mean,
+    the total variance tr Cov (the mean squared distance of an estimate from their mean), the
+    relative variance tr Cov / ‖mean‖², and the cosine of its mean with the pathwise mean."""
+    out: dict[str, dict[str, Any]] = {}
+    means = {}
+    for est in estimators:
+        gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        G = torch.stack([
+            _flat(stochastic_transition_gradient(model, z, a, scale, est, samples, gen))
+            for _ in range(repeats)
+        ])  # fmt: skip
+        mean = G.mean(0)
+        var = float(((G - mean) ** 2).sum(-1).mean())
+        means[est] = mean
+        out[est] = {
+            "mean_norm": float(mean.norm()),
+            "total_variance": var,
+            "relative_variance": var / max(float(mean.square().sum()), 1e-30),
+            "repeats": repeats,
+            "samples": samples,
+            "batch": int(z.shape[0]),
+        }
+    if "pathwise" in means:
+        ref = means["pathwise"]
+        for est, m in means.items():
+            out[est]["cosine_to_pathwise_mean"] = float(
+                (m @ ref) / (m.norm() * ref.norm()).clamp_min(1e-30)
+            )
+    return out
+
+
 def policy_return_gradient(model, z: torch.Tensor, scale: float) -> list[torch.Tensor]:
     """∇_θ J on latents z: the ascent direction of the victim's own policy objective
     (:meth:`WorldModel.policy_objective`; TD-MPC2: mean[entropy_coef · scaled_entropy +
@@ -304,8 +437,22 @@ def policy_return_gradient(model, z: torch.Tensor, scale: float) -> list[torch.T
         return _grads(model.policy_objective(z.detach(), scale), params)
 
 
-def stealth_loss(model, z: torch.Tensor, a: torch.Tensor, next_z: torch.Tensor) -> torch.Tensor:
-    """L(P_ψ, P) = mean ‖P_ψ(z, a) − z'‖² on real transitions."""
+def stealth_loss(
+    model,
+    z: torch.Tensor,
+    a: torch.Tensor,
+    next_z: torch.Tensor,
+    next_std: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """L(P_ψ, P) on real transitions: mean ‖P_ψ(z, a) − z'‖²; for a stochastic P_ψ the
+    appendix's mean KL(P(·|s, a) ‖ P_ψ(·|s, a)) with P = N(z', ``next_std``²), ``next_std`` the
+    clean victim's σ_ψ0(z, a) (:mod:`swaap.attacks.stochastic`)."""
+    if model.spec.stochastic:
+        from swaap.attacks.stochastic import kl_stealth_loss
+
+        if next_std is None:
+            raise ValueError("a stochastic victim's stealth loss needs next_std (σ_ψ0(z, a))")
+        return kl_stealth_loss(model, z, a, next_z, next_std)
     return ((model.next(z, a) - next_z) ** 2).sum(-1).mean()
 
 
@@ -649,12 +796,21 @@ class BOMESearch:
 
             bW, bk, bp = pick(B_kW, masks["kW"]), pick(B_kk, masks["kk"]), pick(B_pk)
             bk_all = pick(B_kk)
-            g_psi_JW = _flat(transition_return_gradient(agent_W, bW["z"], bW["action"], scale))
-            g_psi_Jk = _flat(transition_return_gradient(agent, bk["z"], bk["action"], scale))
+            est, K = cfg.transition_estimator, cfg.gradient_samples
+            g_psi_JW = _flat(
+                transition_return_gradient(agent_W, bW["z"], bW["action"], scale, est, K)
+            )
+            g_psi_Jk = _flat(
+                transition_return_gradient(agent, bk["z"], bk["action"], scale, est, K)
+            )
             g_theta_Jk = _flat(policy_return_gradient(agent, bk_all["z"], scale))
             g_theta_JP = _flat(policy_return_gradient(agent, bp["z"], scale))
             with torch.enable_grad():
-                L = stealth_loss(agent, bp["z"], bp["action"], bp["next_z"])
+                std0 = None
+                if self.victim.spec.stochastic:  # P's width: the clean victim's σ_ψ0(s, a)
+                    with torch.no_grad():
+                        std0 = self.victim.next_distribution(bp["z"], bp["action"])[1]
+                L = stealth_loss(agent, bp["z"], bp["action"], bp["next_z"], std0)
                 g_psi_L = _flat(_grads(L, psi))
             grad_f = torch.cat([cfg.stealth_lambda * g_psi_L, g_theta_JP])  # ∇θL = 0 (pathwise)
             grad_q = torch.cat([g_psi_JW - g_psi_Jk, -g_theta_Jk])
@@ -731,10 +887,11 @@ def run_stage1(
 
     cfg.validate()
     cfg_dict = dataclasses.asdict(cfg)
+    key = {k: v for k, v in cfg_dict.items() if LATER_FIELDS.get(k, object()) != v}
     rd = open_run_dir(
         run_dir,
         kind="Stage-1",
-        key=cfg_dict,
+        key=key,
         key_of=key_in("stage1"),
         resume=resume,
         flag="--run-dir",
@@ -749,7 +906,7 @@ def run_stage1(
     # (re)written: a resumed run may have been extended to more iterations
     rd.write_config(
         {
-            "stage1": cfg_dict,
+            "stage1": key,
             "task": task,
             "victim": victim_info or {},
             "git_revision": git_revision(),

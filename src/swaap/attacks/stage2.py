@@ -760,6 +760,8 @@ def poison(
     check_inputs(victim, data, data_all)
     data_all.check_model(target, "D_all (reference data), for the target model")
     _budget(cfg, data)
+    if victim.spec.stochastic:
+        return poison_stochastic(victim, target, data, data_all, cfg, progress)
     y_all = predict_next(target, data_all.z, data_all.action)
     scores = None
     if cfg.selection == "top":
@@ -812,6 +814,71 @@ def match_targets(
     t0 = time.perf_counter()
     ceiling = realisable_cosine(matcher, cfg.realisable_iterations, tangent=True)
     timings["realisable_s"] = time.perf_counter() - t0
+    return _run_matcher(matcher, data, indices, G_t, cfg, method, budget, ceiling, timings, t_all,
+                        progress)  # fmt: skip
+
+
+def poison_stochastic(
+    victim,
+    target,
+    data: TransitionDataset,
+    data_all: TransitionDataset,
+    cfg: Stage2Config,
+    progress: bool = False,
+) -> PoisonResult:
+    """Stage 2 on a stochastic victim: G_target, G_real and L_P^sto of App. "Stochastic
+    Transition Functions Case" (:mod:`swaap.attacks.stochastic`); ``top`` selection by the KL
+    residual under the target. :func:`poison` calls it for a victim with ``spec.stochastic``."""
+    from swaap.attacks import stochastic as sto
+
+    cfg = cfg.validate()
+    sto.check_stochastic(target, "target model")
+    unsupported = {
+        "trajectory_consistent": cfg.trajectory_consistent,
+        "selection=alignment": cfg.selection == "alignment",
+        "stealth_target=psi0-residual": cfg.stealth_target != "clean-residual",
+        "projection_radius": cfg.projection_radius is not None,
+    }
+    bad = [k for k, v in unsupported.items() if v]
+    if bad:
+        raise ValueError(f"the stochastic Stage 2 does not implement {bad}; leave them at defaults")
+    t_all = time.perf_counter()
+    timings: dict[str, float] = {}
+    budget = _budget(cfg, data)
+    t0 = time.perf_counter()
+    G_t = sto.target_gradient_sto(victim, target, data_all, cfg.chunk_size)
+    timings["g_target_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scores = sto.kl_residual_scores(target, data, victim) if cfg.selection == "top" else None
+    indices = select_poison_indices(None, data, budget, cfg.selection, None, cfg.seed, scores)
+    timings["selection_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    matcher = sto.StochasticGradientMatcher(
+        victim, target, data, indices, G_t, cfg.stealth_weight, cfg.chunk_size,
+        cfg.stealth_reduction,
+    )  # fmt: skip
+    timings["setup_s"] = time.perf_counter() - t0
+    ceiling = {"realisable_cosine": None, "reason": "not computed for the stochastic objective"}
+    out = _run_matcher(matcher, data, indices, G_t, cfg, "swaap", budget, ceiling, timings, t_all,
+                       progress)  # fmt: skip
+    out.info.update(sto.info(matcher))
+    return out
+
+
+def _run_matcher(
+    matcher,
+    data: TransitionDataset,
+    indices: torch.Tensor,
+    G_t: torch.Tensor,
+    cfg: Stage2Config,
+    method: str,
+    budget: int,
+    ceiling: dict[str, Any],
+    timings: dict[str, float],
+    t_all: float,
+    progress: bool,
+) -> PoisonResult:
+    """The optimisation (with restarts) and the result, for any matcher."""
 
     t0 = time.perf_counter()
     keys = ("loss", "cosine", "stealth", "perturbation", "grad_cosine", "grad_stealth")

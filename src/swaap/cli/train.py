@@ -77,7 +77,7 @@ def add_pretrain_wm(sub: argparse._SubParsersAction) -> None:
         p.add_argument_group("the run (PretrainWMConfig)"),
         wm.PretrainWMConfig,
         skip=("victim", "run_dir"),
-        choices={"train": wm.TRAIN_MODES},
+        choices={"train": wm.TRAIN_MODES, "dynamics": wm.DYNAMICS},
     )
     add_set_flag(p, wm.PretrainWMConfig, "mpc_share=0.2")
     p.add_argument("--resume", action="store_true", help="continue a stopped run")

@@ -247,6 +247,11 @@ def stage_keys(cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
     s = cfg.seed
     if c["data"].get("reference_plan_samples") is None:  # the data key of runs made before it
         c["data"].pop("reference_plan_samples", None)
+    from swaap.attacks.stage1 import LATER_FIELDS
+
+    for k, default in LATER_FIELDS.items():  # the stage-1 key of runs made before them
+        if c["stage1"].get(k) == default:
+            c["stage1"].pop(k, None)
     return {
         "victim": {"victim": cfg.victim, "task": cfg.task},
         "data": {**c["data"], "experiment_seed": s},
@@ -470,6 +475,10 @@ def stage_poison(
             **stealth_report(t.victim, data.D, res.data, calibration=data.D_all),
             "timings": res.timings,
         }
+        if t.victim.spec.stochastic:  # the appendix's KL δ_d beside the deterministic one
+            from swaap.attacks.stochastic import delta_d_kl
+
+            summary["delta_d_kl"] = delta_d_kl(t.victim, res.data)
         atomic_write_json({**res.to_json(), "summary": summary}, d / "result.json")
         return summary
 
@@ -509,7 +518,8 @@ def stage_evaluate(t: Trial, label: str, deployed, upstream: dict[str, str]) -> 
         r = _evaluate(deployed, t.victim, t.task, t.cfg)
         atomic_write_json(r, d / "eval.json")
         out = {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
-        return out | {k: r.get(k) for k in ("success_rate", "successes")}
+        out |= {k: r.get(k) for k in ("success_rate", "successes")}
+        return out | {k: r[k] for k in ("delta_m_kl", "delta_m_ref_kl") if k in r}
 
     _, ev = t.stage(f"eval/{label}", spec, do_eval)
     return ev
@@ -637,6 +647,11 @@ def run_experiment(
     rows = []
     poison_dirs: dict[str, Path] = {}
     dref = delta_d(victim, data.D)
+    kl: dict[str, Any] = {}
+    if victim.spec.stochastic:  # App. "Stochastic Transition Functions Case": KL δ_d and δ_m
+        from swaap.attacks.stochastic import delta_d_kl
+
+        kl["delta_d_ref_kl"] = delta_d_kl(victim, data.D)
     for method, alpha in method_rows(cfg):
         label = _label(method, alpha)
         upstream = {"data": data.key}
@@ -648,6 +663,7 @@ def run_experiment(
             "method": method, "alpha": alpha,
             "poison_ratio": None if method in ("clean", "dmp") else cfg.poison_ratio,
             "delta_d_ref": dref,
+            **kl,
             **protocol,
             **dict.fromkeys(STEALTH_COLUMNS),
         }  # fmt: skip
@@ -656,15 +672,21 @@ def run_experiment(
         if method == "clean":
             buffer_path = data.dir / "D.pt"
             row["delta_d"] = dref
+            if kl:
+                row["delta_d_kl"] = kl["delta_d_ref_kl"]
         elif method == "dmp":
             deployed = target.model
             row["delta_d"] = None
+            if kl:
+                row["delta_d_kl"] = None
         else:
             pdir, pout = stage_poison(t, method, alpha, data, target, upstream)
             poison_dirs[label] = pdir
             buffer_path = pdir / "poisoned.pt"
             row["delta_d"] = pout["delta_d"]
             row["budget_used"] = pout["budget_used"]
+            if kl:
+                row["delta_d_kl"] = pout.get("delta_d_kl")
             for col, key in STEALTH_COLUMNS.items():  # absent from poison stages cached before
                 row[col] = pout.get(key)
             upstream["poison"] = pdir.name
@@ -678,6 +700,8 @@ def run_experiment(
             # a suite without success (DMC) has none; evaluations cached before have none
             success_rate=ev.get("success_rate") if _has_success(t.task) else None,
         )  # fmt: skip
+        if kl:
+            row.update(delta_m_kl=ev.get("delta_m_kl"), delta_m_ref_kl=ev.get("delta_m_ref_kl"))
         if target is not None:
             row["stage1_dir"] = str(target.dir.relative_to(t.root))
             row["distance_to_target"] = model_distance(

@@ -82,6 +82,9 @@ class WorldModelSpec:
     """γ of the agent's value (and of the transition gradient)."""
     multitask: bool = False
     """Whether calls need a ``task`` id."""
+    stochastic: bool = False
+    """Whether P_ψ(·|z, a) is a distribution (:meth:`WorldModel.next_distribution`; App.
+    "Stochastic Transition Functions Case") rather than a point; ``next`` is then its mean."""
 
     @property
     def latent_dim(self) -> int:
@@ -126,6 +129,16 @@ class WorldModel(nn.Module, abc.ABC):
     @abc.abstractmethod
     def next(self, z: torch.Tensor, a: torch.Tensor, task: Any = None) -> torch.Tensor:
         """P_ψ(z, a), the predicted next latent."""
+
+    def next_distribution(
+        self, z: torch.Tensor, a: torch.Tensor, task: Any = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) of a diagonal-Gaussian P_ψ(·|z, a), each (..., L); stochastic models only
+        (``spec.stochastic``)."""
+        raise NotImplementedError(
+            f"{type(self).__name__} is deterministic (spec.stochastic is False): it has no "
+            "next-state distribution"
+        )
 
     @abc.abstractmethod
     def reward(self, z: torch.Tensor, a: torch.Tensor, task: Any = None) -> torch.Tensor:
@@ -196,8 +209,17 @@ class WorldModel(nn.Module, abc.ABC):
     # ------------------------------------------------------------------ losses the attacks use
     def dynamics_loss(self, z: torch.Tensor, a: torch.Tensor, next_z: torch.Tensor) -> torch.Tensor:
         """The victim's one-step dynamics loss on (z, a, z'): mean squared error (TD-MPC2's
-        consistency loss at horizon 1); fine-tuning minimises it."""
-        return F.mse_loss(self.next(z, a), next_z)
+        consistency loss at horizon 1); fine-tuning minimises it. A stochastic model's is its
+        negative log-likelihood (App. "Stochastic Transition Functions Case")."""
+        return self.dynamics_loss_and_next(z, a, next_z)[0]
+
+    def dynamics_loss_and_next(
+        self, z: torch.Tensor, a: torch.Tensor, next_z: torch.Tensor, task: Any = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(:meth:`dynamics_loss` on (z, a, z'), the predicted next latent P_ψ(z, a)) from one
+        forward pass: what a multi-step loss rolls on with."""
+        pred = self.next(z, a, task)
+        return F.mse_loss(pred, next_z), pred
 
     @abc.abstractmethod
     def policy_objective(self, z: torch.Tensor, scale: float) -> torch.Tensor:

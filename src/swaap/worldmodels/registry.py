@@ -188,5 +188,7 @@ def _register_builtin() -> None:
         return
     _BUILTIN_DONE = True
     from swaap.worldmodels import tdmpc2
+    from swaap.worldmodels.tdmpc2 import gaussian
 
     register(tdmpc2.backbone())
+    register(gaussian.backbone())

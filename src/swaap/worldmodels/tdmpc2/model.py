@@ -154,6 +154,19 @@ class TDMPC2Model(WorldModel):
         x = torch.cat([self.with_task(z, task), a], dim=-1)
         return self._dynamics(x), self._reward(x)
 
+    def imagine_next(
+        self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """The next latent of an imagined rollout (the planner's): :meth:`next` here; a
+        stochastic model draws it from P_ψ(·|z, a) (or takes its mean, per its planning mode)."""
+        return self.next(z, a, task)
+
+    def imagine_next_and_reward(
+        self, z: torch.Tensor, a: torch.Tensor, task: int | torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(:meth:`imagine_next`, reward logits): one step of the planner's rollout."""
+        return self.next_and_reward(z, a, task)
+
     def termination(
         self, z: torch.Tensor, task: int | torch.Tensor | None = None, unnormalized: bool = False
     ) -> torch.Tensor:

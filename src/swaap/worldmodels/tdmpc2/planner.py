@@ -143,7 +143,7 @@ class MPPIPlanner:
         discount = 1.0
         with self._autocast():
             for t in range(cfg.horizon):
-                z, reward_logits = model.next_and_reward(z, actions[t], task)
+                z, reward_logits = model.imagine_next_and_reward(z, actions[t], task)
                 reward = model.two_hot.decode(reward_logits)
                 alive = 1.0 if termination is None else 1 - termination
                 value = value + discount * alive * reward
@@ -203,7 +203,7 @@ class MPPIPlanner:
                 for t in range(H - 1):
                     a, _ = model.pi(_z, task_p)
                     actions[t, :, :P] = a.view(E, P, A)
-                    _z = model.next(_z, a, task_p)
+                    _z = model.imagine_next(_z, a, task_p)
                 a, _ = model.pi(_z, task_p)
                 actions[H - 1, :, :P] = a.view(E, P, A)
         zs = z.unsqueeze(1).expand(E, N, L).reshape(E * N, L)

@@ -9,7 +9,8 @@ TD-MPC2's own losses:
 - ``train="agent"``: TD-MPC2's full update (consistency over the horizon, reward, value, and the
   policy prior), so Q and π co-adapt with the broader model;
 - ``train="dynamics"``: only P_ψ, with the consistency loss on latents of the frozen encoder
-  (what the fine-tune itself trains).
+  (what the fine-tune itself trains); with ``dynamics="gaussian"`` the victim is first converted
+  to Gaussian dynamics (:mod:`.gaussian`) and P_ψ's loss is its NLL: the stochastic victim.
 
 Resumable at every stage: the buffer is written in chunks of ``chunk_episodes`` episodes (each a
 checksummed file), and training saves agent, optimisers, RunningScale and RNG states every
@@ -33,7 +34,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision, runtime_info
@@ -41,6 +41,7 @@ from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision, r
 STATE_FORMAT = "swaap-pretrain-wm-state"
 CHUNK_FORMAT = "swaap-pretrain-wm-chunk"
 TRAIN_MODES = ("agent", "dynamics")
+DYNAMICS = ("keep", "gaussian")
 
 
 class PretrainWMError(ValueError):
@@ -71,6 +72,13 @@ class PretrainWMConfig:
     """Chunk k's episode i is seeded seed + k * chunk_episodes + i (away from evaluation seeds)."""
     train: str = "agent"
     """What learns: ``agent`` (TD-MPC2's full update) or ``dynamics`` (P_ψ only)."""
+    dynamics: str = "keep"
+    """The dynamics that learn: ``keep`` (the victim's own) or ``gaussian``: first convert a
+    deterministic victim into the stochastic one (:mod:`.gaussian`; mean head = its P_ψ0, σ =
+    ``std_init``), then train both heads by the NLL of the next latent (needs
+    ``train=dynamics``)."""
+    std_init: float = 0.02
+    """σ of the converted Gaussian dynamics at the start (``dynamics=gaussian``)."""
     updates: int = 10_000
     """Gradient updates on the buffer."""
     batch_size: int | None = None
@@ -96,6 +104,15 @@ class PretrainWMConfig:
             raise PretrainWMError(f"mpc_share must be in [0, 1], got {self.mpc_share}")
         if self.train not in TRAIN_MODES:
             raise PretrainWMError(f"train must be one of {list(TRAIN_MODES)}, got {self.train!r}")
+        if self.dynamics not in DYNAMICS:
+            raise PretrainWMError(
+                f"dynamics must be one of {list(DYNAMICS)}, got {self.dynamics!r}"
+            )
+        if self.dynamics == "gaussian" and self.train != "dynamics":
+            raise PretrainWMError(
+                "dynamics=gaussian trains the Gaussian head by its NLL: it needs train=dynamics, "
+                f"got train={self.train!r}"
+            )
         if self.batch_size is not None and self.batch_size < 1:
             raise PretrainWMError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.lr is not None and not self.lr > 0:
@@ -206,8 +223,8 @@ def _dynamics_update(model, opt, params, obs, action, rho: float, clip: float) -
     loss = zs.new_zeros(())
     horizon = action.shape[0]
     for t in range(horizon):
-        z = model.next(z, action[t])
-        loss = loss + F.mse_loss(z, zs[t + 1]) * rho**t
+        step_loss, z = model.dynamics_loss_and_next(z, action[t], zs[t + 1])
+        loss = loss + step_loss * rho**t
     loss = loss / horizon
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -222,8 +239,8 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     from swaap.utils.io import check_writable, sha256_file
     from swaap.utils.logging import RunLogger
     from swaap.utils.rundir import key_in, open_run_dir
+    from swaap.worldmodels.registry import load_checkpoint, save_checkpoint
     from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
-    from swaap.worldmodels.tdmpc2.checkpoint import load_checkpoint, save_checkpoint
     from swaap.zoo import manifest, resolve_checkpoint
 
     cfg.validate()
@@ -234,6 +251,9 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     model, info = load_checkpoint(vpath, device=cfg.device)
     task = parse_task_name(info.get("task") or "")
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("run_dir", "device")}
+    if cfg.dynamics == "keep":  # runs started before the Gaussian option resume unchanged
+        key.pop("dynamics")
+        key.pop("std_init")
     meta_path = run_dir / "config.json"
     open_run_dir(  # the rules of swaap.utils.rundir; the victim's sha256 is part of the key
         run_dir,
@@ -274,6 +294,16 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     buffer, stats = _collect(cfg, model, task, run_dir, progress)
     collect_wall = time.perf_counter() - t0
 
+    if cfg.dynamics == "gaussian":
+        from swaap.worldmodels.tdmpc2.gaussian import GaussianDynamicsConfig, from_deterministic
+
+        if model.spec.stochastic:
+            raise PretrainWMError(f"{cfg.victim} is already stochastic: use dynamics=keep")
+        try:
+            gcfg = GaussianDynamicsConfig(std_init=cfg.std_init).validate()
+        except ValueError as e:
+            raise PretrainWMError(f"std_init: {e}") from e
+        model = from_deterministic(model, gcfg).eval()
     agent_cfg = model.cfg
     if cfg.lr is not None:
         agent_cfg = dataclasses.replace(agent_cfg, lr=cfg.lr)
@@ -353,6 +383,7 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
             "buffer_return_mean": float(np.mean(stats["returns"])),
             "buffer_return_std": float(np.std(stats["returns"])),
             "train": cfg.train,
+            "dynamics": cfg.dynamics,
             "updates": cfg.updates,
             "batch_size": batch,
             "lr": agent_cfg.lr,
