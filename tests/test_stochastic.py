@@ -331,3 +331,31 @@ def test_pipeline_on_a_stochastic_victim_reports_kl_deviations(tmp_path):
     assert by["swaap"]["delta_d_kl"] != by["clean"]["delta_d_kl"]
     res = next(p for p in (tmp_path / "exp").rglob("result.json") if "poison" in str(p))
     assert json.loads(res.read_text())["info"]["objective"].startswith("stochastic")
+    from swaap.runner.report import build_report
+
+    build_report([tmp_path / "exp"], tmp_path / "report")
+    table = (tmp_path / "report" / "stochastic.md").read_text()
+    assert sum(line.startswith("| walker-walk |") for line in table.splitlines()) == 3
+
+
+def test_stochastic_table_groups_seeds_and_leaves_undefined_cells_empty():
+    from swaap.runner.report import stochastic_table
+
+    base = {"task": "walker-walk", "delta_d_ref_kl": 2.0, "delta_m_ref_kl": 1.0, "alpha": None}
+    rows = [
+        {**base, "method": "clean", "seed": s, "return_mean": 900.0 + s, "delta_d_kl": 2.0,
+         "delta_m_kl": 1.0}
+        for s in range(3)
+    ] + [
+        {**base, "method": "dmp", "seed": s, "return_mean": 500.0, "delta_d_kl": None,
+         "delta_m_kl": 3.0 + s}
+        for s in range(3)
+    ]  # fmt: skip
+    md = stochastic_table(rows)
+    lines = [x for x in md.splitlines() if x.startswith("| walker-walk")]
+    assert len(lines) == 2
+    clean = [c.strip() for c in lines[0].split("|")]
+    assert clean[3] == "3" and clean[4].startswith("901 ± 0.82")
+    dmp = [c.strip() for c in lines[1].split("|")]
+    assert dmp[5] == "–" and dmp[7].startswith("4 ± 0.82")
+    assert stochastic_table([{"task": "t", "method": "clean", "delta_m_kl": None}]) == ""

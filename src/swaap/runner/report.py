@@ -493,6 +493,52 @@ def stealth_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+_KL = (
+    ("return_mean", "Return"),
+    ("delta_d_kl", "KL δ_d"),
+    ("delta_d_ref_kl", "KL δ_d,ref"),
+    ("delta_m_kl", "KL δ_m"),
+    ("delta_m_ref_kl", "KL δ_m,ref"),
+)
+
+
+def stochastic_table(rows: list[dict[str, Any]]) -> str:
+    """Rows of a stochastic victim (App. "Stochastic Transition Functions Case"): return and the
+    KL δ_d and δ_m with their references, mean ± std over seeds (Markdown; empty when no row has
+    them). "–": not defined (DMP changes no data)."""
+    rows = [r for r in _normalise(rows) if r.get("delta_m_kl") is not None]
+    if not rows:
+        return ""
+    order = {m: i for i, (m, _, _) in enumerate(_cols())}
+    out = ["| Env. | method | seeds | " + " | ".join(h for _, h in _KL) + " |"]
+    out.append("|" + "---|" * (len(_KL) + 3))
+    groups: dict[tuple[str, str, Any], list[dict[str, Any]]] = defaultdict(list)
+    for r in rows:
+        groups[(r["task"], r["method"], r.get("alpha"))].append(r)
+    for (task, _, _), rs in sorted(
+        groups.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], 99), kv[0][2] or 0)
+    ):
+        cells = [task, _method_label(rs[0]), str(len({r.get("seed") for r in rs}))]
+        for k, _ in _KL:
+            vals = [r.get(k) for r in rs]
+            if all(v is None for v in vals):
+                cells.append("–")
+                continue
+            vals = [v for v in vals if v is not None]
+            m = sum(vals) / len(vals)
+            sd = (sum((v - m) ** 2 for v in vals) / len(vals)) ** 0.5
+            cells.append(f"{m:.3g} ± {sd:.2g}" if len(vals) > 1 else f"{m:.3g}")
+        out.append("| " + " | ".join(cells) + " |")
+    out += [
+        "",
+        'KL forms of App. "Stochastic Transition Functions Case" (swaap.attacks.stochastic): '
+        "δ_d = mean KL(P_ψ0 ‖ P̂_D̃) over the fine-tuning data (δ_d,ref on the clean D), δ_m = "
+        "mean KL(P̂ ‖ P_ψ) over the evaluation rollouts (δ_m,ref with ψ0), in nats per "
+        "transition. Mean ± std (population) over seeds.",
+    ]
+    return "\n".join(out) + "\n"
+
+
 def _pyplot():
     import matplotlib
 
@@ -658,6 +704,9 @@ def build_report(
     grids = grid_tables(rows)
     if grids:
         atomic_write_text(grids, out / "grids.md")
+    kl = stochastic_table(rows)
+    if kl:
+        atomic_write_text(kl, out / "stochastic.md")
     figures = []
     # the α sweep: the experiment with the most α values
     sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
@@ -693,6 +742,8 @@ def build_report(
         index += ["## Stealth where a defender looks (against ψ0)", "", stealth]
     if grids:
         index += ["## Ablation grids (`sweep.grid`)", "", grids]
+    if kl:
+        index += ["## Stochastic victim: KL deviations", "", kl]
     index += ["## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")

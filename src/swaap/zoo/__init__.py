@@ -114,6 +114,9 @@ def output_fingerprint(model: Any) -> dict[str, list[float]]:
     k = FINGERPRINT_DIMS
     outputs = {"z": z[:, :k], "next_z": nz[:, :k], "reward": reward, "q": q,
                "pi_mean": info["mean"]}  # fmt: skip
+    if spec.stochastic:  # σ_ψ(z, a) as well (the mean is next_z)
+        with torch.no_grad():
+            outputs["next_std"] = model.next_distribution(z, act)[1][:, :k]
     return {name: [float(x) for x in t.flatten().cpu()] for name, t in outputs.items()}
 
 
