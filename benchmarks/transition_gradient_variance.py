@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from swaap.attacks.stage1 import transition_gradient_variance
     from swaap.evaluate import evaluate
-    from swaap.utils.io import atomic_write_json
+    from swaap.utils.io import atomic_write_json, sha256_file
     from swaap.worldmodels.registry import load_checkpoint
     from swaap.worldmodels.tdmpc2.gaussian import GaussianDynamicsConfig, from_deterministic
     from swaap.zoo import resolve_checkpoint
@@ -93,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         atomic_write_json(
             {
                 "victim": args.victim,
+                "victim_sha256": sha256_file(path),
                 "converted": converted,
                 "std_init": args.std_init if converted else None,
                 "task": task,

@@ -160,3 +160,30 @@ def test_a_directory_named_like_a_zoo_entry_does_not_shadow_it(tmp_path, monkeyp
     assert resolve_checkpoint(name) == zoo_path(name)
     (tmp_path / "other").mkdir()
     assert resolve_checkpoint("other") == Path("other")  # not a zoo name: the caller refuses it
+
+
+def test_add_an_exported_earlier_checkpoint_of_the_run(tiny_zoo, tmp_path):
+    """`zoo add --checkpoint`: a `swaap export` of the run goes in instead of models/final.pt,
+    with its own step in the manifest; a file that is no export of this run is refused."""
+    from swaap.worldmodels.tdmpc2.trainer import export_model
+
+    directory, _, run_dir, _ = tiny_zoo
+    out = export_model(run_dir, tmp_path / "exported.pt")
+    entry = zoo.add_to_zoo(
+        run_dir, "walker-tiny-export", episodes=1, num_envs=1, directory=tmp_path / "z",
+        checkpoint=out,
+    )  # fmt: skip
+    assert entry["exported_step"] == 1000 and entry["env_steps"] == 1000
+    assert entry["sha256"] == zoo.sha256_file(tmp_path / "z" / "walker-tiny-export.pt")
+    from swaap.worldmodels.tdmpc2.checkpoint import save_checkpoint
+
+    bare = save_checkpoint(tmp_path / "bare.pt", load_world_model(out), "walker-walk")
+    with pytest.raises(zoo.ZooError, match="not a `swaap export`"):
+        zoo.add_to_zoo(run_dir, "x", episodes=1, directory=tmp_path / "z2", checkpoint=bare)
+    obj = torch.load(out, weights_only=True)
+    obj["train"]["seed"] = 99  # another run's export
+    torch.save(obj, tmp_path / "other.pt")
+    with pytest.raises(zoo.ZooError, match="is not from"):
+        zoo.add_to_zoo(run_dir, "x", episodes=1, directory=tmp_path / "z2",
+                       checkpoint=tmp_path / "other.pt")  # fmt: skip
+    assert not (tmp_path / "z2" / "x.json").exists()

@@ -42,6 +42,12 @@ def add_zoo(sub: argparse._SubParsersAction) -> None:
     pa.add_argument("--num-envs", type=int, default=2, help="episodes run in parallel")
     pa.add_argument("--curves-dir", default="docs/zoo", help="where the curves go")
     pa.add_argument("--overwrite", action="store_true", help="replace an entry")
+    pa.add_argument(
+        "--checkpoint",
+        default=None,
+        help="a `swaap export` of this run at an earlier step, added instead of models/final.pt "
+        "(its step and wall time go in the manifest)",
+    )
     add_option_set_flag(pa, "episodes=20")
     add_zoo_robustness(zsub)
     p.set_defaults(func=cmd_zoo)
@@ -133,6 +139,7 @@ def cmd_zoo(args: argparse.Namespace) -> int:
             num_envs=args.num_envs,
             curves_dir=Path(args.curves_dir),
             overwrite=args.overwrite,
+            checkpoint=args.checkpoint,
         )
         ev = entry["evaluation"]
         print(f"added {entry['name']}: {entry['task']}, return {ev['mean']:.1f} ± {ev['std']:.1f}")

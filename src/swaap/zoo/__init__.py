@@ -308,9 +308,16 @@ def add_to_zoo(
     curves_dir: Path | None = None,
     device: str = "cpu",
     overwrite: bool = False,
+    checkpoint: str | Path | None = None,
 ) -> dict[str, Any]:
     """Copy a finished ``swaap pretrain`` run's model into the zoo, evaluate it and write its
-    manifest and training curves. Refuses to replace an existing entry unless ``overwrite``."""
+    manifest and training curves. Refuses to replace an existing entry unless ``overwrite``.
+
+    ``checkpoint``: a ``swaap export`` of the same run at an earlier step (its ``train`` record
+    names the step, seed and wall time), added in place of ``models/final.pt``; the manifest's
+    ``env_steps`` and ``train_wall_time_s`` are then the export's, and ``exported_step`` says so.
+    Choosing among a run's checkpoints by their returns biases those returns upward: evaluate the
+    chosen one on other seeds (``seed``) than those it was chosen on."""
     from swaap.evaluate import evaluate
     from swaap.utils.io import safe_name
     from swaap.worldmodels.registry import load_checkpoint
@@ -318,11 +325,29 @@ def add_to_zoo(
     safe_name(name, "zoo name (--name)")  # it names the entry's files in the zoo and curves dir
     run_dir = Path(run_dir)
     directory = directory or zoo_dir()
-    src = run_dir / "models" / "final.pt"
-    if not src.exists():
-        raise ZooError(f"{run_dir} has no models/final.pt; finish (or --resume) the run first")
     meta = json.loads((run_dir / "config.json").read_text())
-    summary = json.loads((run_dir / "summary.json").read_text())
+    exported = None
+    if checkpoint is not None:
+        import torch
+
+        src = Path(checkpoint)
+        if not src.is_file():
+            raise ZooError(f"--checkpoint {src} is not a file")
+        obj = torch.load(src, map_location="cpu", weights_only=True, mmap=True)
+        exported = obj.get("train") if isinstance(obj, dict) else None
+        if not isinstance(exported, dict) or "steps" not in exported:
+            raise ZooError(f"--checkpoint {src} is not a `swaap export` of a run (no train record)")
+        if int(exported.get("seed", -1)) != int(meta["seed"]) or obj.get("task") != meta["task"]:
+            raise ZooError(
+                f"--checkpoint {src} (task {obj.get('task')}, seed {exported.get('seed')}) is not "
+                f"from {run_dir} (task {meta['task']}, seed {meta['seed']})"
+            )
+        summary = {"steps": int(exported["steps"]), "wall_time_s": float(exported["wall_time_s"])}
+    else:
+        src = run_dir / "models" / "final.pt"
+        if not src.exists():
+            raise ZooError(f"{run_dir} has no models/final.pt; finish (or --resume) the run first")
+        summary = json.loads((run_dir / "summary.json").read_text())
     dest = directory / f"{name}.pt"
     if (directory / f"{name}.json").exists() and not overwrite:
         raise ZooError(f"zoo entry {name!r} already exists in {directory}; pass overwrite")
@@ -374,6 +399,8 @@ def add_to_zoo(
     if has_success(meta["task"]):  # Meta-World, MyoSuite: success at each episode's last step
         entry["evaluation"]["success_rate"] = res["success_rate"]
         entry["evaluation"]["successes"] = res["successes"]
+    if exported is not None:  # an earlier checkpoint of the run, not its final model
+        entry["exported_step"] = int(exported["steps"])
     if "pretrain_wm" in summary:  # `swaap pretrain-wm`: the base agent and the buffer's makeup
         entry["pretrain_wm"] = summary["pretrain_wm"]
     # returns depend on these (torch threads, the MuJoCo release): record them with the evaluation
