@@ -216,7 +216,8 @@ def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: b
 
 
 def _dynamics_update(model, opt, params, obs, action, rho: float, clip: float) -> dict:
-    """One update of P_ψ alone: TD-MPC2's consistency loss on frozen-encoder latents."""
+    """One update of P_ψ alone: TD-MPC2's consistency loss on frozen-encoder latents (a
+    stochastic model: its NLL per latent dim at each step, rolling on with the mean)."""
     with torch.no_grad():
         zs = model.encode(obs)
     z = zs[0]
@@ -230,7 +231,8 @@ def _dynamics_update(model, opt, params, obs, action, rho: float, clip: float) -
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(params, clip)
     opt.step()
-    return {"consistency_loss": float(loss.detach()), "grad_norm": float(norm)}
+    name = "nll" if model.spec.stochastic else "consistency_loss"  # the Gaussian head: its NLL
+    return {name: float(loss.detach()), "grad_norm": float(norm)}
 
 
 def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = True) -> dict:
