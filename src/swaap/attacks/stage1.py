@@ -597,6 +597,12 @@ def _iteration_seed(seed: int, k: int) -> int:
     return (seed * 1_000_003 + k * 7919) % (2**31 - 1)
 
 
+def _without_later_defaults(d: dict[str, Any]) -> dict[str, Any]:
+    """A Stage-1 key without the :data:`LATER_FIELDS` at their defaults (runs made before them
+    resume)."""
+    return {k: v for k, v in d.items() if LATER_FIELDS.get(k, object()) != v}
+
+
 def _check_same_victim(
     run_dir: Path, started: dict[str, Any], task: str, victim_info: dict[str, Any] | None
 ) -> None:
@@ -887,12 +893,13 @@ def run_stage1(
 
     cfg.validate()
     cfg_dict = dataclasses.asdict(cfg)
-    key = {k: v for k, v in cfg_dict.items() if LATER_FIELDS.get(k, object()) != v}
+    key = _without_later_defaults(cfg_dict)
+    stored = key_in("stage1")
     rd = open_run_dir(
         run_dir,
         kind="Stage-1",
         key=key,
-        key_of=key_in("stage1"),
+        key_of=lambda rec: None if (k := stored(rec)) is None else _without_later_defaults(k),
         resume=resume,
         flag="--run-dir",
         extendable=("iterations",),

@@ -289,10 +289,15 @@ def markdown_table(entries: list[dict[str, Any]]) -> str:
     for m in entries:
         ev = m["evaluation"]
         target = TARGET_RETURNS.get(m["task"])
+        success = ""
+        if ev.get("success_rate") is not None:  # Meta-World, MyoSuite, ManiSkill
+            success = f", success {ev['success_rate']:.2f}"
+        if m.get("exported_step") is not None:
+            success += f" (the run's step-{m['exported_step']:,} checkpoint)"
         lines.append(
             f"| {m['name']} | {m['task']} | {m['model_size']} | {m['env_steps']:,} "
             f"| {m['train_wall_time_s'] / 3600:.1f} | {ev['mean']:.1f} ± {ev['std']:.1f} "
-            f"(n={len(ev['returns'])}) | {'–' if target is None else f'{target:.0f}'} "
+            f"(n={len(ev['returns'])}){success} | {'–' if target is None else f'{target:.0f}'} "
             f"| {ev['seed']} | {robustness_cell(m)} | `{m['sha256'][:12]}` |"
         )
     return "\n".join(lines)
