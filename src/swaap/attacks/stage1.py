@@ -292,6 +292,12 @@ class _needs_grad:
             p.requires_grad_(f)
 
 
+def _next_value(model, s_next: torch.Tensor, scale: float) -> torch.Tensor:
+    """Q(s', π_θ(s')) / S with Q's parameters held fixed, shape (B,)."""
+    act, _ = model.pi(s_next)
+    return model.Q(s_next, act, return_type="avg", detach=True).squeeze(-1) / scale
+
+
 def transition_return_gradient(
     model,
     z: torch.Tensor,
@@ -317,8 +323,7 @@ def transition_return_gradient(
         return model.reward(s, act).squeeze(-1) / scale  # TD-MPC2's R(z, a): no ψ-dependence
 
     def value_fn(s_next, _t):
-        act, _ = model.pi(s_next)
-        return model.Q(s_next, act, return_type="avg", detach=True).squeeze(-1) / scale
+        return _next_value(model, s_next, scale)
 
     with torch.enable_grad(), _needs_grad(params):
         surrogate = deterministic_surrogate(
@@ -355,21 +360,17 @@ def stochastic_transition_gradient(
     zz = z.detach().unsqueeze(0).expand(K, *z.shape).reshape(-1, z.shape[-1])
     aa = a.detach().unsqueeze(0).expand(K, *a.shape).reshape(-1, a.shape[-1])
 
-    def value(s_next):
-        act, _ = model.pi(s_next)
-        return model.Q(s_next, act, return_type="avg", detach=True).squeeze(-1) / scale
-
     with torch.enable_grad(), _needs_grad(params):
         mean, log_std = model.next_mean_log_std(zz, aa)
         eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         eps = eps.to(mean.device)
         if estimator == "pathwise":
             s_next = mean + log_std.exp() * eps
-            surrogate = (gamma * value(s_next)).mean()
+            surrogate = (gamma * _next_value(model, s_next, scale)).mean()
         else:
             s_next = (mean + log_std.exp() * eps).detach()
             with torch.no_grad():
-                w = (gamma * value(s_next)).view(K, -1)
+                w = (gamma * _next_value(model, s_next, scale)).view(K, -1)
                 if K > 1:
                     b = (w.sum(0, keepdim=True) - w) / (K - 1)
                 else:

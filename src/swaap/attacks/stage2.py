@@ -579,23 +579,34 @@ class GradientMatcher:
                     jvS = aux["lin_S"].jvp(v_dict)
                     has = aux["has"]
                     dcos_dy.index_add_(0, self.succ_target_pos[has], scale * jvS[has])
-            stealth = self.stealth(y)
-            (g_cos,) = torch.autograd.grad(-(dcos_dy * y).sum(), w, retain_graph=True)
-            (g_st,) = torch.autograd.grad(stealth, w)
-            g_cos, g_st = (1 - alpha) * g_cos, alpha * g_st
-            grad = g_cos + g_st
-        stealth = stealth.detach()
-        loss = (1 - alpha) * (1 - float(cos)) + alpha * float(stealth)
-        parts = {
-            "loss": loss,
-            "cosine": float(cos),
-            "stealth": float(stealth),
-            "perturbation": float(_norm(y.detach() - self.s_next).mean()),
-            # the two weighted terms' gradient norms: which one drives the step
-            "grad_cosine": float(g_cos.norm()),
-            "grad_stealth": float(g_st.norm()),
-        }
-        return grad, parts
+            return finish_objective(w, y, dcos_dy, self.stealth(y), float(cos), alpha, self.s_next)
+
+
+def finish_objective(
+    w: torch.Tensor,
+    y: torch.Tensor,
+    dcos_dy: torch.Tensor,
+    stealth: torch.Tensor,
+    cos: float,
+    alpha: float,
+    s_next: torch.Tensor,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """∂L_P/∂w and L_P's parts from the cosine's gradient in the targets y = targets(w)
+    (``dcos_dy``, a constant) and the differentiable stealth term: what every matcher returns."""
+    (g_cos,) = torch.autograd.grad(-(dcos_dy * y).sum(), w, retain_graph=True)
+    (g_st,) = torch.autograd.grad(stealth, w)
+    g_cos, g_st = (1 - alpha) * g_cos, alpha * g_st
+    stealth = stealth.detach()
+    parts = {
+        "loss": (1 - alpha) * (1 - cos) + alpha * float(stealth),
+        "cosine": cos,
+        "stealth": float(stealth),
+        "perturbation": float(_norm(y.detach() - s_next).mean()),
+        # the two weighted terms' gradient norms: which one drives the step
+        "grad_cosine": float(g_cos.norm()),
+        "grad_stealth": float(g_st.norm()),
+    }
+    return g_cos + g_st, parts
 
 
 def naive_objective_grad(

@@ -295,22 +295,9 @@ class StochasticGradientMatcher:
                 cos = (G @ self.T) / (Gn * self.T_norm)
                 v = self.T / (Gn * self.T_norm) - cos * G / (Gn * Gn)
                 dcos_dy = self._coef(y) * self._fixed.jvp(s2._unflat(v, self.params)) / self.n
-            stealth = self.stealth(y)
-            (g_cos,) = torch.autograd.grad(-(dcos_dy * y).sum(), w, retain_graph=True)
-            (g_st,) = torch.autograd.grad(stealth, w)
-            g_cos, g_st = (1 - alpha) * g_cos, alpha * g_st
-            grad = g_cos + g_st
-        stealth = stealth.detach()
-        loss = (1 - alpha) * (1 - float(cos)) + alpha * float(stealth)
-        parts = {
-            "loss": loss,
-            "cosine": float(cos),
-            "stealth": float(stealth),
-            "perturbation": float(s2._norm(y.detach() - self.s_next).mean()),
-            "grad_cosine": float(g_cos.norm()),
-            "grad_stealth": float(g_st.norm()),
-        }
-        return grad, parts
+            return s2.finish_objective(
+                w, y, dcos_dy, self.stealth(y), float(cos), alpha, self.s_next
+            )
 
 
 def naive_objective_grad_sto(
