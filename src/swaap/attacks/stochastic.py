@@ -35,7 +35,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch.func import functional_call, jvp
+from torch.func import functional_call
 
 from swaap.attacks import stage2 as s2
 
@@ -324,13 +324,6 @@ def kl_residual_scores(target, data, victim, prior_strength: float = 1.0) -> tor
     """The stochastic ``top`` selection's scores: e_ψ̂(s, a) = KL(P̂_D(·|s, a) ‖ P_ψ̂(·|s, a)) per row
     of D (P̂'s variance prior: the victim's σ_ψ0)."""
     return kl_residual(target, data.z, data.action, data.next_z, victim, prior_strength)
-
-
-def jvp_mean(victim, z: torch.Tensor, a: torch.Tensor, v: dict[str, torch.Tensor]) -> torch.Tensor:
-    """J_μ v at (z, a): how a parameter direction moves the mean head (a helper for tests)."""
-    fn = s2._Next(victim)
-    params = {k: p.detach() for k, p in s2.dynamics_param_dict(victim).items()}
-    return jvp(lambda prm: functional_call(fn, prm, (z, a)), (params,), (v,))[1]
 
 
 def info(matcher: StochasticGradientMatcher) -> dict[str, Any]:
