@@ -195,3 +195,29 @@ def test_bf16_planning_keeps_eager_layers(kernels_on):
     planner = MPPIPlanner(model)
     a = planner.plan(torch.randn(2, 5), t0=True, eval_mode=True)
     assert a.shape == (2, 2) and torch.isfinite(a).all()
+
+
+def test_mish_under_torch_func_transforms_with_grad_off(kernels_on):
+    """torch.func.vjp's pullback (as Stage 2's stochastic matcher calls it, grad disabled) and
+    vmap hand the Mish backward wrapped tensors with no storage: the kernels must step aside."""
+    g = torch.Generator().manual_seed(0)
+    x, u = torch.randn(5, 7, generator=g), torch.randn(5, 7, generator=g)
+    _, pull = torch.func.vjp(mish, x)
+    with torch.no_grad():
+        (got,) = pull(u)
+    xr = x.clone().requires_grad_()
+    (ref,) = torch.autograd.grad(F.mish(xr), xr, u)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    per_row = torch.func.vmap(lambda r: torch.func.grad(lambda t: mish(t).sum())(r))(x)
+    torch.testing.assert_close(per_row, torch.autograd.grad(F.mish(xr).sum(), xr)[0])
+
+
+def test_model_forward_under_vmap_without_grad(kernels_on):
+    """A no-grad vmap over the world model (per-sample evaluation) keeps to eager layers."""
+    model = tiny_model(6, 2).eval()
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(3, 4, 6, generator=g)
+    with torch.no_grad():
+        got = torch.func.vmap(model.encode)(obs)
+        ref = torch.stack([model.encode(o) for o in obs])
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)

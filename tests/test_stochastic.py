@@ -207,7 +207,18 @@ def test_stochastic_matcher_gradient_matches_double_backprop():
         assert torch.allclose(G, m.G0)
 
 
-def test_stochastic_poison_raises_the_cosine():
+@pytest.mark.parametrize("kernels", [False, True], ids=["eager", "fused"])
+def test_stochastic_poison_raises_the_cosine(kernels):
+    from swaap.worldmodels.tdmpc2 import fused
+
+    fused.set_fused(kernels)  # `swaap --fused run`: the matcher's torch.func vjp stays eager
+    try:
+        _poison_raises_the_cosine()
+    finally:
+        fused.set_fused(False)
+
+
+def _poison_raises_the_cosine():
     g = _victim()
     tgt = _perturbed(g, 0.05)
     data = synthetic_dataset(g, episodes=4, length=25, noise=0.5)

@@ -89,10 +89,18 @@ def fused_enabled() -> bool:
     return _ENABLED
 
 
+def _functorch_wrapped(x: torch.Tensor) -> bool:
+    return torch._C._functorch.is_functorch_wrapped_tensor(x)
+
+
 def _fp32_cpu(y: torch.Tensor) -> bool:
-    # under CPU autocast (bf16 planning) the GEMMs return bf16
+    # under CPU autocast (bf16 planning) the GEMMs return bf16; a tensor a torch.func transform
+    # wraps (vjp, grad, vmap) has no storage for a C++ kernel to read
     return (
-        y.dtype == torch.float32 and y.device.type == "cpu" and not torch.is_autocast_enabled("cpu")
+        y.dtype == torch.float32
+        and y.device.type == "cpu"
+        and not torch.is_autocast_enabled("cpu")
+        and not _functorch_wrapped(y)
     )
 
 
@@ -158,8 +166,15 @@ def ln_mish(
 def pointwise(x: torch.Tensor) -> bool:
     """Whether the pointwise Mish kernels may run on ``x`` (autograd's forward and backward of
     :class:`swaap.worldmodels.tdmpc2.layers._FastMish`): the kernels on, a float32 CPU tensor.
-    The backward of a double-backward graph stays eager (it must itself be differentiable)."""
-    return _ENABLED and x.dtype == torch.float32 and x.device.type == "cpu"
+    The backward of a double-backward graph stays eager (it must itself be differentiable), and
+    so does any tensor a torch.func transform wraps (``vjp``, ``grad``, ``vmap``): it has no
+    storage for a C++ kernel to read."""
+    return (
+        _ENABLED
+        and x.dtype == torch.float32
+        and x.device.type == "cpu"
+        and not _functorch_wrapped(x)
+    )
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:

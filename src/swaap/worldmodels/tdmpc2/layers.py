@@ -46,7 +46,7 @@ class _FastMish(torch.autograd.Function):
         (x,) = ctx.saved_tensors
         if torch.is_grad_enabled():  # create_graph: a differentiable form for double backward
             return _mish_grad(grad, x)
-        if fused.pointwise(grad):
+        if fused.pointwise(grad) and fused.pointwise(x):  # x may be a torch.func wrapper
             return fused.mish_backward(grad, x)
         return torch.ops.aten.mish_backward(grad, x)
 
