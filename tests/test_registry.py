@@ -284,7 +284,7 @@ def test_a_registered_data_filter_joins_the_arena_table():
         table = detector_table(victim, cal, clean, {"bad": bad}, ArenaConfig())
     finally:
         unregister_defense("step")
-    assert list(table) == ["residual_filter", "cusum", "spectral", "step"]
+    assert list(table) == ["residual_filter", "cusum", "spectral", "alignment", "step"]
     m = table["step"]["buffers"]["bad"]
     assert m["n_poisoned"] == 6 and 0 <= m["roc_auc"] <= 1 and np.isfinite(m["tpr"])
     md = arena_markdown({"config": {"target_fpr": 0.05}, "residual_filter": {},

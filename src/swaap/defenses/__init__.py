@@ -3,8 +3,10 @@ Poisoning"): pre-training detection (residual filter, residual CUSUM, latent PCA
 fine-tuning (TRIM) and test-time monitoring (windowed δ_m), under one detector contract with
 standard detection metrics, and :func:`stealth_report`: a poisoned buffer's stealth where a
 defender looks. Beyond the paper: spectral signatures of the per-transition dynamics-loss
-gradients (:class:`SpectralSignatureFilter`)."""
+gradients (:class:`SpectralSignatureFilter`) and gradient-alignment screening, Stage 1 in reverse
+(:class:`GradientAlignmentFilter`)."""
 
+from swaap.defenses.alignment import GradientAlignmentFilter
 from swaap.defenses.base import (
     Detector,
     NotFittedError,
@@ -26,6 +28,7 @@ from swaap.defenses.trim import TRIM
 __all__ = [
     "CUSUMDetector",
     "Detector",
+    "GradientAlignmentFilter",
     "NotFittedError",
     "OracleFilter",
     "ResidualFilter",

@@ -69,6 +69,7 @@ def fitted_filter(defense: Defense, victim: Any, cfg: Any, calibration: Any, cle
 
 
 def _builtin() -> None:
+    from swaap.defenses.alignment import GradientAlignmentFilter
     from swaap.defenses.cusum import CUSUMDetector
     from swaap.defenses.monitor import TestTimeMonitor
     from swaap.defenses.residual import ResidualFilter
@@ -95,6 +96,12 @@ def _builtin() -> None:
         Defense(
             "spectral", "Spectral signature (dynamics gradients)", "data_filter",
             lambda victim, cfg: SpectralSignatureFilter(victim, target_fpr=cfg.target_fpr),
+        )
+    )  # fmt: skip
+    register_defense(
+        Defense(
+            "alignment", "Gradient alignment (∇_ψ J)", "data_filter",
+            lambda victim, cfg: GradientAlignmentFilter(victim, target_fpr=cfg.target_fpr),
         )
     )  # fmt: skip
     register_defense(
