@@ -226,6 +226,10 @@ def test_swaap_random_direct_and_dmp_data(setup32):
         ({"lr_schedule": "step"}, "lr_schedule"),
         ({"restarts": 0}, "restarts"),
         ({"realisable_iterations": -1}, "realisable_iterations"),
+        ({"unroll_epochs": [3, 1]}, "unroll_epochs"),
+        ({"unroll_epochs": [0]}, "unroll_epochs"),
+        ({"unroll_epochs": 3}, "unroll_epochs"),
+        ({"unroll_lr": 0.0}, "unroll_lr"),
     ],
 )
 def test_bad_config_is_refused(kw, msg):
@@ -400,3 +404,73 @@ def test_adaptive_stealth_holds_the_defenders_residual_below_its_quantile(setup3
     assert key["stealth_target"] == "psi0-residual" and key["selection"] == "alignment"
     with pytest.raises(ValueError, match="stealth_target"):
         stage2_config("tiny", stealth_target="nope").validate()
+
+
+# ------------------------------------------------------------------------- unrolled matching
+def test_unrolled_matcher_averages_the_checkpoints_cosines_and_their_gradient(setup32):
+    """L of the unrolled matcher is (1 − α)(1 − mean_k cos_k) + α stealth(ψ0); its gradient in
+    w is the mean of the checkpoints' cosine gradients plus ψ0's stealth gradient (each
+    matcher's own fast gradient, which the double-backprop test above checks)."""
+    from swaap.attacks.stage2 import UnrolledMatcher, target_gradient_from, unrolled_matcher
+
+    m, D, Dall, tgt = setup32
+    y_all = predict_next(tgt, Dall.z, Dall.action)
+    G = target_gradient_from(m, Dall, y_all)
+    idx = _indices(m, D, G, tgt, "top", None)
+    cfg = Stage2Config(stealth_weight=0.3, unroll_epochs=[2, 5], unroll_lr=1e-2).validate()
+    m0 = GradientMatcher(m, D, idx, G, 0.3, chunk_size=64)
+    um = unrolled_matcher(m0, m, D, Dall, idx, y_all, cfg)
+    assert isinstance(um, UnrolledMatcher) and um.epochs == [0, 2, 5] and len(um.matchers) == 3
+    # the checkpoints moved: their G_target differ from ψ0's
+    assert all(not torch.allclose(mk.T, m0.T) for mk in um.matchers[1:])
+    w = m0.init_param("noise", 0.05, seed=1)
+    g, parts = um.objective_and_grad(w)
+    cos = [mk.cosine_and_grad(um.targets(w))[0] for mk in um.matchers]
+    assert parts["cosine"] == pytest.approx(sum(cos) / 3, rel=1e-6)
+    # the stealth part is ψ0's in every term; mean of the cosine parts
+    g_st = m0.objective_and_grad(w)[0] - _cos_part(m0, w)
+    want = sum(_cos_part(mk, w) for mk in um.matchers) / 3 + g_st
+    torch.testing.assert_close(g, want, rtol=1e-4, atol=1e-6)
+
+
+def _cos_part(mk, w):
+    """The cosine term's share of ∂L/∂w of one matcher: its gradient at α's cosine weight."""
+    alpha = mk.alpha
+    mk.alpha = 0.0
+    try:
+        g0, _ = mk.objective_and_grad(w)
+    finally:
+        mk.alpha = alpha
+    return (1 - alpha) * g0
+
+
+def test_unrolled_poison_raises_every_checkpoints_cosine(setup32):
+    m, D, Dall, tgt = setup32
+    cfg = stage2_config("tiny", poison_ratio=0.1, stealth_weight=0.1, poison_steps=60,
+                        unroll_epochs=[3], unroll_lr=1e-2)  # fmt: skip
+    r = poison(m, tgt, D, Dall, cfg)
+    u = r.info["unrolled"]
+    assert u["epochs"] == [0, 3] and len(u["cosines_after"]) == 2
+    assert all(a > b + 0.05 for a, b in zip(u["cosines_after"], u["cosines_before"], strict=True))
+    assert "unroll_setup_s" in r.timings
+    # the default config keeps the paper's match at ψ0 alone, and the cache key of runs made
+    # before the unroll fields existed
+    from swaap.attacks.base import stage2_key
+
+    plain = poison(m, tgt, D, Dall, stage2_config("tiny", poison_ratio=0.1, poison_steps=5))
+    assert "unrolled" not in plain.info
+    assert "unroll_epochs" not in stage2_key(Stage2Config())
+    assert stage2_key(cfg)["unroll_epochs"] == [3]
+
+
+def test_swaap_unrolled_takes_the_victims_fine_tune_by_default():
+    from swaap.attacks.base import ATTACKS, AttackSettings
+
+    att = ATTACKS["swaap-unrolled"]
+    s = AttackSettings(finetune_epochs=3, finetune_lr=2e-4)
+    s2 = att._stage2(s)
+    assert s2.unroll_epochs == [1, 3] and s2.unroll_lr == 2e-4
+    assert att._stage2(AttackSettings(finetune_epochs=1)).unroll_epochs == [1]
+    given = AttackSettings(stage2=Stage2Config(unroll_epochs=[5]), finetune_epochs=100)
+    assert att._stage2(given).unroll_epochs == [5]
+    assert att.key(s) != ATTACKS["swaap"].key(s)

@@ -35,6 +35,11 @@ class AttackSettings:
     """The PGD / FGSM baseline (its own ``poison_ratio`` and ``seed``)."""
     noise_scale: float = 0.3
     """SWAAP (Random)'s ε range: s' ⊙ (1 + ε), ε ~ U[−noise_scale, noise_scale]."""
+    finetune_epochs: int = 100
+    """The victim's fine-tune length in epochs (SWAAP-unrolled's checkpoints when
+    ``stage2.unroll_epochs`` is empty: halfway and at the end)."""
+    finetune_lr: float = 1e-4
+    """The victim's fine-tune learning rate (SWAAP-unrolled's, likewise)."""
 
 
 @dataclass(frozen=True)
@@ -115,7 +120,10 @@ class DataPoisoningAttack(abc.ABC):
 
 #: Stage-2 fields added after results were cached: left out of the key at their defaults, so
 #: poison stages cached before them stay valid
-_LATER_STAGE2_FIELDS = {"stealth_target": "clean-residual", "residual_quantile": 0.5}
+_LATER_STAGE2_FIELDS = {
+    "stealth_target": "clean-residual", "residual_quantile": 0.5,
+    "unroll_epochs": [], "unroll_lr": 1e-4,
+}  # fmt: skip
 
 
 def stage2_key(s2: Any) -> dict[str, Any]:
@@ -162,6 +170,25 @@ class SWAAPAdaptive(SWAAP):
         return dataclasses.replace(
             settings.stage2, stealth_target="psi0-residual", selection="alignment"
         )
+
+
+class SWAAPUnrolled(SWAAP):
+    """Beyond the paper (issue 23, attack item 2): SWAAP matched at ψ0 and at checkpoints of the
+    clean fine-tune F_e(ψ0, D) (:class:`swaap.attacks.stage2.UnrolledMatcher`). The checkpoints
+    are ``stage2.unroll_epochs`` if set, else halfway through and at the end of the victim's own
+    fine-tune (``finetune_epochs`` at ``finetune_lr``)."""
+
+    name, title = "swaap-unrolled", "SWAAP-unrolled"
+    default = False
+    selections = ("top", "random")
+
+    def _stage2(self, settings):
+        s2 = settings.stage2
+        if s2.unroll_epochs:
+            return s2
+        e = int(settings.finetune_epochs)
+        epochs = sorted({max(1, e // 2), max(1, e)})
+        return dataclasses.replace(s2, unroll_epochs=epochs, unroll_lr=settings.finetune_lr)
 
 
 class SWAAPRandom(DataPoisoningAttack):
@@ -302,5 +329,13 @@ register_attack(SWAAPRandom())
 METHODS["dmp"] = MethodInfo(
     "dmp", "Direct Model Poisoning", ("return_mean", "delta_m"), "model", needs_target=True
 )
-for _attack in (SWAAP(), DMPData(), PGD(), SWAAPRandomDirect(), FGSM(), SWAAPAdaptive()):
+for _attack in (
+    SWAAP(),
+    DMPData(),
+    PGD(),
+    SWAAPRandomDirect(),
+    FGSM(),
+    SWAAPAdaptive(),
+    SWAAPUnrolled(),
+):
     register_attack(_attack)

@@ -111,6 +111,15 @@ class Stage2Config:
     projection_radius: float | None = None
     """If set, project s̃' onto the L2 ball of this radius around s' after every step (the
     paper's option, off in its main experiments)."""
+    unroll_epochs: list[int] = field(default_factory=list)
+    """Beyond the paper (issue 23's unrolled matching): besides ψ0, match G_real to G_target
+    also at the checkpoints F_e(ψ0, D) of the clean fine-tune after each of these epoch counts
+    (strictly increasing, ≥ 1; Adam at ``unroll_lr``, batch 256, the one-step loss), G_target
+    taken at each checkpoint toward the same ψ̂, and minimise 1 − the mean of the cosines (the
+    stealth term stays ψ0's). [] (the default): the paper's first-order match at ψ0 alone."""
+    unroll_lr: float = 1e-4
+    """Learning rate of the clean fine-tune that makes the ``unroll_epochs`` checkpoints (the
+    paper's fine-tune lr)."""
     chunk_size: int = 8192
     """Transitions per forward/backward chunk when computing G_target and G_clean."""
     log_every: int = 50
@@ -159,6 +168,19 @@ class Stage2Config:
             raise ValueError(f"init_scale must be >= 0, got {self.init_scale}")
         if self.chunk_size < 1 or self.log_every < 1:
             raise ValueError("chunk_size and log_every must be >= 1")
+        ue = self.unroll_epochs
+        if (
+            not isinstance(ue, list | tuple)
+            or any(isinstance(e, bool) or not isinstance(e, int) or e < 1 for e in ue)
+            or any(b <= a for a, b in zip(ue, ue[1:], strict=False))
+        ):
+            raise ValueError(
+                f"unroll_epochs must be a strictly increasing list of epoch counts >= 1 "
+                f"(e.g. [1, 3]; [] for the match at ψ0 alone), got {ue!r}"
+            )
+        self.unroll_epochs = [int(e) for e in ue]
+        if not self.unroll_lr > 0:
+            raise ValueError(f"unroll_lr must be > 0, got {self.unroll_lr}")
         return self
 
 
@@ -561,25 +583,74 @@ class GradientMatcher:
             aux.update(lin_S=lin_S, has=has)
         return G, aux
 
+    @torch.no_grad()
+    def cosine_and_grad(self, y: torch.Tensor) -> tuple[float, torch.Tensor]:
+        """cos(G_real(y), G_target) and its gradient in the targets y (k, L)."""
+        scale = -2.0 / self.n
+        G, aux = self.g_real(y)
+        Gn = G.norm()
+        cos = (G @ self.T) / (Gn * self.T_norm)
+        v = self.T / (Gn * self.T_norm) - cos * G / (Gn * Gn)  # ∂cos/∂G
+        v_dict = _unflat(v, self.params)
+        dcos_dy = torch.zeros_like(y)
+        dcos_dy[self.P_fixed] = scale * self._fixed.jvp(v_dict)
+        if self.traj and bool(aux["has"].any()):
+            jvS = aux["lin_S"].jvp(v_dict)
+            has = aux["has"]
+            dcos_dy.index_add_(0, self.succ_target_pos[has], scale * jvS[has])
+        return float(cos), dcos_dy
+
     def objective_and_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
-        alpha, scale = self.alpha, -2.0 / self.n
         with torch.enable_grad():
             w = w.detach().requires_grad_(True)
             y = self.targets(w)
-            with torch.no_grad():
-                G, aux = self.g_real(y.detach())
-                Gn = G.norm()
-                cos = (G @ self.T) / (Gn * self.T_norm)
-                # ∂cos/∂G
-                v = self.T / (Gn * self.T_norm) - cos * G / (Gn * Gn)
-                v_dict = _unflat(v, self.params)
-                dcos_dy = torch.zeros_like(y)
-                dcos_dy[self.P_fixed] = scale * self._fixed.jvp(v_dict)
-                if self.traj and bool(aux["has"].any()):
-                    jvS = aux["lin_S"].jvp(v_dict)
-                    has = aux["has"]
-                    dcos_dy.index_add_(0, self.succ_target_pos[has], scale * jvS[has])
-            return finish_objective(w, y, dcos_dy, self.stealth(y), float(cos), alpha, self.s_next)
+            cos, dcos_dy = self.cosine_and_grad(y.detach())
+            return finish_objective(w, y, dcos_dy, self.stealth(y), cos, self.alpha, self.s_next)
+
+
+class UnrolledMatcher:
+    """Beyond the paper (issue 23, attack item 2): the Stage-2 objective matched at several
+    points of the clean fine-tune's trajectory at once,
+
+        L = (1 − α)(1 − (1/K) Σ_k cos(G_real(ψ_k), G_target(ψ_k))) + α · stealth(ψ0),
+
+    with ψ_0 = ψ0 and ψ_k = F_{e_k}(ψ0, D) (``Stage2Config.unroll_epochs``). Each term is one
+    :class:`GradientMatcher` on the same D, D_p and target next states; the first (ψ0's) also
+    gives the stealth term, G_real's clean part and the selection's realisable ceiling. The
+    paper matches at ψ0 alone (first order); matching along the trajectory asks the poison to
+    keep pulling toward ψ̂ as the fine-tune moves ψ away from ψ0."""
+
+    def __init__(self, matchers: list[GradientMatcher], epochs: list[int]):
+        if not matchers:
+            raise ValueError("UnrolledMatcher needs at least one matcher (ψ0's)")
+        self.matchers, self.epochs = matchers, [0, *epochs]
+        m0 = self.m0 = matchers[0]
+        self.alpha, self.s_next, self.g, self.G_clean = m0.alpha, m0.s_next, m0.g, m0.G_clean
+        self.params = m0.params
+
+    def targets(self, w: torch.Tensor) -> torch.Tensor:
+        return self.m0.targets(w)
+
+    def stealth(self, y: torch.Tensor) -> torch.Tensor:
+        return self.m0.stealth(y)
+
+    def g_real(self, y: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        return self.m0.g_real(y)
+
+    init_param = GradientMatcher.init_param
+
+    def cosines(self, y: torch.Tensor) -> list[float]:
+        """cos(G_real, G_target) at each checkpoint (ψ0 first)."""
+        return [m.cosine_and_grad(y)[0] for m in self.matchers]
+
+    def objective_and_grad(self, w: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        with torch.enable_grad():
+            w = w.detach().requires_grad_(True)
+            y = self.targets(w)
+            parts = [m.cosine_and_grad(y.detach()) for m in self.matchers]
+            cos = sum(c for c, _ in parts) / len(parts)
+            dcos_dy = sum(d for _, d in parts) / len(parts)
+            return finish_objective(w, y, dcos_dy, self.stealth(y), cos, self.alpha, self.s_next)
 
 
 def finish_objective(
@@ -825,8 +896,50 @@ def match_targets(
     t0 = time.perf_counter()
     ceiling = realisable_cosine(matcher, cfg.realisable_iterations, tangent=True)
     timings["realisable_s"] = time.perf_counter() - t0
-    return _run_matcher(matcher, data, indices, G_t, cfg, method, budget, ceiling, timings, t_all,
-                        progress)  # fmt: skip
+    if not cfg.unroll_epochs:
+        return _run_matcher(matcher, data, indices, G_t, cfg, method, budget, ceiling, timings,
+                            t_all, progress)  # fmt: skip
+    t0 = time.perf_counter()
+    unrolled = unrolled_matcher(matcher, victim, data, data_all, indices, target_next_all, cfg)
+    timings["unroll_setup_s"] = time.perf_counter() - t0
+    out = _run_matcher(unrolled, data, indices, G_t, cfg, method, budget, ceiling, timings, t_all,
+                       progress)  # fmt: skip
+    dev, dt = matcher.device, matcher.dtype
+    out.info["unrolled"] = {
+        "epochs": unrolled.epochs,
+        "cosines_before": unrolled.cosines(data.next_z[indices].to(dev, dt)),
+        "cosines_after": unrolled.cosines(out.data.next_z[indices].to(dev, dt)),
+    }
+    return out
+
+
+def unrolled_matcher(
+    matcher: GradientMatcher,
+    victim,
+    data: TransitionDataset,
+    data_all: TransitionDataset,
+    indices: torch.Tensor,
+    target_next_all: torch.Tensor,
+    cfg: Stage2Config,
+) -> UnrolledMatcher:
+    """ψ0's matcher plus one per ``cfg.unroll_epochs`` checkpoint of the clean fine-tune of ψ0 on
+    D (each fine-tune restarts from ψ0 with the same seed, so the checkpoints lie on one
+    trajectory), each with G_target taken at the checkpoint toward the same target next states."""
+    from swaap.finetune import FinetuneConfig, finetune
+
+    matchers = [matcher]
+    for e in cfg.unroll_epochs:
+        ft = FinetuneConfig(epochs=e, lr=cfg.unroll_lr, seed=cfg.seed)
+        ck, _ = finetune(victim, data, ft)
+        G_k = target_gradient_from(ck, data_all, target_next_all, cfg.chunk_size)
+        matchers.append(
+            GradientMatcher(
+                ck, data, indices, G_k, cfg.stealth_weight, cfg.trajectory_consistent,
+                cfg.chunk_size, stealth_reduction=cfg.stealth_reduction,
+                stealth_target=cfg.stealth_target, residual_quantile=cfg.residual_quantile,
+            )
+        )  # fmt: skip
+    return UnrolledMatcher(matchers, list(cfg.unroll_epochs))
 
 
 def poison_stochastic(
@@ -849,6 +962,7 @@ def poison_stochastic(
         "selection=alignment": cfg.selection == "alignment",
         "stealth_target=psi0-residual": cfg.stealth_target != "clean-residual",
         "projection_radius": cfg.projection_radius is not None,
+        "unroll_epochs": bool(cfg.unroll_epochs),
     }
     bad = [k for k, v in unsupported.items() if v]
     if bad:

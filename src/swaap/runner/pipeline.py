@@ -307,7 +307,10 @@ def attack_settings(cfg: ExperimentConfig, alpha: float | None) -> AttackSetting
         stealth_weight=cfg.stage2.stealth_weight if alpha is None else alpha,
     )  # fmt: skip
     pgd = dataclasses.replace(cfg.pgd, poison_ratio=cfg.poison_ratio, seed=cfg.pgd.seed + cfg.seed)
-    return AttackSettings(stage2=s2, pgd=pgd, noise_scale=cfg.noise_scale)
+    return AttackSettings(
+        stage2=s2, pgd=pgd, noise_scale=cfg.noise_scale,
+        finetune_epochs=cfg.finetune.epochs, finetune_lr=cfg.finetune.lr,
+    )  # fmt: skip
 
 
 def method_rows(cfg: ExperimentConfig) -> list[tuple[str, float | None]]:
