@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 
+import numpy as np
 import pytest
 import torch
 
@@ -143,3 +144,91 @@ def test_export_model_from_last_checkpoint(full_run, tmp_path):
         assert torch.equal(a, b), k
     with pytest.raises(FileExistsError):
         export_model(run_dir, out)
+
+
+# ------------------------------------------------------------------------------- multi-task
+def _mt_cfg(run_dir, steps, task="dmc:walker-walk,dmc:walker-stand"):
+    cfg = _cfg(run_dir, steps)
+    cfg.task, cfg.task_dim, cfg.seed_steps = task, 8, 1000  # one seed episode per task
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def mt_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("mt")
+    cfg = _mt_cfg(run_dir, 2000)
+    cfg.eval_every = 2000  # one periodic evaluation, at the start
+    return run_dir, pretrain(cfg, progress=False)
+
+
+def test_multitask_pretrain_alternates_tasks_and_learns_each(mt_run):
+    from swaap.evaluate import evaluate
+    from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
+
+    run_dir, summary = mt_run
+    rows = _rows(run_dir / "train.csv")
+    assert [r["task"] for r in rows] == ["0.0", "1.0", "0.0", "1.0"]
+    assert rows[1]["consistency_loss"] == "" and rows[2]["consistency_loss"] != ""
+    model = load_world_model(summary["model"])
+    assert model.cfg.num_tasks == 2 and model.cfg.task_dim == 8
+    assert model.task_names == ["walker-walk", "walker-stand"]
+    ev = summary["final_eval"]
+    assert set(ev["tasks"]) == {"walker-walk", "walker-stand"}
+    assert ev["mean"] == pytest.approx(np.mean([r["mean"] for r in ev["tasks"].values()]))
+    evals = _rows(run_dir / "eval.csv")
+    assert {"walker-walk/episode_return", "walker-stand/episode_return"} <= set(evals[0])
+    # the model acts in each task by name
+    r = evaluate(model, "walker-stand", episodes=1, seed=0, mpc=False)
+    assert np.isfinite(r["mean"])
+    # it learned each task's dynamics: consistency on each task's replay data, with its task id,
+    # is far below the same architecture's at initialisation
+    state = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=True)
+    from swaap.worldmodels.tdmpc2.config import TDMPC2Config
+    from swaap.worldmodels.tdmpc2.model import TDMPC2Model
+
+    cfg = TDMPC2Config.from_dict(state["agent_config"])
+    torch.manual_seed(0)
+    fresh = TDMPC2Model(cfg).eval()
+    model.eval()
+    for k, buf in enumerate(state["buffer"]):
+        ell = buf["obs"].shape[1] - 1
+        b = EpisodeBuffer(buf["max_episodes"] * ell, cfg.obs_dim, cfg.action_dim, ell)
+        b.load_state_dict(buf)
+        obs, action, _, _ = b.sample(256, 1, torch.Generator().manual_seed(k))
+        with torch.no_grad():
+            losses = [
+                float(torch.nn.functional.mse_loss(
+                    m.next(m.encode(obs[0], k), action[0], k), m.encode(obs[1], k)
+                ))
+                for m in (model, fresh)
+            ]  # fmt: skip
+        assert losses[0] < 0.5 * losses[1], (k, losses)
+
+
+def test_multitask_resume_matches_uninterrupted_run(tmp_path):
+    whole, stopped = tmp_path / "whole", tmp_path / "stopped"
+    pretrain(_mt_cfg(whole, 1500), progress=False)
+    pretrain(_mt_cfg(stopped, 1100), progress=False)  # stops inside task 0's second episode
+    pretrain(_mt_cfg(stopped, 1500), resume=True, progress=False)
+    a = load_world_model(whole / "models" / "final.pt").state_dict()
+    b = load_world_model(stopped / "models" / "final.pt").state_dict()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    ra, rb = _rows(whole / "train.csv"), _rows(stopped / "train.csv")
+    assert [(r["task"], r["episode_return"]) for r in ra] == [
+        (r["task"], r["episode_return"]) for r in rb
+    ]
+
+
+@pytest.mark.parametrize(
+    "task,match",
+    [
+        ("dmc:walker-walk,dmc:cartpole-swingup", "one embodiment"),
+        ("dmc:walker-walk,walker-walk", "twice"),
+        ("dmc:walker-walk,", "empty task name"),
+        ("dmc:walker-walk,dmc:walker-stand,dmc:walker-run", "each of the 3 tasks"),
+    ],
+)
+def test_bad_multitask_config(tmp_path, task, match):
+    with pytest.raises(ValueError, match=match):
+        pretrain(_mt_cfg(tmp_path / "bad", 1000, task), progress=False)

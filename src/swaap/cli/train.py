@@ -53,9 +53,13 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     )
     summary = trainer.pretrain(cfg, resume=args.resume)
     ev = summary["final_eval"]
+    if "tasks" in ev:  # multi-task: one line per task
+        per = "; ".join(f"{t} {r['mean']:.1f} ± {r['std']:.1f}" for t, r in ev["tasks"].items())
+        what = f"final returns over {cfg.eval_episodes} episodes each: {per}"
+    else:
+        what = f"final return {ev['mean']:.1f} ± {ev['std']:.1f} over {ev['episodes']} episodes"
     print(
-        f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; final return "
-        f"{ev['mean']:.1f} ± {ev['std']:.1f} over {ev['episodes']} episodes; "
+        f"trained {summary['steps']} steps in {summary['wall_time_s']:.0f} s; {what}; "
         f"model: {summary['model']}"
     )
     return 0

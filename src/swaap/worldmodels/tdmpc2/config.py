@@ -228,7 +228,10 @@ class PretrainConfig:
     """A `swaap pretrain` run."""
 
     task: str = "dmc:walker-walk"
-    """Task name (`dmc:walker-walk` or the bare TD-MPC2 name)."""
+    """Task name (`dmc:walker-walk` or the bare TD-MPC2 name), or several comma-separated tasks
+    of one embodiment (`walker-walk,walker-run,walker-stand`: equal observation and action dims
+    and episode lengths) for a multi-task agent (task embedding of ``task_dim``; episodes go to
+    the tasks in turn)."""
     model_size: str = "1"
     """TD-MPC2 model size: tiny, 1, 5, 19, 48, 317."""
     preset: str = "cpu"
@@ -260,21 +263,37 @@ class PretrainConfig:
     """Torch device (cpu, cuda, cuda:1 ...)."""
     agent_overrides: dict[str, Any] = field(default_factory=dict)
     """Extra TDMPC2Config fields (e.g. {"num_samples": 256})."""
+    task_dim: int = 96
+    """Task-embedding size of a multi-task agent (TD-MPC2's T = 96 at size 1); unused for one
+    task."""
+
+    def tasks(self) -> list[str]:
+        """The task names (canonical), one for a single-task run."""
+        from swaap.envs import parse_task_name
+
+        names = [t.strip() for t in self.task.split(",")]
+        if any(not t for t in names):
+            raise ValueError(f"PretrainConfig.task: an empty task name in {self.task!r}")
+        out = [parse_task_name(t) for t in names]
+        if len(set(out)) != len(out):
+            raise ValueError(f"PretrainConfig.task: a task is listed twice in {self.task!r}")
+        return out
 
     def resolved_run_dir(self) -> Path:
         from swaap.envs import parse_task_name  # here: this module stays light (no MuJoCo)
 
         if self.run_dir:
             return Path(self.run_dir)
-        name = f"{parse_task_name(self.task)}__size{self.model_size}__seed{self.seed}"
+        tasks = "+".join(parse_task_name(t.strip()) for t in self.task.split(","))
+        name = f"{tasks}__size{self.model_size}__seed{self.seed}"
         return Path("runs") / "pretrain" / name
 
     def validate(self) -> PretrainConfig:
         import torch
 
-        from swaap.envs import parse_task_name
-
-        parse_task_name(self.task)
+        tasks = self.tasks()
+        if len(tasks) > 1 and self.task_dim < 1:
+            raise ValueError(f"PretrainConfig.task_dim must be >= 1 for {len(tasks)} tasks")
         for name in ("steps", "eval_episodes", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PretrainConfig.{name} must be >= 1, got {getattr(self, name)}")

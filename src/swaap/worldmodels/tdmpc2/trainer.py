@@ -11,6 +11,12 @@ at or after each multiple of ``eval_every`` / ``checkpoint_every`` (TD-MPC2's sc
 DMC's fixed 500-step episodes that is the multiple itself whenever it is a multiple of 500, as
 the defaults are. A termination needs an episodic agent (``agent_overrides={"episodic": True}``),
 as in TD-MPC2.
+
+**Multi-task** (``task`` lists several tasks of one embodiment): one agent with a task embedding
+(``task_dim``) and one replay buffer per task; episode e runs in task e mod K (environment k
+seeded ``seed + 1000 k``), and each update draws an equal share of its batch from every task's
+buffer, with the task ids. Evaluation runs every task (``eval/<task>/...``; ``eval/episode_return``
+is their mean). The model file lists the tasks in task-id order (``task_names``).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from swaap.envs import make_env, parse_task_name
+from swaap.envs import make_env
 from swaap.evaluate import evaluate
 from swaap.utils.io import (
     atomic_torch_save,
@@ -48,6 +54,42 @@ def _episode_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
     if not rows:
         return {}
     return {f"train/{k}": float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+class _TaskBuffers:
+    """One :class:`EpisodeBuffer` per task; ``sample`` draws an equal share of the batch from
+    each (the first ``batch_size mod K`` tasks one more) and returns the task ids with it."""
+
+    def __init__(self, buffers: list[EpisodeBuffer]):
+        self.buffers = buffers
+
+    @property
+    def num_transitions(self) -> int:
+        return sum(b.num_transitions for b in self.buffers)
+
+    @property
+    def num_added(self) -> int:
+        return sum(b.num_added for b in self.buffers)
+
+    def sample(self, batch_size: int, horizon: int):
+        K = len(self.buffers)
+        shares = [batch_size // K + (k < batch_size % K) for k in range(K)]
+        parts = [b.sample(n, horizon) for b, n in zip(self.buffers, shares, strict=True) if n]
+        obs, action, reward, terminated = (torch.cat(x, dim=1) for x in zip(*parts, strict=True))
+        dev = obs.device
+        task = torch.cat([torch.full((n,), k, device=dev) for k, n in enumerate(shares) if n])
+        return obs, action, reward, terminated, task.long()
+
+    def state_dict(self) -> list[dict]:
+        return [b.state_dict() for b in self.buffers]
+
+    def load_state_dict(self, states: list[dict]) -> None:
+        if len(states) != len(self.buffers):
+            raise ValueError(
+                f"the saved state has {len(states)} task buffers, this run {len(self.buffers)}"
+            )
+        for b, st in zip(self.buffers, states, strict=True):
+            b.load_state_dict(st)
 
 
 def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -> dict:
@@ -81,8 +123,21 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
         )
     resume = rd.resumed  # an empty or missing directory starts fresh
 
-    env = make_env(cfg.task, seed=cfg.seed)
+    tasks = cfg.tasks()
+    K = len(tasks)
+    envs = [make_env(t, seed=cfg.seed + 1000 * k) for k, t in enumerate(tasks)]
+    env = envs[0]
     ell = env.episode_length
+    for t, e in zip(tasks[1:], envs[1:], strict=True):
+        dims = (e.obs_dim, e.action_dim, e.episode_length)
+        if dims != (env.obs_dim, env.action_dim, ell):
+            raise ValueError(
+                f"multi-task pretraining needs tasks of one embodiment: {t} has (obs, action, "
+                f"episode) dims {dims}, {tasks[0]} {(env.obs_dim, env.action_dim, ell)}"
+            )
+    multi = {}
+    if K > 1:
+        multi = dict(num_tasks=K, task_dim=cfg.task_dim, action_dims=[env.action_dim] * K)
     agent_cfg = make_config(
         env.obs_dim,
         env.action_dim,
@@ -90,6 +145,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
         preset=cfg.preset,
         mpc=cfg.mpc,
         episode_length=ell,
+        **multi,
         **cfg.agent_overrides,
     )
     seed_steps = cfg.seed_steps if cfg.seed_steps is not None else max(1000, 5 * ell)
@@ -98,15 +154,29 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
             f"seed_steps={seed_steps} is shorter than one episode ({ell} steps): the replay buffer "
             "would be empty when learning starts"
         )
+    if seed_steps < K * ell:
+        raise ValueError(
+            f"seed_steps={seed_steps} is shorter than one episode of each of the {K} tasks "
+            f"({K * ell} steps): a task's replay buffer would be empty when learning starts"
+        )
     capacity = cfg.buffer_size or 1_000_000
-    buffer = EpisodeBuffer(capacity, env.obs_dim, env.action_dim, ell, device=cfg.device)
+    if K == 1:
+        buffer = EpisodeBuffer(capacity, env.obs_dim, env.action_dim, ell, device=cfg.device)
+    else:
+        buffer = _TaskBuffers([
+            EpisodeBuffer(-(-capacity // K), env.obs_dim, env.action_dim, ell, device=cfg.device)
+            for _ in range(K)
+        ])  # fmt: skip
     checkpoint_every = -(-cfg.checkpoint_every // ell) * ell
     torch.manual_seed(cfg.seed)
     agent = TDMPC2Agent(agent_cfg, device=cfg.device)
+    if K > 1:
+        agent.model.task_names = tasks
     meta = {
         "pretrain_config": dataclasses.asdict(cfg),
         "agent_config": agent_cfg.to_dict(),
-        "task": parse_task_name(cfg.task),
+        "task": tasks[0] if K == 1 else None,
+        **({"task_names": tasks} if K > 1 else {}),
         "seed": cfg.seed,
         "git_revision": git_revision(),
         "seed_steps": seed_steps,
@@ -126,7 +196,11 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
             )
         agent.load_state_dict(state["agent"])
         buffer.load_state_dict(state["buffer"])
-        env.set_state(state["env"])
+        if K == 1:
+            env.set_state(state["env"])
+        else:
+            for e, st in zip(envs, state["env"], strict=True):
+                e.set_state(st)
         torch.set_rng_state(state["torch_rng"])
         if "cuda_rng" in state and agent.device.type == "cuda":
             torch.cuda.set_rng_state(state["cuda_rng"], agent.device)
@@ -148,7 +222,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
                 "agent_config": agent_cfg.to_dict(),
                 "agent": agent.state_dict(),
                 "buffer": buffer.state_dict(),
-                "env": env.get_state(),
+                "env": env.get_state() if K == 1 else [e.get_state() for e in envs],
                 "torch_rng": torch.get_rng_state(),
                 **(
                     {"cuda_rng": torch.cuda.get_rng_state(agent.device)}
@@ -161,20 +235,35 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
 
     from swaap.envs.registry import has_success
 
-    with_success = has_success(cfg.task)  # Meta-World, MyoSuite, ManiSkill (not DMC)
+    with_success = has_success(tasks[0])  # Meta-World, MyoSuite, ManiSkill (not DMC)
 
     def run_eval(at_step: int) -> dict:
-        res = evaluate(agent.model, cfg.task, cfg.eval_episodes, cfg.eval_seed, mpc=cfg.eval_mpc)
-        logger.log(
-            {
-                "eval/episode_return": res["mean"],
-                "eval/episode_return_std": res["std"],
-                **({"eval/success_rate": res["success_rate"]} if with_success else {}),
-                "eval/wall_time_s": res["wall_time_s"],
-            },
-            at_step,
-        )
-        return res
+        if K == 1:
+            res = evaluate(
+                agent.model, tasks[0], cfg.eval_episodes, cfg.eval_seed, mpc=cfg.eval_mpc
+            )
+            logger.log(
+                {
+                    "eval/episode_return": res["mean"],
+                    "eval/episode_return_std": res["std"],
+                    **({"eval/success_rate": res["success_rate"]} if with_success else {}),
+                    "eval/wall_time_s": res["wall_time_s"],
+                },
+                at_step,
+            )
+            return res
+        per = {
+            t: evaluate(agent.model, t, cfg.eval_episodes, cfg.eval_seed, mpc=cfg.eval_mpc)
+            for t in tasks
+        }
+        row = {"eval/episode_return": float(np.mean([r["mean"] for r in per.values()]))}
+        for t, r in per.items():
+            row[f"eval/{t}/episode_return"] = r["mean"]
+            if with_success:
+                row[f"eval/{t}/success_rate"] = r["success_rate"]
+        row["eval/wall_time_s"] = float(sum(r["wall_time_s"] for r in per.values()))
+        logger.log(row, at_step)
+        return {"mean": row["eval/episode_return"], "tasks": per}
 
     t_start = time.perf_counter()
     last_eval: dict | None = None
@@ -192,6 +281,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
     term_ep: list[float] = []
     update_rows: list[dict[str, float]] = []
     obs = None
+    k = 0  # the task of the current episode (multi-task)
     last_success = 0.0
     done, t, last_boundary = True, 0, step  # the loop starts (or resumes) at a boundary
 
@@ -201,7 +291,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
     while True:
         if done:  # episode boundary
             if obs_ep:
-                buffer.add(
+                (buffer if K == 1 else buffer.buffers[k]).add(
                     torch.as_tensor(np.stack(obs_ep)),
                     torch.as_tensor(np.stack(act_ep)),
                     torch.as_tensor(np.asarray(rew_ep, dtype=np.float32)),
@@ -209,6 +299,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
                 )
                 logger.log(
                     {
+                        **({"train/task": float(k)} if K > 1 else {}),
                         "train/episode_return": float(np.sum(rew_ep)),
                         **({"train/episode_success": last_success} if with_success else {}),
                         "train/buffer_transitions": buffer.num_transitions,
@@ -228,12 +319,16 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
                     save_state(step)
             if step >= cfg.steps:
                 break
+            if K > 1:  # episodes go to the tasks in turn (resumes: from the buffers' count)
+                k = buffer.num_added % K
+                env = envs[k]
             obs = env.reset()
             obs_ep, done, t, last_boundary = [obs], False, 0, step
         if step <= seed_steps:
             action = env.rand_act()
         else:
-            action = agent.act(obs, t0=t == 0, eval_mode=False).cpu().numpy()
+            task_k = k if K > 1 else None
+            action = agent.act(obs, t0=t == 0, eval_mode=False, task=task_k).cpu().numpy()
         obs, reward, terminated, truncated, info = env.step(action)
         last_success = float(info.get("success", 0.0))
         if terminated and not agent_cfg.episodic:
@@ -250,7 +345,10 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
         if step >= seed_steps:
             for _ in range(seed_steps if step == seed_steps else 1):
                 batch = buffer.sample(agent_cfg.batch_size, agent_cfg.horizon)
-                update_rows.append(agent.update(*batch))
+                if K == 1:
+                    update_rows.append(agent.update(*batch))
+                else:
+                    update_rows.append(agent.update(*batch[:4], task=batch[4]))
         step += 1
         bar.update(1)
         if t >= ell and not done:
@@ -263,7 +361,7 @@ def pretrain(cfg: PretrainConfig, resume: bool = False, progress: bool = True) -
     save_checkpoint(
         model_path,
         agent.model,
-        parse_task_name(cfg.task),
+        tasks[0] if K == 1 else None,
         extra={"train": {"steps": step, "seed": cfg.seed, "wall_time_s": wall}},
     )
     summary = {
@@ -298,6 +396,8 @@ def export_model(run_dir: str | Path, out: str | Path, overwrite: bool = False) 
     model = TDMPC2Model(cfg)
     model.load_state_dict(state["agent"]["model"])
     meta = json.loads((run_dir / "config.json").read_text())
+    if meta.get("task_names"):
+        model.task_names = meta["task_names"]
     return save_checkpoint(
         out,
         model,
