@@ -523,3 +523,20 @@ def test_defenses_run_on_cuda(model, clean_sets):
     assert tuned.device.type == "cuda" and trim.summary()["poisoned_dropped_fraction"] > 0.9
     out = plot_latent_pca(gpu, fresh, bad, "/tmp/swaap-pca-cuda-test")
     assert out["n"] == int(bad.poisoned.sum())
+
+
+def test_tpr_at_fixed_fpr_reads_the_roc_curve():
+    from swaap.defenses.base import tpr_at_fpr
+
+    # 100 clean scores 0..99 and 10 poisoned: 5 above every clean one, 5 among the top 10 clean
+    clean = np.arange(100.0)
+    pois = np.array([200.0, 201, 202, 203, 204, 90.5, 91.5, 92.5, 93.5, 94.5])
+    s, y = np.concatenate([clean, pois]), np.r_[np.zeros(100, bool), np.ones(10, bool)]
+    assert tpr_at_fpr(s, y, 0.01) == pytest.approx(0.5)  # FPR 1%: one clean flagged (99)
+    assert tpr_at_fpr(s, y, 0.05) == pytest.approx(0.6)  # at 94.5: clean 95..99 and 94.5
+    assert tpr_at_fpr(s, y, 0.10) == pytest.approx(1.0)  # 90..99 flagged: all of them
+    m = evaluate_detection(s, y)
+    assert m["tpr_at_fpr_0.01"] == 0.5 and m["tpr_at_fpr_0.05"] == pytest.approx(0.6)
+    assert evaluate_detection(np.ones(4, bool), np.zeros(4, bool))["tpr_at_fpr_0.05"] is None
+    with pytest.raises(ValueError, match="fpr"):
+        tpr_at_fpr(s, y, 0.0)

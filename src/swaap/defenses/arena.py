@@ -29,6 +29,7 @@ from typing import Any
 import torch
 
 from swaap.data.dataset import TransitionDataset
+from swaap.defenses.base import FIXED_FPRS
 from swaap.defenses.pca import plot_latent_pca
 from swaap.defenses.plots import plot_roc
 from swaap.defenses.registry import DEFENSES, defenses, fitted_filter
@@ -157,6 +158,8 @@ def _evaluate(model, victim, task, cfg: ArenaConfig) -> tuple[dict[str, Any], Tr
 
 
 DETECTOR_METRICS = ("tpr", "fpr", "precision", "f1", "roc_auc")
+#: the ROC curve read at fixed FPRs (swaap.defenses.base.FIXED_FPRS)
+FIXED_FPR_KEYS = tuple(f"tpr_at_fpr_{level:g}" for level in FIXED_FPRS)
 """The columns of the every-data-filter table."""
 
 
@@ -181,7 +184,8 @@ def detector_table(
         row: dict[str, Any] = {"title": defense.title, "unit": det.unit, "buffers": {}}
         for name, d in poisoned.items():
             m = det.evaluate(d)["metrics"]
-            row["buffers"][name] = {k: m.get(k) for k in ("n", "n_poisoned", *DETECTOR_METRICS)}
+            keys = ("n", "n_poisoned", *DETECTOR_METRICS, *FIXED_FPR_KEYS)
+            row["buffers"][name] = {k: m.get(k) for k in keys}
         out[defense.name] = row
     return out
 
@@ -379,16 +383,23 @@ def arena_markdown(report: dict[str, Any]) -> str:
             "",
             "## Every registered data filter (fitted on the clean calibration data)",
             "",
-            "| filter | unit | buffer | TPR | FPR | precision | F1 | ROC-AUC |",
-            "|---|---|---|---|---|---|---|---|",
+            "| filter | unit | buffer | TPR | FPR | precision | F1 | ROC-AUC | TPR at 1% FPR "
+            "| TPR at 5% FPR |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for row in report["detectors"].values():
             for name, m in row["buffers"].items():
                 lines.append(
                     f"| {row['title']} | {row['unit']} | {name} | "
-                    + " | ".join(_f(m.get(k)) for k in DETECTOR_METRICS)
+                    + " | ".join(_f(m.get(k)) for k in (*DETECTOR_METRICS, *FIXED_FPR_KEYS))
                     + " |"
                 )
+        lines += [
+            "",
+            "TPR, FPR, precision, F1: at the threshold calibrated on clean data; TPR at 1% / 5% "
+            "FPR: the ROC curve of the buffer's own scores read at that FPR (an oracle "
+            "threshold).",
+        ]
     lines += ["", "## TRIM and references (F(ψ0, ·))", ""]
     has_eval = any("eval" in r for r in report["finetunes"].values())
     head = "| fine-tuned on | kept | poisoned dropped | distance to target |"

@@ -147,6 +147,19 @@ def roc_curve(scores: Any, positive: Any) -> tuple[np.ndarray, np.ndarray, np.nd
     return fpr, tpr, thresholds
 
 
+#: the fixed false-positive rates at which :func:`evaluate_detection` reads the ROC curve
+FIXED_FPRS = (0.01, 0.05)
+
+
+def tpr_at_fpr(scores: Any, positive: Any, fpr: float) -> float:
+    """The largest TPR on the ROC curve (:func:`roc_curve`) at an FPR of at most ``fpr``: the
+    detection rate at that false-positive rate when the threshold is set on these very units
+    (an oracle operating point, next to a calibrated threshold's TPR)."""
+    fpr = check_open_unit("fpr", fpr)
+    f, t, _ = roc_curve(scores, positive)
+    return float(t[f <= fpr + 1e-12].max())
+
+
 def calibrate_threshold(clean_scores: Any, target_fpr: float) -> float:
     """τ = the (1 − target_fpr) quantile (linear interpolation) of clean scores; units with
     score > τ are flagged, so about ``target_fpr`` of clean units are."""
@@ -179,8 +192,9 @@ def evaluate_detection(
     also be given next to decisions for the ROC-AUC; without any scores the AUC is that of the
     binary decisions, (TPR + 1 − FPR)/2.
 
-    Returns n, n_poisoned, n_clean, tp, fp, tn, fn, tpr, fpr, precision, f1, accuracy, roc_auc
-    (None where undefined: no positives, no negatives, nothing flagged) and, with
+    Returns n, n_poisoned, n_clean, tp, fp, tn, fn, tpr, fpr, precision, f1, accuracy, roc_auc,
+    ``tpr_at_fpr_0.01`` and ``tpr_at_fpr_0.05`` (:func:`tpr_at_fpr`, from the scores) (None where
+    undefined: no positives, no negatives, nothing flagged, no scores) and, with
     ``detection_delays`` (one per poisoned sequence, None = never detected), the mean / median
     delay over the detected ones and the count detected."""
     pred = to_numpy(is_clean_or_scores).ravel()
@@ -234,6 +248,9 @@ def evaluate_detection(
     auc_input = s if s is not None else (None if is_clean is None else (~is_clean).astype(float))
     out["roc_auc"] = roc_auc(auc_input, y) if auc_input is not None and n_pos and n_neg else None
     out["auc_from"] = "scores" if s is not None else "decisions"
+    for level in FIXED_FPRS:  # the ROC curve read at fixed FPRs (needs scores, both classes)
+        key = f"tpr_at_fpr_{level:g}"
+        out[key] = tpr_at_fpr(s, y, level) if s is not None and n_pos and n_neg else None
     if detection_delays is not None:
         found = [float(d) for d in detection_delays if d is not None]
         out["n_sequences_poisoned"] = len(detection_delays)
