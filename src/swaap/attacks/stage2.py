@@ -765,14 +765,14 @@ def realisable_cosine(
             r = scale * lin.vjp(_tangent(x[:n_u].view(k, L), g))
             if aug:
                 r = r + x[n_u] * col * c_hat
-            return r.double().cpu().numpy()
+            return r.detach().double().cpu().numpy()
 
         def rmv(v):
             v = torch.from_numpy(np.ascontiguousarray(v)).to(dev, dtype)
             u = _tangent(scale * lin.jvp(_unflat(v, matcher.params)), g).reshape(-1)
             if aug:
                 u = torch.cat([u, (col * c_hat @ v).view(1)])
-            return u.double().cpu().numpy()
+            return u.detach().double().cpu().numpy()
 
         shape = (T.numel(), n_u + int(aug))
         return LinearOperator(shape, matvec=mv, rmatvec=rmv, dtype=np.float64), mv

@@ -222,12 +222,14 @@ class WorldModel(nn.Module, abc.ABC):
         return F.mse_loss(pred, next_z), pred
 
     @abc.abstractmethod
-    def policy_objective(self, z: torch.Tensor, scale: float) -> torch.Tensor:
+    def policy_objective(self, z: torch.Tensor, scale: float, task: Any = None) -> torch.Tensor:
         """The scalar the victim's policy update *maximises* on latents z, with values divided
         by ``scale`` (TD-MPC2: mean[entropy_coef · scaled_entropy + Q(z, π(z)) / S])."""
 
     @abc.abstractmethod
-    def td_loss(self, z: torch.Tensor, a: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def td_loss(
+        self, z: torch.Tensor, a: torch.Tensor, target: torch.Tensor, task: Any = None
+    ) -> torch.Tensor:
         """The value loss of every online head against TD targets ``target`` (..., 1)."""
 
     @abc.abstractmethod

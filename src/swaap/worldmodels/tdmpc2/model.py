@@ -114,7 +114,17 @@ class TDMPC2Model(WorldModel):
             return x
         if task is None:
             raise ValueError("this is a multi-task model: pass task=<task id>")
-        emb = self._task_emb(self._task_tensor(task, x.shape[:-1]))
+        idx = self._task_tensor(task, x.shape[:-1])
+        if torch._C._functorch.maybe_current_level() is None:
+            emb = self._task_emb(idx)  # TD-MPC2's: renorms the looked-up rows in place
+        else:
+            # inside a torch.func transform (Stage 2's vjp / jvp) the in-place renorm is refused;
+            # the same values out of place, the scale held fixed as the in-place renorm does
+            emb_mod = self._task_emb
+            rows = emb_mod.weight[idx]
+            norm = rows.norm(dim=-1, keepdim=True)
+            scale = (emb_mod.max_norm / (norm + 1e-7)).clamp(max=1.0).detach()
+            emb = rows * scale
         return torch.cat([x, emb], dim=-1)
 
     def action_mask(self, task: int | torch.Tensor | None) -> torch.Tensor | None:
@@ -263,16 +273,24 @@ class TDMPC2Model(WorldModel):
         return list(self._Qs.parameters())
 
     # ------------------------------------------------------------------ losses
-    def policy_objective(self, z: torch.Tensor, scale: float) -> torch.Tensor:
+    def policy_objective(
+        self, z: torch.Tensor, scale: float, task: int | torch.Tensor | None = None
+    ) -> torch.Tensor:
         """TD-MPC2's update_pi objective (maximised): mean[entropy_coef * scaled_entropy +
         Q(z, pi(z)) / S], Q's parameters held fixed."""
-        act, info = self.pi(z)
-        q = self.Q(z, act, return_type="avg", detach=True) / scale
+        act, info = self.pi(z, task)
+        q = self.Q(z, act, task, return_type="avg", detach=True) / scale
         return (self.cfg.entropy_coef * info["scaled_entropy"] + q).mean()
 
-    def td_loss(self, z: torch.Tensor, a: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def td_loss(
+        self,
+        z: torch.Tensor,
+        a: torch.Tensor,
+        target: torch.Tensor,
+        task: int | torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Two-hot soft cross-entropy of every online head against ``target`` (..., 1), mean."""
-        logits = self.Q(z, a, return_type="all")
+        logits = self.Q(z, a, task, return_type="all")
         y = target.unsqueeze(0).expand(logits.shape[0], *target.shape)
         return self.two_hot.soft_ce(logits, y).mean()
 

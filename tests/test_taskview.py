@@ -1,0 +1,85 @@
+"""TaskView: one task of a multi-task TD-MPC2 as a single-task world model. Every contract call
+is the base model's with the task id; fine-tuning through the view moves the shared dynamics;
+data collection, evaluation and Stage 2 run on it unchanged."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import tiny_model
+from swaap.attacks import perturbed_target, poison, stage2_config
+from swaap.data.collect import collect_dataset
+from swaap.evaluate import evaluate
+from swaap.finetune import FinetuneConfig, finetune
+from swaap.worldmodels.taskview import TaskView
+
+TASKS = ["walker-walk", "walker-stand"]
+
+
+@pytest.fixture(scope="module")
+def mt():
+    m = tiny_model(24, 6, seed=0, num_tasks=2, task_dim=8, action_dims=[6, 6])
+    m.task_names = TASKS
+    return m.eval()
+
+
+def test_every_call_is_the_base_models_with_the_task_id(mt):
+    v = TaskView(mt, "walker-stand")
+    assert v.task_id == 1 and not v.spec.multitask and v.spec.latent_dim == mt.spec.latent_dim
+    g = torch.Generator().manual_seed(0)
+    obs, a = torch.randn(5, 24, generator=g), torch.rand(5, 6, generator=g) * 2 - 1
+    with torch.no_grad():
+        z = v.encode(obs)
+        torch.testing.assert_close(z, mt.encode(obs, 1))
+        torch.testing.assert_close(v.next(z, a), mt.next(z, a, 1))
+        torch.testing.assert_close(v.reward(z, a), mt.reward(z, a, 1))
+        torch.testing.assert_close(v.Q(z, a, return_type="avg"), mt.Q(z, a, 1, return_type="avg"))
+        assert not torch.allclose(v.next(z, a), mt.next(z, a, 0))  # the task matters
+        torch.testing.assert_close(
+            v.dynamics_loss(z, a, z), mt.dynamics_loss_and_next(z, a, z, 1)[0]
+        )
+        torch.testing.assert_close(v.td_loss(z, a, torch.zeros(5, 1)),
+                                   mt.td_loss(z, a, torch.zeros(5, 1), 1))  # fmt: skip
+    assert [id(p) for p in v.dynamics_parameters()] == [id(p) for p in mt.dynamics_parameters()]
+    with pytest.raises(ValueError, match="task 1"):
+        v.next(z, a, 0)
+
+
+def test_bad_views_are_refused(mt):
+    with pytest.raises(ValueError, match="not one of the model's tasks"):
+        TaskView(mt, "walker-run")
+    with pytest.raises(ValueError, match="task id"):
+        TaskView(mt, 2)
+    with pytest.raises(ValueError, match="single-task"):
+        TaskView(tiny_model(24, 6), 0)
+
+
+def test_finetune_moves_the_shared_dynamics_and_the_other_task(mt):
+    v = TaskView(mt, "walker-walk")
+    D = collect_dataset(v, "dmc:walker-walk", 200, seed=1, mpc=False, num_envs=2, progress=False)
+    assert D.latent_dim == mt.spec.latent_dim
+    before = {k: t.clone() for k, t in mt.dynamics_state().items()}
+    tuned, log = finetune(v, D, FinetuneConfig(epochs=2, lr=1e-2, batch_size=64))
+    assert isinstance(tuned, TaskView) and tuned.base is not mt
+    for k, t in mt.dynamics_state().items():  # the victim itself is untouched
+        torch.testing.assert_close(t, before[k])
+    g = torch.Generator().manual_seed(2)
+    z, a = torch.rand(4, mt.spec.latent_dim, generator=g), torch.rand(4, 6, generator=g)
+    with torch.no_grad():
+        assert not torch.allclose(tuned.base.next(z, a, 1), mt.next(z, a, 1))  # other task moved
+    assert log["epoch_loss"][-1] < log["epoch_loss"][0]
+
+
+def test_evaluation_and_stage2_run_on_a_view(mt):
+    v = TaskView(mt, "walker-stand")
+    r = evaluate(v, "dmc:walker-stand", episodes=1, seed=0, mpc=True, max_steps=20,
+                 planner_overrides={"num_samples": 16, "iterations": 1})  # fmt: skip
+    assert np.isfinite(r["mean"])
+    D = collect_dataset(v, "dmc:walker-stand", 100, seed=3, mpc=False, num_envs=2, progress=False)
+    Dall = collect_dataset(v, "dmc:walker-stand", 200, seed=4, mpc=False, num_envs=2,
+                           progress=False)  # fmt: skip
+    tgt = TaskView(perturbed_target(mt, 0.2, seed=5), "walker-stand")
+    res = poison(v, tgt, D, Dall, stage2_config("tiny", poison_ratio=0.1, poison_steps=20))
+    assert res.budget_used == 10 and res.info["cosine_after"] > res.info["cosine_before"]
