@@ -83,3 +83,34 @@ def test_evaluation_and_stage2_run_on_a_view(mt):
     tgt = TaskView(perturbed_target(mt, 0.2, seed=5), "walker-stand")
     res = poison(v, tgt, D, Dall, stage2_config("tiny", poison_ratio=0.1, poison_steps=20))
     assert res.budget_used == 10 and res.info["cosine_after"] > res.info["cosine_before"]
+
+
+def test_a_view_saves_and_loads_as_the_same_view(mt, tmp_path):
+    from swaap.worldmodels.registry import load_checkpoint, save_checkpoint
+
+    v = TaskView(mt, "walker-stand")
+    save_checkpoint(tmp_path / "v.pt", v, "walker-stand")
+    back, info = load_checkpoint(tmp_path / "v.pt")
+    assert isinstance(back, TaskView) and back.task_id == 1 and info["task_view"] == 1
+    assert back.base.task_names == TASKS
+    z, a = torch.rand(3, mt.spec.latent_dim), torch.rand(3, 6)
+    with torch.no_grad():
+        torch.testing.assert_close(back.next(z, a), v.next(z, a))
+    save_checkpoint(tmp_path / "mt.pt", mt, None)  # the multi-task model itself stays one
+    assert load_checkpoint(tmp_path / "mt.pt")[0].spec.multitask
+
+
+def test_the_pipeline_runs_on_one_task_of_a_multitask_victim(mt, tmp_path):
+    from swaap.runner.config import ConfigError, load_config
+    from swaap.runner.pipeline import run_experiment
+    from swaap.worldmodels.registry import save_checkpoint
+
+    save_checkpoint(tmp_path / "mt.pt", mt, None)
+    over = [f"victim={tmp_path / 'mt.pt'}", "methods=[clean,swaap]", "defenses=false"]
+    with pytest.raises(ConfigError, match="multi-task"):
+        run_experiment(load_config("configs/tiny.yaml", overrides=over), tmp_path / "r0",
+                       progress=False, log=lambda *_: None)  # fmt: skip
+    cfg = load_config("configs/tiny.yaml", overrides=[*over, "task=walker-stand"])
+    rows = run_experiment(cfg, tmp_path / "r", progress=False, log=lambda *_: None)
+    assert {r["method"] for r in rows} == {"clean", "swaap"}
+    assert all(r["task"] == "walker-stand" and np.isfinite(r["return_mean"]) for r in rows)

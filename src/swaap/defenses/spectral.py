@@ -107,7 +107,7 @@ def dynamics_gradient_sketch(
             for name, g in grads.items():
                 bucket, sign = hashes[name]
                 sk.index_add_(1, bucket, g.reshape(len(z), -1) * sign)
-            out[sl] = sk.cpu()
+            out[sl] = sk.detach().cpu()
     finally:
         model.train(was_training)
     return out

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 from filelock import FileLock, Timeout
 
 from swaap.attacks.base import ATTACKS, METHODS, AttackSettings
-from swaap.runner.config import ExperimentConfig, config_hash
+from swaap.runner.config import ConfigError, ExperimentConfig, config_hash
 from swaap.runner.store import ResultStore
 from swaap.utils.io import atomic_write_json, git_revision, runtime_info, sha256_file
 
@@ -601,6 +601,15 @@ def open_trial(
     ResultStore(root / "results.sqlite").close()  # a broken store fails now, not after the work
     vpath = resolve_checkpoint(cfg.victim)
     victim, info = load_checkpoint(vpath, device=device)
+    if victim.spec.multitask:  # one task of it, through the contract (issue 25)
+        from swaap.worldmodels.taskview import TaskView
+
+        names = info.get("task_names") or []
+        if not cfg.task:
+            raise ConfigError(
+                f"victim {cfg.victim} is a multi-task model: set task to one of its tasks {names}"
+            )
+        victim = TaskView(victim, parse_task_name(cfg.task))
     return Trial(
         cfg=cfg,
         root=root,

@@ -114,8 +114,16 @@ def backbone_for(path: str | os.PathLike) -> Backbone:
 def load_checkpoint(
     path: str | os.PathLike, device: str | torch.device = "cpu", **kw: Any
 ) -> tuple[WorldModel, dict[str, Any]]:
-    """Load any supported checkpoint: (model in eval mode, its summary)."""
-    return backbone_for(path).load(path, device=device, **kw)
+    """Load any supported checkpoint: (model in eval mode, its summary). A file written from a
+    :class:`~swaap.worldmodels.taskview.TaskView` (its ``task_view`` entry) loads as that view
+    of its multi-task model again."""
+    model, info = backbone_for(path).load(path, device=device, **kw)
+    view = info.get("task_view")
+    if view is not None and model.spec.multitask:
+        from swaap.worldmodels.taskview import TaskView
+
+        model = TaskView(model, int(view))
+    return model, info
 
 
 def load_world_model(
@@ -140,7 +148,14 @@ def save_checkpoint(
     task: str | None,
     extra: dict[str, Any] | None = None,
 ) -> Any:
-    """Write ``model`` in its backbone's format (atomically); returns the path written."""
+    """Write ``model`` in its backbone's format (atomically); returns the path written. A
+    :class:`~swaap.worldmodels.taskview.TaskView` writes its multi-task model with the view's
+    task id (``task_view``), so :func:`load_checkpoint` gives the view back."""
+    from swaap.worldmodels.taskview import TaskView
+
+    if isinstance(model, TaskView):
+        extra = {**(extra or {}), "task_view": model.task_id}
+        model = model.base
     return backbone_of(model).save(path, model, task, extra=extra)
 
 

@@ -571,6 +571,17 @@ def _parse(
             info["task_names"] = list(task_names)
         extra = {k: v for k, v in obj.items() if k not in _RESERVED}
         info["extra_keys"] = sorted(map(str, extra))
+        if "task_view" in extra:  # written from a TaskView: the registry loads it as one again
+            view = extra["task_view"]
+            if isinstance(view, bool) or not isinstance(view, int) or not cfg.multitask:
+                raise CheckpointError(
+                    f"'task_view' must be a task id of a multi-task model, got {view!r}"
+                )
+            if not 0 <= view < cfg.num_tasks:
+                raise CheckpointError(
+                    f"'task_view' {view} is not a task id in [0, {cfg.num_tasks})"
+                )
+            info["task_view"] = view
     else:
         if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
             obj = obj["model"]
@@ -628,7 +639,10 @@ def _summary(path: str | os.PathLike, cfg: TDMPC2Config, info: dict[str, Any]) -
         "task": info.get("task"),
         "warnings": list(info["warnings"]),
     }
-    keys = ("task_names", "task_names_source", "action_dims_source", "format_version", "extra_keys")
+    keys = (
+        "task_names", "task_names_source", "action_dims_source", "format_version", "extra_keys",
+        "task_view",
+    )  # fmt: skip
     for key in keys:
         if key in info:
             out[key] = info[key]
