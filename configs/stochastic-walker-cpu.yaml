@@ -3,7 +3,8 @@
 # --dynamics gaussian`). Every stage takes the stochastic forms of the paper's App. "Stochastic
 # Transition Functions Case": NLL fine-tune, the KL stealth loss and the pathwise transition
 # gradient in Stage 1, L_P^sto in Stage 2, and KL delta_d / delta_m in the rows (report:
-# stochastic.md). Three seeds: `swaap run configs/stochastic-walker-cpu.yaml --sweep`.
+# stochastic.md). Three seeds: `swaap run configs/stochastic-walker-cpu.yaml --sweep`; the results
+# and the victim: docs/results/stochastic-walker-2/.
 preset: cpu
 name: stochastic-walker
 victim: walker-walk-1-gauss

@@ -94,6 +94,13 @@ def test_zoo_curves_stay_in_their_folder(tmp_path):
     with pytest.raises(UnsafeNameError):
         export_curves(run, "../../escaped", out)
     assert not list(tmp_path.glob("escaped.*")) and not (tmp_path / "a").exists()
+    # a run without episode returns (swaap pretrain-wm) gets no empty figure
+    wm = tmp_path / "wm"
+    wm.mkdir()
+    with open(wm / "train.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["step", "nll"], [100, -1.2]])
+    assert export_curves(wm, "wm", out) is None and not out.exists()
+    assert export_curves(run, "ok", out) == (out / "ok.csv", out / "ok.png")
 
 
 def test_defend_refuses_a_traversing_buffer_name(walker, tmp_path, capsys):

@@ -217,8 +217,10 @@ def _train_command(pretrain_config: dict[str, Any], steps: int) -> str:
     return shlex.join(args)
 
 
-def export_curves(run_dir: Path, name: str, out_dir: Path) -> tuple[Path, Path]:
-    """Training curve (return vs env steps) of a run as CSV and PNG in ``out_dir``."""
+def export_curves(run_dir: Path, name: str, out_dir: Path) -> tuple[Path, Path] | None:
+    """Training curve (return vs env steps) of a run as CSV and PNG in ``out_dir``; None, and
+    nothing written, for a run that logged no episode returns (a ``swaap pretrain-wm`` run
+    trains on a fixed buffer: its loss curve is its own ``train.csv``)."""
     from swaap.utils.io import safe_name
 
     safe_name(name, "zoo name")  # it names the files: ../x would write outside out_dir
@@ -231,6 +233,8 @@ def export_curves(run_dir: Path, name: str, out_dir: Path) -> tuple[Path, Path]:
                 for r in csv.DictReader(fh):
                     if r.get(key):
                         rows.append((int(float(r["step"])), kind, float(r[key])))
+    if not rows:
+        return None
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path, png_path = out_dir / f"{name}.csv", out_dir / f"{name}.png"
     with open(csv_path, "w", newline="") as fh:
