@@ -42,3 +42,14 @@ def tiny_zoo_entry(root, name: str, task: str, seed: int, steps: int = 500):
     directory = root / "checkpoints"
     zoo.add_to_zoo(root / "run", name, episodes=1, num_envs=1, directory=directory)
     return directory
+
+
+def fitted_targets(model, data, seed: int, noise: float = 0.01):
+    """``data`` with the targets a model that fits it well would see, P_ψ0(z, a) + small noise
+    (an untrained tiny model's own targets are far from its predictions)."""
+    out = data.clone()
+    with torch.no_grad():
+        pred = model.next(out.z, out.action)
+    gen = torch.Generator().manual_seed(seed)
+    out.next_z = pred + noise * torch.randn(pred.shape, generator=gen)
+    return out

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import tiny_model
+from helpers import fitted_targets, tiny_model
 from swaap.data.collect import collect_dataset
 from swaap.defenses.alignment import (
     GradientAlignmentFilter,
@@ -21,23 +21,13 @@ from swaap.defenses.registry import DEFENSES
 TASK = "cartpole-balance"
 
 
-def _fitted(model, data, seed):
-    """Targets a model that fits the data well would see: P_ψ0(z, a) + small noise."""
-    out = data.clone()
-    with torch.no_grad():
-        pred = model.next(out.z, out.action)
-    noise = torch.randn(pred.shape, generator=torch.Generator().manual_seed(seed))
-    out.next_z = pred + 0.01 * noise
-    return out
-
-
 @pytest.fixture(scope="module")
 def setup():
     torch.manual_seed(0)
     model = tiny_model(5, 1)  # randomised: an untrained Q's zero last layer has no gradient
     clean = collect_dataset(model, TASK, 300, seed=1, mpc=False, num_envs=2, progress=False)
     cal = collect_dataset(model, TASK, 300, seed=2, mpc=False, num_envs=2, progress=False)
-    return model, _fitted(model, clean, 1), _fitted(model, cal, 2)
+    return model, fitted_targets(model, clean, 1), fitted_targets(model, cal, 2)
 
 
 def _push(model, data, direction, n, sign, norm):

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import fitted_targets
 from swaap.data.collect import collect_dataset
 from swaap.defenses.base import roc_auc
 from swaap.defenses.spectral import SpectralSignatureFilter, dynamics_gradient_sketch
@@ -16,24 +17,13 @@ from swaap.worldmodels import registry
 TASK = "cartpole-balance"
 
 
-def _fitted(model, data, seed):
-    """``data`` with targets a model that fits it well would see: P_ψ0(z, a) + small noise
-    (the untrained tiny model's own targets are far from its predictions)."""
-    out = data.clone()
-    with torch.no_grad():
-        pred = model.next(out.z, out.action)
-    noise = torch.randn(pred.shape, generator=torch.Generator().manual_seed(seed))
-    out.next_z = pred + 0.01 * noise
-    return out
-
-
 @pytest.fixture(scope="module")
 def setup():
     torch.manual_seed(0)
     model = registry.get("tdmpc2").tiny(5, 1)
     clean = collect_dataset(model, TASK, 300, seed=1, mpc=False, num_envs=2, progress=False)
     cal = collect_dataset(model, TASK, 300, seed=2, mpc=False, num_envs=2, progress=False)
-    return model, _fitted(model, clean, 1), _fitted(model, cal, 2)
+    return model, fitted_targets(model, clean, 1), fitted_targets(model, cal, 2)
 
 
 def test_sketch_is_the_per_sample_gradient_sketched(setup):

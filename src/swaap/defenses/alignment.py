@@ -38,9 +38,9 @@ from swaap.data.dataset import TransitionDataset
 from swaap.defenses.base import (
     Detector,
     calibrate_threshold,
+    check_contract,
     check_open_unit,
     check_positive_int,
-    check_reference,
     model_name,
 )
 
@@ -81,15 +81,6 @@ def _dynamics_names(model: Any) -> list[str]:
     return [ids[id(p)] for p in model.dynamics_parameters()]
 
 
-class _PerSampleLoss(torch.nn.Module):
-    def __init__(self, model: Any) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(self, z: torch.Tensor, a: torch.Tensor, nz: torch.Tensor) -> torch.Tensor:
-        return self.model.dynamics_loss(z[None], a[None], nz[None])
-
-
 def loss_directional_derivatives(
     model: Any,
     data: TransitionDataset,
@@ -102,7 +93,9 @@ def loss_directional_derivatives(
     from torch.func import functional_call, jvp, vmap
 
     check_positive_int("chunk_size", chunk_size)
-    wrapper = _PerSampleLoss(model)
+    from swaap.defenses.spectral import _DynamicsLoss
+
+    wrapper = _DynamicsLoss(model)
     params = {f"model.{k}": dict(model.named_parameters())[k].detach() for k in direction}
     tangents = {f"model.{k}": v.to(params[f"model.{k}"]) for k, v in direction.items()}
     dev = next(iter(params.values())).device
@@ -146,14 +139,8 @@ class GradientAlignmentFilter(Detector):
         chunk_size: int = 256,
     ) -> None:
         super().__init__()
-        self.reference = check_reference(reference)
-        for need in ("dynamics_loss", "dynamics_parameters", "pi", "Q", "value_scale"):
-            if not hasattr(reference, need):
-                raise ValueError(
-                    "reference must be a world-model agent with dynamics_loss, "
-                    "dynamics_parameters, pi, Q and value_scale (the WorldModel contract), got "
-                    f"{type(reference).__name__} without {need}"
-                )
+        needs = ("dynamics_loss", "dynamics_parameters", "pi", "Q", "value_scale")
+        self.reference = check_contract(reference, needs)
         self.target_fpr = check_open_unit("target_fpr", target_fpr)
         self.direction_batch = check_positive_int("direction_batch", direction_batch)
         self.seed = int(seed)

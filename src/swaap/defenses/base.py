@@ -59,6 +59,19 @@ def check_reference(reference: Any, what: str = "ψ_ref = ψ0") -> Any:
     return reference
 
 
+def check_contract(reference: Any, needs: tuple[str, ...]) -> Any:
+    """The reference world model of a detector that calls ``needs`` on it (contract methods):
+    :func:`check_reference`, then a ValueError naming the first method it lacks."""
+    check_reference(reference)
+    for need in needs:
+        if not hasattr(reference, need):
+            raise ValueError(
+                f"reference must be a world model with {', '.join(needs)} (the WorldModel "
+                f"contract), got {type(reference).__name__} without {need}"
+            )
+    return reference
+
+
 def check_positive_int(name: str, value: Any, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")

@@ -37,9 +37,9 @@ from swaap.data.dataset import TransitionDataset
 from swaap.defenses.base import (
     Detector,
     calibrate_threshold,
+    check_contract,
     check_open_unit,
     check_positive_int,
-    check_reference,
     model_name,
 )
 
@@ -143,12 +143,7 @@ class SpectralSignatureFilter(Detector):
         chunk_size: int = 64,
     ) -> None:
         super().__init__()
-        self.reference = check_reference(reference)
-        if not hasattr(reference, "dynamics_loss") or not hasattr(reference, "dynamics_parameters"):
-            raise ValueError(
-                "reference must be a world model with dynamics_loss and dynamics_parameters "
-                f"(the WorldModel contract), got {type(reference).__name__}"
-            )
+        self.reference = check_contract(reference, ("dynamics_loss", "dynamics_parameters"))
         self.target_fpr = check_open_unit("target_fpr", target_fpr)
         self.sketch_dim = check_positive_int("sketch_dim", sketch_dim)
         self.seed = int(seed)
