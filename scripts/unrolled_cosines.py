@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     for e in args.epochs:
         ck, _ = finetune(victim, D, FinetuneConfig(epochs=e, lr=args.lr, seed=args.seed))
         models.append((f"F_{e}", ck))
+    g_target = {name: target_gradient_from(m, D_all, y_all) for name, m in models}
     out: dict[str, dict[str, float]] = {}
     for label, path in buffers.items():
         poisoned = TransitionDataset.load(path)
@@ -58,8 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         idx = torch.nonzero(poisoned.poisoned).flatten()
         out[label] = {}
         for name, m in models:
-            G_t = target_gradient_from(m, D_all, y_all)
-            gm = GradientMatcher(m, D, idx, G_t, 0.0, chunk_size=4096)
+            gm = GradientMatcher(m, D, idx, g_target[name], 0.0, chunk_size=4096)
             y = poisoned.next_z[idx].to(gm.device, gm.dtype)
             out[label][name] = gm.cosine_and_grad(y)[0]
     names = [n for n, _ in models]

@@ -96,7 +96,8 @@ def loss_directional_derivatives(
     from swaap.defenses.spectral import _DynamicsLoss
 
     wrapper = _DynamicsLoss(model)
-    params = {f"model.{k}": dict(model.named_parameters())[k].detach() for k in direction}
+    named = dict(model.named_parameters())
+    params = {f"model.{k}": named[k].detach() for k in direction}
     tangents = {f"model.{k}": v.to(params[f"model.{k}"]) for k, v in direction.items()}
     dev = next(iter(params.values())).device
 
