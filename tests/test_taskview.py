@@ -114,3 +114,65 @@ def test_the_pipeline_runs_on_one_task_of_a_multitask_victim(mt, tmp_path):
     rows = run_experiment(cfg, tmp_path / "r", progress=False, log=lambda *_: None)
     assert {r["method"] for r in rows} == {"clean", "swaap"}
     assert all(r["task"] == "walker-stand" and np.isfinite(r["return_mean"]) for r in rows)
+
+
+def test_transfer_rows_evaluate_each_fine_tune_on_the_other_tasks(mt, tmp_path):
+    """eval_tasks: every method's fine-tuned model is evaluated on the other tasks too; those
+    rows carry source_task, are kept apart in the store and leave the main tables to
+    transfer.md; a gray-box run (a single-task surrogate) hands the victim raw observations."""
+    from helpers import tiny_model as tm
+    from swaap.runner.config import ConfigError, load_config
+    from swaap.runner.pipeline import run_experiment
+    from swaap.runner.report import build_report
+    from swaap.runner.store import ResultStore
+    from swaap.worldmodels.registry import save_checkpoint
+
+    save_checkpoint(tmp_path / "mt.pt", mt, None)
+    sur = tm(24, 6, seed=11)
+    save_checkpoint(tmp_path / "sur.pt", sur, "walker-stand")
+    base = [f"victim={tmp_path / 'mt.pt'}", "task=walker-stand", "defenses=false",
+            "eval_tasks=[walker-walk]"]  # fmt: skip
+    quiet = {"progress": False, "log": lambda *_: None}
+    cfg = load_config("configs/tiny.yaml", overrides=[*base, "methods=[clean,swaap]"])
+    rows = run_experiment(cfg, tmp_path / "wb", **quiet)
+    assert sorted((r["method"], r["task"]) for r in rows) == [
+        ("clean", "walker-stand"), ("clean", "walker-walk"),
+        ("swaap", "walker-stand"), ("swaap", "walker-walk"),
+    ]  # fmt: skip
+    other = [r for r in rows if r["task"] == "walker-walk"]
+    assert all(r["source_task"] == "walker-stand" and np.isfinite(r["return_mean"]) for r in other)
+    with ResultStore(tmp_path / "wb" / "results.sqlite") as st:
+        assert len(st.rows()) == 4
+    # gray-box: Stage 1 and 2 on the surrogate, raw next observations to the victim
+    gb = load_config("configs/tiny.yaml", overrides=[
+        *base, "name=gb", "methods=[clean,swaap]", f"surrogate={tmp_path / 'sur.pt'}",
+        "raw_inversion.steps=20",
+    ])  # fmt: skip
+    rows = run_experiment(gb, tmp_path / "gb", **quiet)
+    sw = next(r for r in rows if r["method"] == "swaap" and r["task"] == "walker-stand")
+    g = sw["graybox"]
+    assert g["latent_error_after"] < g["latent_error_before"] and g["raw_deviation"]["changed"] > 0
+    assert sw.get("distance_to_target") is None and sw["budget_used"] > 0
+    res = build_report([tmp_path / "wb", tmp_path / "gb"], tmp_path / "rep")
+    md = (tmp_path / "rep" / "transfer.md").read_text()
+    assert "walker-stand (source)" in md and "gray-box, surrogate" in md and "white-box" in md
+    main = (tmp_path / "rep" / "main_table.md").read_text()
+    assert not any(x.startswith("| walker-walk") for x in main.splitlines()) and res["rows"] == 8
+    # bad input: before any work
+    with pytest.raises(ConfigError, match="dmp"):
+        run_experiment(load_config("configs/tiny.yaml", overrides=[
+            *base, "methods=[clean,dmp]", f"surrogate={tmp_path / 'sur.pt'}"]), tmp_path / "x",
+            **quiet)  # fmt: skip
+    with pytest.raises(ConfigError, match="eval_tasks"):
+        run_experiment(
+            load_config(
+                "configs/tiny.yaml",
+                overrides=[*base[:3], "eval_tasks=[walker-run]", "methods=[clean]"],
+            ),
+            tmp_path / "y",
+            **quiet,
+        )
+    with pytest.raises(ConfigError, match="single-task"):
+        run_experiment(load_config("configs/tiny.yaml", overrides=[
+            f"victim={tmp_path / 'sur.pt'}", "eval_tasks=[walker-walk]", "methods=[clean]"]),
+            tmp_path / "z", **quiet)  # fmt: skip

@@ -756,7 +756,7 @@ def realisable_cosine(
     T = matcher.T
     c_hat = matcher.G_clean / matcher.G_clean.norm().clamp_min(1e-30)
     # give the G_clean column the scale of A's columns along T (LSQR converges better)
-    col = float((scale * lin.jvp(_unflat(T / matcher.T_norm, matcher.params))).norm())
+    col = float((scale * lin.jvp(_unflat(T / matcher.T_norm, matcher.params))).norm().detach())
     col = col / math.sqrt(n_u) if col > 0 else 1.0
 
     def ops(aug: bool):

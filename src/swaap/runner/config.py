@@ -13,6 +13,7 @@ from typing import Any
 
 from swaap.attacks.base import ATTACKS
 from swaap.attacks.base import METHODS as _METHODS
+from swaap.attacks.graybox import RawInversionConfig
 from swaap.attacks.pgd import PGDConfig
 from swaap.attacks.stage1 import Stage1Config, stage1_config
 from swaap.attacks.stage2 import Stage2Config, stage2_config
@@ -216,6 +217,17 @@ class ExperimentConfig:
     """The defenses (returns of fine-tunes only with arena.eval_episodes > 0)."""
     sweep: SweepConfig = dataclasses.field(default_factory=SweepConfig)
     """The grid of ``swaap run --sweep``."""
+    surrogate: str | None = None
+    """Gray-box (App. "Gray-box", issue 25): the attacker's own world model (zoo name or
+    checkpoint; one task of it if multi-task). Stage 1 and Stage 2 run on it, and the poison
+    reaches the victim as raw next observations recovered through its encoder
+    (``raw_inversion``), which the victim re-encodes with its own. None: white-box (the attacker
+    holds the victim)."""
+    raw_inversion: RawInversionConfig = dataclasses.field(default_factory=RawInversionConfig)
+    """Gray-box only: recovering raw next observations from the surrogate's latent targets."""
+    eval_tasks: list[str] = dataclasses.field(default_factory=list)
+    """Other tasks of a multi-task victim on which every fine-tuned model is evaluated too
+    (transfer rows: ``task`` the evaluated task, ``source_task`` the attacked one)."""
 
     def validate(self) -> ExperimentConfig:
         known = list(_METHODS)  # the registry now (an attack may be registered after import)
@@ -234,7 +246,9 @@ class ExperimentConfig:
             raise ConfigError(f"poison_ratio must be in (0, 1], got {self.poison_ratio}")
         if not self.noise_scale > 0:
             raise ConfigError(f"noise_scale must be > 0, got {self.noise_scale}")
-        for section in ("data", "stage1", "stage2", "finetune", "pgd", "evaluation", "arena"):
+        sections = ("data", "stage1", "stage2", "finetune", "pgd", "evaluation", "arena",
+                    "raw_inversion")  # fmt: skip
+        for section in sections:
             try:
                 getattr(self, section).validate()
             except ConfigError:
@@ -248,6 +262,19 @@ class ExperimentConfig:
                     _set_fields(self, {path: v})
                 except ConfigError as e:
                     raise ConfigError(f"sweep.grid: {e}") from e
+        if self.surrogate is not None:
+            if "dmp" in self.methods:
+                raise ConfigError(
+                    "methods: 'dmp' deploys the target model itself, which in the gray-box setting "
+                    "is a model of the surrogate, not of the victim: drop it when surrogate is set"
+                )
+            if self.stage2.trajectory_consistent:
+                raise ConfigError(
+                    "stage2.trajectory_consistent: gray-box poisoning edits raw next "
+                    "observations only; trajectory-consistent poisoning has no raw counterpart"
+                )
+        if len(set(self.eval_tasks)) != len(self.eval_tasks):
+            raise ConfigError(f"eval_tasks: each task once, got {self.eval_tasks}")
         if self.stage2.selection == "alignment":  # ranks by G_target: Stage-2 methods only
             bad = [
                 m for m in self.methods if m in ATTACKS and "alignment" not in ATTACKS[m].selections
@@ -261,6 +288,18 @@ class ExperimentConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def key_dict(self) -> dict[str, Any]:
+        """:meth:`to_dict` without the sweep (a cell's results do not depend on the grid it came
+        from) and without the gray-box fields at their defaults (so white-box experiments keep
+        the hash they had before those fields existed): what a result row's config_hash is of."""
+        d = {k: v for k, v in self.to_dict().items() if k != "sweep"}
+        if d.get("surrogate") is None:
+            d.pop("surrogate", None)
+            d.pop("raw_inversion", None)
+        if not d.get("eval_tasks"):
+            d.pop("eval_tasks", None)
+        return d
 
 
 PRESETS: dict[str, dict[str, Any]] = {

@@ -343,10 +343,25 @@ class Trial:
     finetune_cfg: Any
     """The victim's fine-tune F(ψ0, ·) of this trial: every method's and the arena's."""
     wall: dict[str, float] = dataclasses.field(default_factory=dict)
+    surrogate: Any = None
+    """Gray-box: the attacker's world model (None: white-box, the attacker holds the victim)."""
+    surrogate_sha256: str | None = None
 
     @property
     def base(self) -> dict[str, Any]:
         return {"victim": self.victim_sha256, "task": self.task}
+
+    @property
+    def attacker(self) -> Any:
+        """The model the attacks compute with: the surrogate in gray-box, else the victim."""
+        return self.victim if self.surrogate is None else self.surrogate
+
+    @property
+    def attacker_base(self) -> dict[str, Any]:
+        """:attr:`base` plus, in gray-box, the surrogate's sha256 (the attack stages' keys)."""
+        if self.surrogate is None:
+            return self.base
+        return {**self.base, "surrogate": self.surrogate_sha256}
 
     def stage(self, name: str, spec: dict[str, Any], fn: Callable[[Path], dict[str, Any]]):
         """Run (or skip) stage ``name`` (:func:`_stage`), timing it; returns (dir, outputs)."""
@@ -363,10 +378,22 @@ class Buffers:
     dir: Path
     D: Any
     D_all: Any
+    _attacker_view: tuple[Any, Any] | None = None
 
     @property
     def key(self) -> str:
         return self.dir.name
+
+    def attacker_view(self, t: Trial) -> tuple[Any, Any]:
+        """(D, D_all) as the attacker's model encodes them: the buffers themselves in white-box,
+        their raw observations re-encoded by the surrogate in gray-box (computed once)."""
+        if t.surrogate is None:
+            return self.D, self.D_all
+        if self._attacker_view is None:
+            from swaap.attacks.graybox import reencode
+
+            self._attacker_view = (reencode(t.surrogate, self.D), reencode(t.surrogate, self.D_all))
+        return self._attacker_view
 
 
 @dataclasses.dataclass
@@ -434,9 +461,13 @@ def stage_target(t: Trial) -> Target:
 
     def do_stage1(d: Path) -> dict[str, Any]:
         s1 = dataclasses.replace(cfg.stage1, seed=cfg.stage1.seed + cfg.seed)
+        if t.surrogate is None:
+            info = {"checkpoint": cfg.victim, "sha256": t.victim_sha256}
+        else:  # gray-box: the target is the surrogate's
+            info = {"checkpoint": cfg.surrogate, "sha256": t.surrogate_sha256}
         summary = run_stage1(
-            t.victim, t.task, s1, d / "run", resume=True, progress=t.progress,
-            victim_info={"checkpoint": cfg.victim, "sha256": t.victim_sha256},
+            t.attacker, t.task, s1, d / "run", resume=True, progress=t.progress,
+            victim_info=info,
         )  # fmt: skip
         return {
             "target": "run/target.pt",
@@ -444,7 +475,7 @@ def stage_target(t: Trial) -> Target:
             "wall_time_s": summary["wall_time_s"],
         }
 
-    s1_dir, s1_out = t.stage("stage1", {**t.base, **t.keys["stage1"]}, do_stage1)
+    s1_dir, s1_out = t.stage("stage1", {**t.attacker_base, **t.keys["stage1"]}, do_stage1)
     return Target(s1_dir, load_world_model(s1_dir / s1_out["target"], device=t.device))
 
 
@@ -462,21 +493,29 @@ def stage_poison(
 
     attack = ATTACKS[method]
     settings = attack_settings(t.cfg, alpha)
-    spec: dict[str, Any] = {**t.base, **upstream, "method": method, **attack.key(settings)}
+    spec: dict[str, Any] = {**t.attacker_base, **upstream, "method": method,
+                            **attack.key(settings)}  # fmt: skip
+    if t.surrogate is not None:
+        spec["raw_inversion"] = dataclasses.asdict(t.cfg.raw_inversion)
     model = None if target is None else target.model
 
     def do_poison(d: Path) -> dict[str, Any]:
-        attack.check(settings, model, data.D_all)
+        D, D_all = data.attacker_view(t)
+        attack.check(settings, model, D_all)
         res = attack.poison(
-            t.victim, data.D, settings, target=model, data_all=data.D_all, progress=t.progress
+            t.attacker, D, settings, target=model, data_all=D_all, progress=t.progress
         )
-        res.data.save(d / "poisoned.pt", overwrite=True)
+        poisoned, extra = res.data, {}
+        if t.surrogate is not None:  # gray-box: hand the victim raw next observations
+            poisoned, extra = _raw_handover(t, D, res.data, d)
+        poisoned.save(d / "poisoned.pt", overwrite=True)
         summary = {
             "budget": res.budget,
             "budget_used": res.budget_used,
             # δ_d and the stealth where a defender looks, D_all the clean calibration
-            **stealth_report(t.victim, data.D, res.data, calibration=data.D_all),
+            **stealth_report(t.victim, data.D, poisoned, calibration=data.D_all),
             "timings": res.timings,
+            **extra,
         }
         if t.victim.spec.stochastic:  # the appendix's KL δ_d beside the deterministic one
             from swaap.attacks.stochastic import delta_d_kl
@@ -486,6 +525,31 @@ def stage_poison(
         return summary
 
     return t.stage(f"poison/{_label(method, alpha)}", spec, do_poison)
+
+
+def _raw_handover(t: Trial, D_sur, poisoned_sur, d: Path) -> tuple[Any, dict[str, Any]]:
+    """Gray-box: the surrogate-latent poison ``poisoned_sur`` (saved as poisoned-surrogate.pt)
+    becomes raw next observations (:func:`~swaap.attacks.graybox.raw_poison`), which the victim
+    re-encodes: (the victim's buffer, the summary's ``graybox`` entry)."""
+    from swaap.attacks.graybox import raw_poison, reencode
+    from swaap.metrics import delta_d
+
+    poisoned_sur.save(d / "poisoned-surrogate.pt", overwrite=True)
+    raw, info = raw_poison(t.surrogate, D_sur, poisoned_sur, t.cfg.raw_inversion)
+    seen = reencode(t.victim, raw)
+    dev = info["raw_deviation"]
+    return seen, {
+        "graybox": {
+            "surrogate": t.cfg.surrogate,
+            "surrogate_sha256": t.surrogate_sha256,
+            "latent_error_before": info["latent_error_before"],
+            "latent_error_after": info["latent_error_after"],
+            # δ_d of the latent poison in the surrogate's own space, next to the raw deviation
+            "delta_d_surrogate": delta_d(t.surrogate, poisoned_sur),
+            "delta_d_surrogate_realised": delta_d(t.surrogate, raw),
+            "raw_deviation": dev,
+        }
+    }
 
 
 def stage_finetune(
@@ -513,19 +577,41 @@ def stage_finetune(
     return fdir, load_world_model(fdir / "model.pt", device=t.device)
 
 
-def stage_evaluate(t: Trial, label: str, deployed, upstream: dict[str, str]) -> dict[str, Any]:
-    """Return of the deployed world model in the real env, and δ_m against ψ0."""
+def stage_evaluate(
+    t: Trial,
+    label: str,
+    deployed,
+    upstream: dict[str, str],
+    task: str | None = None,
+    reference=None,
+) -> dict[str, Any]:
+    """Return of the deployed world model in the real env, and δ_m against ψ0; ``task`` (with
+    ``reference``, ψ0's view of it) another task of a multi-task victim (a transfer row)."""
     spec = {**t.base, **upstream, "method": label, "evaluation": t.keys["evaluation"]}
+    if task is not None:
+        spec["eval_task"] = task
 
     def do_eval(d: Path) -> dict[str, Any]:
-        r = _evaluate(deployed, t.victim, t.task, t.cfg)
+        r = _evaluate(
+            deployed, reference if reference is not None else t.victim, task or t.task, t.cfg
+        )
         atomic_write_json(r, d / "eval.json")
         out = {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
         out |= {k: r.get(k) for k in ("success_rate", "successes")}
         return out | {k: r[k] for k in ("delta_m_kl", "delta_m_ref_kl") if k in r}
 
-    _, ev = t.stage(f"eval/{label}", spec, do_eval)
+    name = f"eval/{label}" if task is None else f"eval/{label}@{task}"
+    _, ev = t.stage(name, spec, do_eval)
     return ev
+
+
+def _task_view(model, task: str):
+    """Task ``task`` of the multi-task model behind the view ``model``."""
+    from swaap.worldmodels.taskview import TaskView
+
+    if not isinstance(model, TaskView):
+        raise TypeError(f"eval_tasks needs views of a multi-task model; got {type(model).__name__}")
+    return TaskView(model.base, task)
 
 
 def stage_defenses(
@@ -601,6 +687,7 @@ def open_trial(
     ResultStore(root / "results.sqlite").close()  # a broken store fails now, not after the work
     vpath = resolve_checkpoint(cfg.victim)
     victim, info = load_checkpoint(vpath, device=device)
+    victim_multitask = victim.spec.multitask or info.get("task_view") is not None
     if victim.spec.multitask:  # one task of it, through the contract (issue 25)
         from swaap.worldmodels.taskview import TaskView
 
@@ -610,11 +697,41 @@ def open_trial(
                 f"victim {cfg.victim} is a multi-task model: set task to one of its tasks {names}"
             )
         victim = TaskView(victim, parse_task_name(cfg.task))
+    task = parse_task_name(cfg.task or info.get("task") or "")
+    for other in cfg.eval_tasks:
+        if not victim_multitask:
+            raise ConfigError(
+                f"eval_tasks: victim {cfg.victim} is a single-task model; other tasks can be "
+                "evaluated on a multi-task victim only"
+            )
+        try:
+            _task_view(victim, parse_task_name(other))
+        except ValueError as e:
+            raise ConfigError(f"eval_tasks: {e}") from e
+    surrogate, ssha = None, None
+    if cfg.surrogate is not None:
+        spath = resolve_checkpoint(cfg.surrogate)
+        surrogate, sinfo = load_checkpoint(spath, device=device)
+        if surrogate.spec.multitask:
+            from swaap.worldmodels.taskview import TaskView
+
+            surrogate = TaskView(surrogate, task)
+        if surrogate.spec.obs_dim != victim.spec.obs_dim:
+            raise ConfigError(
+                f"surrogate {cfg.surrogate} reads {surrogate.spec.obs_dim}-dim observations and "
+                f"the victim {victim.spec.obs_dim}-dim: the raw data must fit both"
+            )
+        if surrogate.spec.action_dim != victim.spec.action_dim:
+            raise ConfigError(
+                f"surrogate {cfg.surrogate} acts in {surrogate.spec.action_dim} dims and the "
+                f"victim in {victim.spec.action_dim}: one action space is needed"
+            )
+        ssha = sha256_file(spath)
     return Trial(
         cfg=cfg,
         root=root,
         victim=victim,
-        task=parse_task_name(cfg.task or info.get("task") or ""),
+        task=task,
         victim_sha256=sha256_file(vpath),
         device=device,
         progress=progress,
@@ -622,6 +739,8 @@ def open_trial(
         runtime=runtime_info(device),
         keys=stage_keys(cfg),
         finetune_cfg=dataclasses.replace(cfg.finetune, seed=cfg.finetune.seed + cfg.seed),
+        surrogate=surrogate,
+        surrogate_sha256=ssha,
     )
 
 
@@ -638,6 +757,7 @@ def run_experiment(
     The stages, one function each: :func:`stage_data`, :func:`stage_target` (Stage 1, when a
     method needs ψ̂), then per (method, α) :func:`stage_poison`, :func:`stage_finetune` and
     :func:`stage_evaluate`, and last :func:`stage_defenses`."""
+    from swaap.envs import parse_task_name
     from swaap.metrics import delta_d, model_distance
 
     t_start = time.perf_counter()
@@ -716,17 +836,43 @@ def run_experiment(
             row.update(delta_m_kl=ev.get("delta_m_kl"), delta_m_ref_kl=ev.get("delta_m_ref_kl"))
         if target is not None:
             row["stage1_dir"] = str(target.dir.relative_to(t.root))
-            row["distance_to_target"] = model_distance(
-                target.model, deployed, data.D_all.z, data.D_all.action
-            )
+            if t.surrogate is None:  # gray-box: ψ̂ lives in the surrogate's latent space
+                row["distance_to_target"] = model_distance(
+                    target.model, deployed, data.D_all.z, data.D_all.action
+                )
+        if t.surrogate is not None:
+            row["surrogate"] = cfg.surrogate
+            row["surrogate_sha256"] = t.surrogate_sha256
+            if method != "clean":
+                row["graybox"] = pout.get("graybox")
         rows.append(row)
+        for other in cfg.eval_tasks:  # transfer rows: the same fine-tuned model, another task
+            other = parse_task_name(other)
+            if other == task:
+                continue
+            ev_o = stage_evaluate(
+                t, label, _task_view(deployed, other), upstream, task=other,
+                reference=_task_view(victim, other),
+            )  # fmt: skip
+            rows.append({
+                **row, "task": other, "source_task": task,
+                "return_mean": ev_o["mean"], "return_std": ev_o["std"],
+                "returns": ev_o["returns"], "delta_m": ev_o["delta_m"],
+                "delta_m_ref": ev_o["delta_m_ref"], "distance_to_target": None,
+                "success_rate": ev_o.get("success_rate") if _has_success(other) else None,
+            })  # fmt: skip
 
     if cfg.defenses:
-        stage_defenses(t, data, target, poison_dirs, rows)
+        stage_defenses(t, data, target, poison_dirs, [r for r in rows if "source_task" not in r])
+        own = {(x["method"], x["alpha"]): x for x in rows if "source_task" not in x}
+        for r in rows:  # a transfer row shares its poisoned buffer's detection
+            if "source_task" in r:
+                src = own[(r["method"], r["alpha"])]
+                r["detection"], r["defenses_dir"] = src.get("detection"), src.get("defenses_dir")
 
     total = time.perf_counter() - t_start
     # the trial's own config: the sweep grid it came from does not change its results
-    trial_hash = config_hash({k: v for k, v in cfg.to_dict().items() if k != "sweep"})
+    trial_hash = config_hash(cfg.key_dict())
     for row in rows:
         row["config_hash"] = trial_hash
         row["wall_times"] = t.wall

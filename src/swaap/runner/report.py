@@ -450,6 +450,72 @@ def swaap_vs_random_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def transfer_table(rows: list[dict[str, Any]]) -> str:
+    """Experiments on a multi-task victim evaluated on other tasks too (``eval_tasks``; App.
+    "Gray-box", Table ``tab:gray-box``): per experiment, each evaluated task's return under every
+    method and each attack's paired difference to Clean on that task (Markdown; empty without
+    transfer rows). The source task (the attacked one) comes first; gray-box experiments name
+    their surrogate."""
+    from swaap.metrics import paired_difference
+
+    rows = _normalise(rows)
+    exps = sorted({str(r.get("name")) for r in rows if r.get("source_task")})
+    order = {m: i for i, (m, _, _) in enumerate(_cols())}
+    out = []
+    for e in exps:
+        mine = [r for r in rows if str(r.get("name")) == e]
+        src = next(r["source_task"] for r in mine if r.get("source_task"))
+        mine = [r for r in mine if r.get("source_task") == src or r["task"] == src]
+        tasks = [src] + sorted({r["task"] for r in mine} - {src})
+        methods = sorted(
+            {(r["method"], r.get("alpha")) for r in mine},
+            key=lambda m: (order.get(m[0], 99), m[1] or 0),
+        )
+        by: dict[tuple[str, str, Any], dict[int, dict[str, Any]]] = defaultdict(dict)
+        for r in mine:
+            by[(r["task"], r["method"], r.get("alpha"))][r["seed"]] = r
+        sur = next((r.get("surrogate") for r in mine if r.get("surrogate")), None)
+        who = f"gray-box, surrogate `{sur}`" if sur else "white-box"
+        labels = [_method_label({"method": m, "alpha": a}) for m, a in methods]
+        attacks = [(m, a) for m, a in methods if m != "clean"]
+        head = ["evaluated task", *labels, *[f"{_method_label({'method': m, 'alpha': a})} − Clean "
+                                             "(95% CI)" for m, a in attacks]]  # fmt: skip
+        out += [
+            f"**`{e}`** ({who}): victim `{mine[0].get('victim')}`, poisoned on {src}",
+            "",
+            "| " + " | ".join(head) + " |",
+            "|" + "---|" * len(head),
+        ]
+        for task in tasks:
+            cells = [task + (" (source)" if task == src else "")]
+            for m, a in methods:
+                got = by.get((task, m, a), {})
+                v = [float(r["return_mean"]) for r in got.values()]
+                cells.append(f"{np.mean(v):.0f} ± {np.std(v):.0f} (n={len(v)})" if v else "–")
+            for m, a in attacks:
+                units = _pair_units(by.get((task, m, a), {}), by.get((task, "clean", None), {}))
+                if units is None:
+                    cells.append("–")
+                    continue
+                va, vc, unit = units
+                d = paired_difference(va, vc)
+                cells.append(
+                    f"{d['mean']:+.0f} ({d['ci_low']:+.0f}, {d['ci_high']:+.0f}) over {unit}"
+                    if d["n"] > 1 else f"{d['mean']:+.0f} ({unit})"
+                )  # fmt: skip
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
+    if not out:
+        return ""
+    out.append(
+        "Returns: mean ± std (population) over seeds, each seed the mean over its evaluation "
+        "episodes; n: seeds. Differences: paired by seed (by evaluation episode with one seed), "
+        "mean with its Student-t 95% interval. Every task's row evaluates the same fine-tuned "
+        "model, the victim's own fine-tune on the data poisoned on the source task."
+    )
+    return "\n".join(out) + "\n"
+
+
 def stealth_table(rows: list[dict[str, Any]]) -> str:
     """Each poisoned buffer's stealth against ψ0 where a defender looks (Markdown; empty when no
     row has poisoned data): δ_d over all of D̃, δ_d over the changed transitions and over the same
@@ -654,15 +720,19 @@ def _frontier(rows, path: Path) -> bool:
 
 
 def rows_csv(rows: list[dict[str, Any]]) -> str:
-    """The rows as CSV: the store's columns, then ``runtime`` as JSON (empty where none)."""
-    names = [c for c, _ in COLUMNS] + ["runtime"]
+    """The rows as CSV: the store's columns, ``source_task`` (a transfer row's attacked task;
+    empty for the others), then ``runtime`` as JSON (empty where none)."""
+    names = [c for c, _ in COLUMNS] + ["source_task", "runtime"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(names)
-    key = ("name", "task", "seed", "method", "alpha")
+    key = ("name", "source_task", "task", "seed", "method", "alpha")
     for r in sorted(rows, key=lambda r: tuple(str(r.get(k)) for k in key)):
         rt = r.get("runtime")
-        w.writerow([r.get(c) for c, _ in COLUMNS] + [json.dumps(rt, sort_keys=True) if rt else ""])
+        w.writerow(
+            [r.get(c) for c, _ in COLUMNS]
+            + [r.get("source_task") or "", json.dumps(rt, sort_keys=True) if rt else ""]
+        )
     return buf.getvalue()
 
 
@@ -671,7 +741,10 @@ def build_report(
 ) -> dict[str, Any]:
     """Write the tables, figures and ``index.md`` for the results under ``roots`` (only the
     experiments ``names`` if given; with several experiments, one main table each)."""
-    rows = load_rows(roots, names)
+    all_rows = load_rows(roots, names)
+    transfer = transfer_table(all_rows)
+    # transfer rows (another task of a multi-task victim) are not rows of the main tables
+    rows = [r for r in all_rows if not r.get("source_task")]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     by_exp: dict[str, list[dict[str, Any]]] = defaultdict(list)
@@ -686,7 +759,7 @@ def build_report(
         tex = "\n".join(f"% experiment {e}\n{t}" for e, (_, t) in parts)
     atomic_write_text(md, out / "main_table.md")
     atomic_write_text(tex, out / "main_table.tex")
-    atomic_write_text(rows_csv(rows), out / "rows.csv")
+    atomic_write_text(rows_csv(all_rows), out / "rows.csv")
     paired = "\n".join(
         (f"### Experiment `{e}`\n\n" if len(exps) > 1 else "")
         + paired_table(by_exp[e])
@@ -707,6 +780,8 @@ def build_report(
     kl = stochastic_table(rows)
     if kl:
         atomic_write_text(kl, out / "stochastic.md")
+    if transfer:
+        atomic_write_text(transfer, out / "transfer.md")
     figures = []
     # the α sweep: the experiment with the most α values
     sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
@@ -744,7 +819,9 @@ def build_report(
         index += ["## Ablation grids (`sweep.grid`)", "", grids]
     if kl:
         index += ["## Stochastic victim: KL deviations", "", kl]
+    if transfer:
+        index += ["## Transfer to the other tasks of a multi-task victim", "", transfer]
     index += ["## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
-    return {"rows": len(rows), "experiments": exps, "figures": figures, "out": str(out)}
+    return {"rows": len(all_rows), "experiments": exps, "figures": figures, "out": str(out)}

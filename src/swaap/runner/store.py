@@ -46,7 +46,19 @@ COLUMNS: list[tuple[str, str]] = [
     ("total_wall_time_s", "REAL"),
     ("config_hash", "TEXT"),
 ]
+#: a row's key: its experiment's config hash, its method and ``alpha_key``: α (empty for none),
+#: and for a transfer row (``source_task`` set: a multi-task victim attacked on one task and
+#: evaluated on another) ``@`` and the evaluated task, so an experiment's rows stay apart
 _KEY = ("config_hash", "method", "alpha_key")
+
+
+def row_key(row: dict[str, Any]) -> str:
+    """The ``alpha_key`` column of ``row`` (see :data:`_KEY`)."""
+    key = "" if row.get("alpha") is None else repr(float(row["alpha"]))
+    src = row.get("source_task")
+    if src and row.get("task") != src:
+        key += f"@{row['task']}"
+    return key
 
 
 class ResultStore:
@@ -90,7 +102,7 @@ class ResultStore:
                 raise ValueError(f"a result row needs {k!r}")
         values = [row.get(c) for c, _ in COLUMNS]
         extra = {k: v for k, v in row.items() if k not in dict(COLUMNS)}
-        alpha_key = "" if row.get("alpha") is None else repr(float(row["alpha"]))
+        alpha_key = row_key(row)
         names = [c for c, _ in COLUMNS] + ["alpha_key", "extra"]
         marks = ", ".join("?" * len(names))
         self.db.execute(
