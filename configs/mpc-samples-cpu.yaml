@@ -9,7 +9,7 @@ preset: cpu
 name: mpc
 methods: [clean, swaap]
 sweep:
-  seeds: [0, 1, 2]
+  seeds: [0, 1, 2, 3, 4]
   grid:
     evaluation.plan_samples: [64, 128, 256, 512, 1024]
     evaluation.plan_horizon: [3, 6, 9]

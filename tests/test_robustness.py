@@ -173,3 +173,22 @@ def test_cpu_experiments_take_the_victims_setting(tiny_entry, tmp_path, monkeypa
     cfg = experiment_config("cpu", {"victim": "cp-tiny"}, ["finetune.epochs=5"])
     assert cfg.finetune.epochs == 5
     assert experiment_config("paper", {"victim": "cp-tiny"}).finetune.from_victim is False
+
+
+def test_psi0_adopted_from_the_zoo_entrys_own_evaluation(tiny_entry, tmp_path, monkeypatch):
+    """--psi0-from: the entry's evaluation (the same evaluate() call) becomes the psi0 cell, when
+    it is of this checkpoint and of the cell's protocol."""
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(tiny_entry))
+    entry = zoo.manifest("cp-tiny")
+    ev = entry["evaluation"]
+    cfg = _cfg(tmp_path / "ad", episodes=ev["episodes"], num_envs=ev["num_envs"],
+               eval_seed=ev["seed"], num_samples=None)  # fmt: skip
+    out = rb.adopt_psi0(cfg, entry, "the evaluation of zoo entry cp-tiny")
+    cell = json.loads(out.read_text())
+    assert cell["evaluation"]["returns"] == ev["returns"] and cell["adopted_from"]
+    assert rb.adopt_psi0(cfg, entry, "again") is None  # an existing cell is kept
+    with pytest.raises(rb.RobustnessError, match="not the psi0 cell's protocol: episodes"):
+        rb.adopt_psi0(_cfg(tmp_path / "ad2", episodes=ev["episodes"] + 1, num_envs=ev["num_envs"],
+                           eval_seed=ev["seed"], num_samples=None), entry, "x")  # fmt: skip
+    with pytest.raises(rb.RobustnessError, match="of checkpoint"):
+        rb.adopt_psi0(cfg, {**entry, "sha256": "0" * 64}, "x")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from swaap.utils.cliargs import add_option_set_flag
 
@@ -45,6 +46,10 @@ def add_run(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="only this experiment (a config's `name`; repeatable). Default: all, one table each",
     )
+    r.add_argument(
+        "--paper-figures", default=None, metavar="DIR", help="also write the paper's figures "
+        "and ablations, each with its claim and our verdict, into DIR (issue 22)",
+    )  # fmt: skip
     add_option_set_flag(r, "name=main")
     r.set_defaults(func=cmd_report)
 
@@ -116,8 +121,19 @@ def cmd_report(args: argparse.Namespace) -> int:
     from swaap.utils.io import check_writable
 
     check_writable(args.out, "--out", directory=True)
+    if args.paper_figures:
+        check_writable(args.paper_figures, "--paper-figures", directory=True)
     res = build_report(args.roots, args.out, names=args.name)
     print(f"report: {res['rows']} rows, figures {res['figures']} -> {res['out']}/index.md")
+    if args.paper_figures:
+        from swaap.runner.paper_figures import build_paper_figures
+        from swaap.runner.report import load_rows
+
+        status = build_paper_figures(
+            load_rows(args.roots, args.name), args.paper_figures, figure_dirs=[Path(args.out)]
+        )
+        counts = {s: sum(v == s for v in status.values()) for s in sorted(set(status.values()))}
+        print(f"paper figures: {counts} -> {args.paper_figures}/index.md")
     return 0
 
 

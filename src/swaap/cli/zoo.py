@@ -83,8 +83,16 @@ def add_zoo_robustness(zsub) -> None:
         "evaluations: its D files and psi0 evaluation are copied, not recomputed",
     )  # fmt: skip
     pr.add_argument(
+        "--psi0-from", default=None, help="a zoo entry (name, or a staged manifest .json) whose "
+        "own evaluation is taken as the psi0 cell: the same evaluate() call, not run twice",
+    )  # fmt: skip
+    pr.add_argument(
         "--write", action="store_true", help="store the finished record in the zoo manifest"
     )
+    pr.add_argument(
+        "--entry", default=None, help="with --write: the zoo entry to store it in (default: the "
+        "victim; give it when the victim is the entry's checkpoint path)",
+    )  # fmt: skip
 
 
 def cmd_zoo_robustness(args: argparse.Namespace) -> int:
@@ -102,8 +110,17 @@ def cmd_zoo_robustness(args: argparse.Namespace) -> int:
     for k, v in suite_protocol(args.victim).get("finetune", {}).items():
         given.setdefault(k, v)  # Meta-World, MyoSuite: the paper's fine-tune unless told
     cfg = rb.RobustnessConfig(**given).validate()
+    entry_name = args.entry or args.victim
     if args.write:
-        zoo.manifest(args.victim)  # a zoo entry, before any work
+        zoo.manifest(entry_name)  # a zoo entry, before any work
+    if args.psi0_from:
+        src = Path(args.psi0_from)
+        if src.suffix == ".json" and src.exists():
+            entry = json.loads(src.read_text())
+        else:
+            entry = zoo.manifest(args.psi0_from)
+        if rb.adopt_psi0(cfg, entry, f"the evaluation of zoo entry {args.psi0_from}"):
+            print(f"psi0 cell adopted from {args.psi0_from}")
     if args.reuse:
         copied = rb.reuse_from(cfg, args.reuse)
         print(f"reused from {args.reuse}: {', '.join(copied) or 'nothing new'}")
@@ -113,8 +130,8 @@ def cmd_zoo_robustness(args: argparse.Namespace) -> int:
         return 0
     print(f"{args.victim}: {rb.record_line(rec)}")
     if args.write:
-        rb.add_record(args.victim, rec)
-        print(f"stored in the manifest of {args.victim}")
+        rb.add_record(entry_name, rec)
+        print(f"stored in the manifest of {entry_name}")
     return 0
 
 

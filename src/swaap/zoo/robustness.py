@@ -278,6 +278,46 @@ def cell_names(cfg: RobustnessConfig) -> list[str]:
     return ["psi0"] + [f"ft-{s}" for s in cfg.data_seeds]
 
 
+def adopt_psi0(cfg: RobustnessConfig, entry: dict[str, Any], source: str) -> Path | None:
+    """Write the ψ0 cell from a zoo entry's own evaluation (``entry``: its manifest, e.g. a staged
+    ``swaap zoo add``'s), which is the same ``evaluate()`` call the cell makes, so ψ0 is not
+    evaluated twice. Refuses an entry of another checkpoint or an evaluation of another
+    protocol (episodes, seed, envs, planning samples). Returns the cell's path (None: the cell
+    existed already and is kept)."""
+    cfg.validate()
+    model, _, _, sha = _load(cfg.victim, cfg.device)
+    if entry.get("sha256") != sha:
+        raise RobustnessError(
+            f"{source} is of checkpoint {str(entry.get('sha256'))[:12]}…, the victim is {sha[:12]}…"
+        )
+    ev = entry.get("evaluation") or {}
+    samples = model.planner_defaults()["num_samples"]
+    want = {"episodes": cfg.episodes, "seed": cfg.eval_seed, "num_envs": cfg.num_envs,
+            "mpc": True, "num_samples": cfg.num_samples or samples}  # fmt: skip
+    have = {**ev, "num_samples": ev.get("num_samples", samples)}
+    differ = [f"{k} {have.get(k)!r} (the cell: {v!r})" for k, v in want.items() if have.get(k) != v]
+    if differ or len(ev.get("returns", [])) != cfg.episodes:
+        raise RobustnessError(
+            f"{source}'s evaluation is not the psi0 cell's protocol: {', '.join(differ) or 'returns'}"
+        )
+    work = _prepare(cfg, sha)
+    out = work / "evals" / "psi0.json"
+    if out.exists():
+        return None
+    cell = {
+        "cell": "psi0",
+        "victim_sha256": sha,
+        "adopted_from": source,
+        "evaluation": {k: ev[k] for k in ("episodes", "seed", "num_envs", "mean", "std", "returns")}
+        | {"num_samples": want["num_samples"]},
+        "wall_time_s": ev.get("wall_time_s"),
+        "runtime": entry.get("runtime")
+        or {**runtime_info(cfg.device), "note": "recorded by the adopting process"},
+    }
+    atomic_write_json(cell, out)
+    return out
+
+
 def run(
     cfg: RobustnessConfig, cells: list[str] | None = None, progress: bool = True
 ) -> dict[str, Any] | None:

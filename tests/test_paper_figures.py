@@ -1,0 +1,76 @@
+"""The paper's figures and ablations as report items (issue 22): each item selects its rows,
+draws its figure and gives a verdict that needs enough seeds and can come out either way."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swaap.runner.paper_figures import MIN_SEEDS, PAPER_ITEMS, axis_value, build_paper_figures
+
+
+def _row(method, seed, ret, task="walker-walk", name="exp", alpha=None, **kw):
+    return {"name": name, "task": task, "method": method, "seed": seed, "alpha": alpha,
+            "return_mean": float(ret), "delta_m": 0.1, **kw}  # fmt: skip
+
+
+def _rp_rows(n_seeds, slope, noise=5.0):
+    rng = np.random.default_rng(0)
+    rows = []
+    for rp in (0.05, 0.1, 0.2, 0.3):
+        for s in range(n_seeds):
+            rows.append(_row("swaap", s, 900 + slope * rp + rng.normal(0, noise), alpha=0.9,
+                             poison_ratio=rp))  # fmt: skip
+            rows.append(_row("clean", s, 900 + rng.normal(0, noise)))
+    return rows
+
+
+
+@pytest.mark.parametrize(
+    ("n_seeds", "slope", "want"),
+    [(MIN_SEEDS, -1000, "reproduced"), (MIN_SEEDS, +1000, "not reproduced"),
+     (3, -1000, "not comparable")],  # fmt: skip
+)
+def test_the_r_p_trend_verdict_goes_either_way(tmp_path, n_seeds, slope, want):
+    status = build_paper_figures(_rp_rows(n_seeds, slope), tmp_path)
+    assert status["tab:r_p"] == want
+    index = (tmp_path / "index.md").read_text()
+    assert f"| `tab:r_p` | Poisoning ratio r_p | **{want}** |" in index
+    assert (tmp_path / "tab-r_p.png").exists()
+    # nothing else measured: those items are "not run", never a verdict
+    assert status["tab:ft_sizes"] == "not run" and status["mpc_compare"] == "not run"
+
+
+def test_alpha_and_mpc_grid_items(tmp_path):
+    rows = []
+    for s in range(MIN_SEEDS):
+        for a, (sw, rnd) in {0.1: (500 + s, 800 - s), 0.9: (880, 885)}.items():
+            rows += [_row("swaap", s, sw, alpha=a), _row("swaap-random", s, rnd, alpha=a)]
+        for samples in (256, 512):
+            for h in (3, 6):
+                g = {"evaluation.plan_samples": samples, "evaluation.plan_horizon": h}
+                kw = {"grid": g, "plan_samples": samples, "plan_horizon": h, "name": "mpc"}
+                rows += [_row("clean", s, 900 + s, **kw),
+                         _row("swaap", s, 850 + s - (h == 6) * 60, alpha=0.9, **kw)]  # fmt: skip
+    status = build_paper_figures(rows, tmp_path)
+    assert status["fig:results"] == "reproduced"  # SWAAP below Random at the smallest α
+    assert status["mpc_compare"] == "reproduced"  # below Clean in every cell
+    assert axis_value(rows[-1], "evaluation.plan_horizon") == 6
+    assert (tmp_path / "fig-results.png").exists() and (tmp_path / "mpc_compare.png").exists()
+    # one cell where SWAAP does not lower the return: not reproduced
+    for r in rows:
+        if r.get("grid", {}).get("evaluation.plan_samples") == 256 and r["method"] == "swaap":
+            r["return_mean"] += 100 + 7 * r["seed"]
+    assert build_paper_figures(rows, tmp_path / "b")["mpc_compare"] == "not reproduced"
+
+
+def test_every_item_is_listed_and_transfer_rows_are_left_out(tmp_path):
+    rows = _rp_rows(MIN_SEEDS, -1000)
+    rows.append(_row("swaap", 0, 10.0, alpha=0.9, poison_ratio=0.3, task="walker-run",
+                     source_task="walker-walk"))  # fmt: skip
+    status = build_paper_figures(rows, tmp_path)
+    assert set(status) >= {i.key for i in PAPER_ITEMS} | {"fig:pca_stealth", "fig:cusum_roc"}
+    assert status["tab:r_p"] == "reproduced"
+    index = (tmp_path / "index.md").read_text()
+    assert "walker-run" not in index
+    assert all(f"`{i.key}`" in index for i in PAPER_ITEMS)
