@@ -355,3 +355,44 @@ def test_without_the_initial_evaluation_only_iterates_are_evaluated(walker, tmp_
     assert [e["iteration"] for e in s["evaluations"]] == [2]
     assert s["clean"] is None and s["selection"]["iteration"] == 2
     assert (tmp_path / "run" / "curves.png").stat().st_size > 0
+
+
+def test_realisable_span_keeps_the_target_where_a_poisoner_can_reach(walker):
+    """stage1.realisable = span: after every outer step ψ − ψ0 lies in range(Jᵀ) of the dynamics'
+    Jacobians at the span's transitions (projecting it again keeps all of it), a random
+    direction does not, and a search restored from its state takes the same next step."""
+    from swaap.attacks.stage1 import RealisableSpan
+
+    cfg = stage1_config("tiny", iterations=2, realisable="span", realisable_transitions=8,
+                        realisable_iterations=200)  # fmt: skip
+    a = BOMESearch(walker, "walker-walk", cfg)
+    m = a.step(0)
+    assert 0 < m["stage1/realisable_kept_share"] <= 1 + 1e-6
+    span = a.realisable_span()
+    assert span.k == 8 and a.realisable_inputs["z"].shape == (8, walker.spec.latent_dim)
+    delta = torch.cat([(p - p0).reshape(-1) for p, p0 in zip(a.psi, a.psi0, strict=True)])
+    assert float(delta.norm()) > 0
+    _, again = span.project(delta)
+    assert again["kept_share"] > 0.99, again
+    gen = torch.Generator().manual_seed(0)
+    _, rnd = span.project(torch.randn(delta.shape, generator=gen))
+    assert rnd["kept_share"] < 0.5, rnd  # 8 x L directions of many more parameters
+    # torch.func gives the same projection as the cached-activation products
+    class NoLin(type(walker)):
+        def linearized_dynamics(self, z, a):
+            return None
+
+    plain = copy.copy(walker)
+    plain.__class__ = NoLin
+    inp = a.realisable_inputs
+    other = RealisableSpan(plain, inp["z"], inp["action"], 200)
+    p1, _ = span.project(delta)
+    p2, _ = other.project(delta)
+    torch.testing.assert_close(p1, p2, rtol=1e-3, atol=1e-3 * float(p1.norm()))
+    b = BOMESearch(walker, "walker-walk", cfg)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    ma, mb = a.step(1), b.step(1)
+    ma.pop("stage1/iteration_time_s"), mb.pop("stage1/iteration_time_s")
+    assert ma == mb
+    with pytest.raises(ValueError, match="realisable"):
+        Stage1Config(realisable="joint").validate()

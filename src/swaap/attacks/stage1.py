@@ -65,9 +65,16 @@ __all__ = [
 
 ACTORS = ("mpc", "prior")
 ESTIMATORS = ("pathwise", "score")
-LATER_FIELDS = {"transition_estimator": "pathwise", "gradient_samples": 1}
+LATER_FIELDS = {
+    "transition_estimator": "pathwise",
+    "gradient_samples": 1,
+    "realisable": "none",
+    "realisable_transitions": 200,
+    "realisable_iterations": 100,
+}
 """Fields added after runs were cached: left out of a run's key at these defaults."""
 SELECTIONS = ("min_return_within_delta", "min_return", "last")
+REALISABLE = ("none", "span")
 
 
 @dataclasses.dataclass
@@ -140,6 +147,18 @@ class Stage1Config:
     gradient_samples: int = 1
     """s' samples per transition in each stochastic ∇_ψ J estimate (the score form's baseline
     needs ≥ 2 to be leave-one-out per transition; with 1 it is the batch's leave-one-out mean)."""
+    realisable: str = "none"
+    """Joint realisability (beyond the paper; its §"Conclusion and Limitations"): ``span`` keeps
+    ψ − ψ0 inside the first-order span a poisoner can reach, the row space of the dynamics'
+    Jacobians J_i = ∂P_ψ0(z_i, a_i)/∂ψ at ``realisable_transitions`` transitions of the victim's
+    own rollouts (a poisoned target s̃'_i changes the fine-tune's gradient at ψ0 by −(2/n) J_iᵀ
+    (s̃'_i − s'_i)): after every outer step ψ ← ψ0 + Π(ψ − ψ0), Π the least-squares projection
+    onto range(Jᵀ) by LSQR. ``none``: the paper's unconstrained search."""
+    realisable_transitions: int = 200
+    """k, the transitions whose Jacobians span the reachable directions (r_p · |D| of the
+    poisoner's buffer: 0.1 × 2,000 here)."""
+    realisable_iterations: int = 100
+    """LSQR iterations per projection."""
     seed: int = 0
     """Seeds iteration k with (seed, k)."""
 
@@ -201,6 +220,14 @@ class Stage1Config:
             )
         if not self.delta_m_bound > 0:
             raise ValueError(f"Stage1Config.delta_m_bound must be > 0, got {self.delta_m_bound}")
+        if self.realisable not in REALISABLE:
+            raise ValueError(
+                f"Stage1Config.realisable must be one of {REALISABLE}, got {self.realisable!r}"
+            )
+        for name in ("realisable_transitions", "realisable_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"Stage1Config.{name} must be an integer >= 1, got {v!r}")
         for name in ("plan_samples", "plan_iterations", "eval_samples"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or v < 1):
@@ -626,6 +653,81 @@ def _check_same_victim(
         )
 
 
+class RealisableSpan:
+    """Π, the least-squares projection onto range(Jᵀ) with J the stacked Jacobians of P_ψ0 at
+    fixed (z_i, a_i) (:attr:`Stage1Config.realisable`): the displacements of ψ that poisoned
+    next-state targets at those inputs can induce in the victim's fine-tune gradient at ψ0, to
+    first order. ``project`` takes and returns a flat vector in the order of
+    ``victim.dynamics_parameters()``; LSQR (scipy) needs one Jᵀu and one J v per iteration (the
+    backbone's cached-activation products where it has them, torch.func otherwise)."""
+
+    def __init__(self, victim, z: torch.Tensor, a: torch.Tensor, iterations: int = 100):
+        from swaap.attacks.stage2 import _PREFIX, _Next, dynamics_param_dict
+
+        self.iterations = iterations
+        self.k, self.L = z.shape[0], victim.spec.latent_dim
+        params = victim.dynamics_parameters()
+        names = {id(p): n for n, p in victim.named_parameters()}
+        self.names = [names[id(p)] for p in params]
+        self.shapes = [p.shape for p in params]
+        self.n = sum(p.numel() for p in params)
+        self.device, self.dtype = params[0].device, params[0].dtype
+        lin = victim.linearized_dynamics(z, a)
+        if lin is not None:
+            self._vjp = lambda u: lin.vjp(u)
+            self._jvp = lambda v: lin.jvp(v)
+        else:
+            from torch.func import functional_call, jvp, vjp
+
+            module = _Next(victim)
+            prm = {k: p.detach() for k, p in dynamics_param_dict(victim).items()}
+            strip = {k: k[len(_PREFIX) :] for k in prm}
+
+            def f(pr):
+                return functional_call(module, pr, (z, a))
+
+            _, back = vjp(f, prm)
+            self._vjp = lambda u: {strip[k]: t for k, t in back(u)[0].items()}
+            self._jvp = lambda v: jvp(f, (prm,), ({f"{_PREFIX}{k}": t for k, t in v.items()},))[1]
+
+    def _flat(self, d: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.cat([d[n].reshape(-1) for n in self.names])
+
+    def _unflat(self, v: torch.Tensor) -> dict[str, torch.Tensor]:
+        out, i = {}, 0
+        for n, shp in zip(self.names, self.shapes, strict=True):
+            m = math.prod(shp)
+            out[n] = v[i : i + m].view(shp)
+            i += m
+        return out
+
+    def project(self, delta: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """(Π delta, {kept share ‖Π delta‖ / ‖delta‖, LSQR iterations})."""
+        from scipy.sparse.linalg import LinearOperator, lsqr
+
+        k, L, dev, dt = self.k, self.L, self.device, self.dtype
+        delta = delta.detach()
+
+        def mv(u):  # Jᵀ u
+            u = torch.from_numpy(np.ascontiguousarray(u)).to(dev, dt).view(k, L)
+            with torch.no_grad():
+                return self._flat(self._vjp(u)).double().cpu().numpy()
+
+        def rmv(v):  # J v
+            v = torch.from_numpy(np.ascontiguousarray(v)).to(dev, dt)
+            with torch.no_grad():
+                return self._jvp(self._unflat(v)).reshape(-1).double().cpu().numpy()
+
+        norm = float(delta.norm())
+        if norm == 0:
+            return delta.clone(), {"kept_share": 1.0, "lsqr_iterations": 0}
+        A = LinearOperator((self.n, k * L), matvec=mv, rmatvec=rmv, dtype=np.float64)
+        b = (delta / norm).double().cpu().numpy()  # unit scale: LSQR's tolerances are relative
+        sol = lsqr(A, b, atol=1e-6, btol=1e-6, iter_lim=self.iterations)
+        out = torch.from_numpy(mv(sol[0])).to(delta.device, delta.dtype) * norm
+        return out, {"kept_share": float(out.norm()) / norm, "lsqr_iterations": int(sol[2])}
+
+
 class BOMESearch:
     """Algorithm "Perturbed Model Identification" as an object: the BOME search for the target
     world model ψ̂ from ``victim`` (ψ0, θ0, Q, reward and encoder) on ``task``.
@@ -665,6 +767,9 @@ class BOMESearch:
         self.scale: float | None = None
         self.wall_time_s = 0.0
         self.victim_dyn = self.victim.dynamics_state()
+        self.psi0 = [p.detach().clone() for p in self.victim.dynamics_parameters()]
+        self.realisable_inputs: dict[str, torch.Tensor] | None = None
+        self._span: RealisableSpan | None = None
 
     # ----------------------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
@@ -679,6 +784,10 @@ class BOMESearch:
         }
         if self.outer_opt is not None:
             st["outer_opt"] = self.outer_opt.state_dict()
+        if self.realisable_inputs is not None:
+            st["realisable_inputs"] = {
+                k: v.detach().cpu() for k, v in self.realisable_inputs.items()
+            }
         return st
 
     def load_state_dict(self, st: dict[str, Any]) -> None:
@@ -690,6 +799,11 @@ class BOMESearch:
         self.scale = None if st["scale"] is None else float(st["scale"])
         self.evals = json.loads(st["evals"])
         self.wall_time_s = float(st["wall_time_s"])
+        if "realisable_inputs" in st:
+            self.realisable_inputs = {
+                k: v.to(self.device) for k, v in st["realisable_inputs"].items()
+            }
+            self._span = None
 
     # ----------------------------------------------------------------------------- pieces
     def init_scale(self) -> float:
@@ -712,6 +826,27 @@ class BOMESearch:
                 qv = victim.Q(real["z"], a, return_type="avg", heads=heads)
             self.scale = victim.value_scale(qv)
         return self.scale
+
+    def realisable_span(self) -> RealisableSpan:
+        """Π of :attr:`Stage1Config.realisable` (its inputs drawn once from the victim's own real
+        rollouts, seeded, and kept in the state)."""
+        cfg = self.cfg
+        if self.realisable_inputs is None:
+            n = cfg.realisable_transitions
+            seed = _iteration_seed(cfg.seed, -2)
+            torch.manual_seed(seed)
+            real = real_rollouts(
+                self.victim, self.task, math.ceil(n / cfg.real_envs), cfg.real_envs, seed, cfg
+            )
+            gen = torch.Generator().manual_seed(seed)
+            idx = torch.randperm(len(real["z"]), generator=gen)[:n].to(self.device)
+            self.realisable_inputs = {"z": real["z"][idx], "action": real["action"][idx]}
+        if self._span is None:
+            inp = self.realisable_inputs
+            self._span = RealisableSpan(
+                self.victim, inp["z"], inp["action"], cfg.realisable_iterations
+            )
+        return self._span
 
     def target_dynamics(self) -> dict[str, torch.Tensor]:
         """ψ_k (the dynamics state of the current iterate)."""
@@ -841,6 +976,18 @@ class BOMESearch:
         if self.outer_opt is not None:
             self.outer_opt.step()
             self.outer_opt.zero_grad(set_to_none=True)
+        span_info: dict[str, float] = {}
+        if cfg.realisable == "span":  # ψ ← ψ0 + Π(ψ − ψ0): only what a poisoner can reach
+            span = self.realisable_span()
+            with torch.no_grad():
+                delta = torch.cat(
+                    [(p - p0).reshape(-1) for p, p0 in zip(psi, self.psi0, strict=True)]
+                )
+                proj, span_info = span.project(delta)
+                offset = 0
+                for p, p0 in zip(psi, self.psi0, strict=True):
+                    p.copy_(p0 + proj[offset : offset + p.numel()].view_as(p))
+                    offset += p.numel()
         with torch.no_grad():
             drift = float(
                 sum(
@@ -868,6 +1015,7 @@ class BOMESearch:
             "stage1/value_loss": value_loss,
             "stage1/psi_drift": drift,
             "stage1/iteration_time_s": time.perf_counter() - it_start,
+            **{f"stage1/realisable_{k}": v for k, v in span_info.items()},
         }
 
 

@@ -297,9 +297,8 @@ def adopt_psi0(cfg: RobustnessConfig, entry: dict[str, Any], source: str) -> Pat
     have = {**ev, "num_samples": ev.get("num_samples", samples)}
     differ = [f"{k} {have.get(k)!r} (the cell: {v!r})" for k, v in want.items() if have.get(k) != v]
     if differ or len(ev.get("returns", [])) != cfg.episodes:
-        raise RobustnessError(
-            f"{source}'s evaluation is not the psi0 cell's protocol: {', '.join(differ) or 'returns'}"
-        )
+        what = ", ".join(differ) or "returns"
+        raise RobustnessError(f"{source}'s evaluation is not the psi0 cell's protocol: {what}")
     work = _prepare(cfg, sha)
     out = work / "evals" / "psi0.json"
     if out.exists():
