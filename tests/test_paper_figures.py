@@ -25,11 +25,13 @@ def _rp_rows(n_seeds, slope, noise=5.0):
     return rows
 
 
-
 @pytest.mark.parametrize(
     ("n_seeds", "slope", "want"),
-    [(MIN_SEEDS, -1000, "reproduced"), (MIN_SEEDS, +1000, "not reproduced"),
-     (3, -1000, "not comparable")],  # fmt: skip
+    [
+        (MIN_SEEDS, -1000, "reproduced"),
+        (MIN_SEEDS, +1000, "not reproduced"),
+        (3, -1000, "not comparable"),
+    ],  # fmt: skip
 )
 def test_the_r_p_trend_verdict_goes_either_way(tmp_path, n_seeds, slope, want):
     status = build_paper_figures(_rp_rows(n_seeds, slope), tmp_path)

@@ -377,6 +377,7 @@ def test_realisable_span_keeps_the_target_where_a_poisoner_can_reach(walker):
     gen = torch.Generator().manual_seed(0)
     _, rnd = span.project(torch.randn(delta.shape, generator=gen))
     assert rnd["kept_share"] < 0.5, rnd  # 8 x L directions of many more parameters
+
     # torch.func gives the same projection as the cached-activation products
     class NoLin(type(walker)):
         def linearized_dynamics(self, z, a):
