@@ -76,3 +76,24 @@ def test_every_item_is_listed_and_transfer_rows_are_left_out(tmp_path):
     index = (tmp_path / "index.md").read_text()
     assert "walker-run" not in index
     assert all(f"`{i.key}`" in index for i in PAPER_ITEMS)
+
+
+def test_saved_rows_csv_reads_back_as_report_rows(tmp_path):
+    """A report's rows.csv is a root of `swaap report` too: the store's columns come back typed,
+    with the per-episode returns and the transfer rows' source task."""
+    from swaap.runner.report import load_rows, rows_csv
+
+    rows = [_row("clean", 0, 900, config_hash="h", returns=[899.0, 901.0], eval_episodes=2),
+            _row("swaap", 0, 700, alpha=0.9, config_hash="h", returns=[690.0, 710.0]),
+            _row("swaap", 0, 650, alpha=0.9, config_hash="h", task="walker-run",
+                 source_task="walker-walk")]  # fmt: skip
+    (tmp_path / "rows.csv").write_text(rows_csv(rows))
+    back = load_rows([tmp_path / "rows.csv"])
+    assert len(back) == 3
+    c = next(r for r in back if r["method"] == "clean")
+    assert c["return_mean"] == 900.0 and c["returns"] == [899.0, 901.0] and c["seed"] == 0
+    assert c["eval_episodes"] == 2 and c["alpha"] is None and c["source_task"] is None
+    t = next(r for r in back if r["task"] == "walker-run")
+    assert t["source_task"] == "walker-walk" and t["alpha"] == 0.9
+    with pytest.raises(FileNotFoundError):
+        load_rows([tmp_path / "missing.csv"])

@@ -38,7 +38,7 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_run)
 
     r = sub.add_parser("report", help="tables and figures from saved results")
-    r.add_argument("roots", nargs="+", help="run roots (with results.sqlite)")
+    r.add_argument("roots", nargs="+", help="run roots (results.sqlite) or rows.csv files")
     r.add_argument("--out", required=True, help="report folder")
     r.add_argument(
         "--name",

@@ -212,7 +212,27 @@ def _save(fig, path: Path) -> None:
     tmp.replace(path)
 
 
-def _line_figure(path_field: str, ylabel: str = "episode return", key: str = "return_mean"):
+def _panels(plt, n: int, width: float = 5.0):
+    """A figure with ``n`` panels, at most 3 per row; returns (fig, flat list of n axes)."""
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(max(width * cols, 6), 3.8 * rows), squeeze=False)
+    flat = [ax for row in axes for ax in row]
+    for ax in flat[n:]:
+        ax.set_visible(False)
+    return fig, flat[:n]
+
+
+def _draw_frontier(rows, out: Path, title: str) -> bool:
+    """The report's frontier figure (one point per seed: return drop vs δ_m / δ_m,ref)."""
+    from swaap.runner.report import _frontier
+
+    return _frontier(rows, out)
+
+
+def _line_figure(
+    path_field: str, ylabel: str = "episode return", key: str = "return_mean", auc: bool = False
+):
     """Return (mean ± 1 std over seeds) over ``path_field``, one line per method (and α), one
     panel per task."""
 
@@ -221,10 +241,9 @@ def _line_figure(path_field: str, ylabel: str = "episode return", key: str = "re
             return False
         plt = _pyplot()
         tasks = sorted({r["task"] for r in rows})
-        fig, axes = plt.subplots(1, len(tasks), figsize=(max(5 * len(tasks), 6), 3.8),
-                                 squeeze=False)  # fmt: skip
+        fig, axes = _panels(plt, len(tasks))
         for j, task in enumerate(tasks):
-            ax = axes[0][j]
+            ax = axes[j]
             mine = [r for r in rows if r["task"] == task and r.get(key) is not None]
             ref = [float(r[key]) for r in mine if axis_value(r, path_field) is None]
             if ref:  # rows without the field (Clean of an r_p sweep): a reference line
@@ -255,6 +274,9 @@ def _line_figure(path_field: str, ylabel: str = "episode return", key: str = "re
             n = f"{min(n_seeds)}–{max(n_seeds)}" if n_seeds and min(n_seeds) != max(n_seeds) else (
                 str(n_seeds[0]) if n_seeds else "0")  # fmt: skip
             ax.set(xlabel=path_field, ylabel=ylabel, title=f"{task} ({n} seeds per point)")
+            if auc:  # a detector's ROC-AUC: the whole range, chance marked
+                ax.set_ylim(0, 1)
+                ax.axhline(0.5, color="gray", ls=":", lw=1, label="chance (0.5)")
             ax.legend(fontsize=7)
         fig.suptitle(f"{title}\npoints: mean over seeds (each the mean over its episodes); "
                      "error bars: ±1 std over seeds", fontsize=9)  # fmt: skip
@@ -275,10 +297,9 @@ def _bar_figure(key: str, ylabel: str):
             return False
         plt = _pyplot()
         tasks = sorted({r["task"] for r in rows})
-        fig, axes = plt.subplots(1, len(tasks), figsize=(max(5 * len(tasks), 6), 3.8),
-                                 squeeze=False)  # fmt: skip
+        fig, axes = _panels(plt, len(tasks))
         for j, task in enumerate(tasks):
-            ax = axes[0][j]
+            ax = axes[j]
             g = _seed_groups([r for r in rows if r["task"] == task],
                              lambda r: (r["method"], r.get("alpha")))  # fmt: skip
             labels = sorted(g, key=str)
@@ -341,7 +362,9 @@ def _judge_cusum(rows) -> Verdict:
             abs(np.mean([r["cusum_auc_psi0"] for r in mine if r["alpha"] == top]) - 0.5) <= 0.1
         )
     if nmin < MIN_SEEDS:
-        return Verdict("not comparable", f"{nmin} seeds per α (< {MIN_SEEDS})", ev)
+        return Verdict(
+            "not comparable", f"{nmin} seed{'s' * (nmin != 1)} per α (< {MIN_SEEDS})", ev
+        )
     if all(ok):
         return Verdict("reproduced", "at the largest α the mean AUC is within 0.5 ± 0.1", ev)
     return Verdict("not reproduced", "at the largest α the mean AUC is outside 0.5 ± 0.1", ev)
@@ -527,7 +550,7 @@ PAPER_ITEMS: list[PaperItem] = [
         "any run with methods dmp and swaap (the main configs)",
         lambda rows: [r for r in rows if r["method"] in ("clean", "dmp", "swaap")],
         _judge_frontier,
-        _bar_figure("return_mean", "episode return"),
+        _draw_frontier,
     ),  # fmt: skip
     PaperItem(
         "fig:trim",
@@ -549,7 +572,7 @@ PAPER_ITEMS: list[PaperItem] = [
             r for r in rows if r["method"] == "swaap" and r.get("cusum_auc_psi0") is not None
         ],  # fmt: skip
         _judge_cusum,
-        _line_figure("alpha", "CUSUM ROC-AUC", "cusum_auc_psi0"),
+        _line_figure("alpha", "CUSUM ROC-AUC", "cusum_auc_psi0", auc=True),
     ),  # fmt: skip
     PaperItem(
         "app:stage_bottleneck",
@@ -651,7 +674,13 @@ def build_paper_figures(
     verdict status}."""
     import shutil
 
-    rows = [r for r in rows if not r.get("source_task")]
+    # one unit per (task, experiment): rows of different experiments on one task are not seeds
+    # of one point (a grid's cells, NAME[field=value], are one experiment)
+    rows = [
+        {**r, "task": f"{r['task']} · {str(r.get('name')).split('[')[0]}"}
+        for r in rows
+        if not r.get("source_task")
+    ]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     lines = ["# The paper's figures and ablations, reproduced", "",

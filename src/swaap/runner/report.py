@@ -100,14 +100,44 @@ def _normalise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     ]
 
 
+def _rows_from_csv(path: Path) -> list[dict[str, Any]]:
+    """The rows of a ``rows.csv`` (:func:`rows_csv`): the store's columns with their SQL types
+    ('' is NULL), ``source_task`` and ``runtime``; what only the store keeps (per-episode
+    returns, grid cells, detection details) is absent."""
+    if not path.exists():
+        raise FileNotFoundError(f"no rows file at {path}")
+    types = dict(COLUMNS)
+    out = []
+    with open(path, newline="") as f:
+        for rec in csv.DictReader(f):
+            row: dict[str, Any] = {"_root": str(path.parent)}
+            for k, v in rec.items():
+                if v == "" or v is None:
+                    row[k] = None
+                elif k in ("runtime", "returns"):
+                    row[k] = json.loads(v)
+                elif types.get(k) == "INTEGER":
+                    row[k] = int(float(v))
+                elif types.get(k) == "REAL":
+                    row[k] = float(v)
+                else:
+                    row[k] = v
+            out.append(row)
+    return out
+
+
 def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[dict[str, Any]]:
-    """Every row of the results stores ``ROOT/results.sqlite`` (or the given .sqlite files),
+    """Every row of the results stores ``ROOT/results.sqlite`` (or the given .sqlite files, or
+    a saved report's rows.csv),
     only those of the experiments ``names`` if given. Two rows for the same cell (experiment
     name, task, seed, method, α, r_p) from different configs are an error: the table would
     average them as if they were seeds."""
     rows: list[dict[str, Any]] = []
     for r in roots:
         p = Path(r)
+        if p.suffix == ".csv":  # a saved report's rows.csv (the store's columns only)
+            rows += _rows_from_csv(p)
+            continue
         db = p if p.suffix == ".sqlite" else p / "results.sqlite"
         if not db.exists():
             raise FileNotFoundError(f"no results store at {db} (run `swaap run` first)")
@@ -341,8 +371,11 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
         per_episode = len(seeds) == 1
 
         def units(method_rows: dict[int, dict[str, Any]], seeds=seeds) -> list[float]:
-            if len(seeds) == 1:
-                return [float(x) for x in method_rows[seeds[0]]["returns"]]
+            if len(seeds) == 1:  # rows read from a rows.csv of an older swaap have no returns
+                rets = method_rows[seeds[0]].get("returns") or [
+                    method_rows[seeds[0]]["return_mean"]
+                ]
+                return [float(x) for x in rets]
             return [float(method_rows[s]["return_mean"]) for s in seeds]
 
         unit = (f"{len(units(base))} evaluation episodes of seed {seeds[0]}" if per_episode
@@ -721,8 +754,9 @@ def _frontier(rows, path: Path) -> bool:
 
 def rows_csv(rows: list[dict[str, Any]]) -> str:
     """The rows as CSV: the store's columns, ``source_task`` (a transfer row's attacked task;
-    empty for the others), then ``runtime`` as JSON (empty where none)."""
-    names = [c for c, _ in COLUMNS] + ["source_task", "runtime"]
+    empty for the others), then ``returns`` (the per-episode returns) and ``runtime`` as JSON
+    (empty where none)."""
+    names = [c for c, _ in COLUMNS] + ["source_task", "returns", "runtime"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(names)
@@ -731,7 +765,11 @@ def rows_csv(rows: list[dict[str, Any]]) -> str:
         rt = r.get("runtime")
         w.writerow(
             [r.get(c) for c, _ in COLUMNS]
-            + [r.get("source_task") or "", json.dumps(rt, sort_keys=True) if rt else ""]
+            + [
+                r.get("source_task") or "",
+                json.dumps(r["returns"]) if r.get("returns") else "",
+                json.dumps(rt, sort_keys=True) if rt else "",
+            ]
         )
     return buf.getvalue()
 
