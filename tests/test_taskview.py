@@ -147,12 +147,16 @@ def test_transfer_rows_evaluate_each_fine_tune_on_the_other_tasks(mt, tmp_path):
     gb = load_config("configs/tiny.yaml", overrides=[
         *base, "name=gb", "methods=[clean,swaap]", f"surrogate={tmp_path / 'sur.pt'}",
         "raw_inversion.steps=20",
+        "defenses=true",
     ])  # fmt: skip
     rows = run_experiment(gb, tmp_path / "gb", **quiet)
     sw = next(r for r in rows if r["method"] == "swaap" and r["task"] == "walker-stand")
     g = sw["graybox"]
     assert g["latent_error_after"] < g["latent_error_before"] and g["raw_deviation"]["changed"] > 0
     assert sw.get("distance_to_target") is None and sw["budget_used"] > 0
+    other_sw = next(r for r in rows if r["method"] == "swaap" and r["task"] == "walker-walk")
+    assert sw["detection"]["residual_auc"] is not None  # the arena ran on the victim's view
+    assert other_sw["detection"] == sw["detection"]  # a transfer row shares its buffer's
     res = build_report([tmp_path / "wb", tmp_path / "gb"], tmp_path / "rep")
     md = (tmp_path / "rep" / "transfer.md").read_text()
     assert "walker-stand (source)" in md and "gray-box, surrogate" in md and "white-box" in md

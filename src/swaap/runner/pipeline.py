@@ -642,7 +642,10 @@ def stage_defenses(
         rep = run_arena(
             t.victim, data.D, data.D_all,
             {k: TransitionDataset.load(v / "poisoned.pt") for k, v in buffers.items()},
-            d, cfg.arena, target=None if target is None else target.model, task=t.task,
+            d, cfg.arena,
+            # gray-box: ψ̂ is the surrogate's, in its latent space: no distance to it here
+            target=None if target is None or t.surrogate is not None else target.model,
+            task=t.task,
             progress=t.progress, finetune_cfg=t.finetune_cfg,
         )  # fmt: skip
         return {"report": "report.json", "figures": rep.get("figures", [])}
