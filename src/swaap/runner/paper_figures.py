@@ -198,18 +198,15 @@ def _grid_rows(path: str, methods: tuple[str, ...]) -> Callable[[list[dict]], li
 
 # ------------------------------------------------------------------------------ figures
 def _pyplot():
-    import matplotlib
+    from swaap.runner.report import _pyplot as pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot()
 
 
 def _save(fig, path: Path) -> None:
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    tmp.replace(path)
+    from swaap.runner.report import _save as save
+
+    save(fig, path)
 
 
 def _panels(plt, n: int, width: float = 5.0):
