@@ -370,7 +370,8 @@ def test_realisable_span_keeps_the_target_where_a_poisoner_can_reach(walker):
     assert 0 < m["stage1/realisable_kept_share"] <= 1 + 1e-6
     span = a.realisable_span()
     assert span.k == 8 and a.realisable_inputs["z"].shape == (8, walker.spec.latent_dim)
-    delta = torch.cat([(p - p0).reshape(-1) for p, p0 in zip(a.psi, a.psi0, strict=True)])
+    with torch.no_grad():
+        delta = torch.cat([(p - p0).reshape(-1) for p, p0 in zip(a.psi, a.psi0, strict=True)])
     assert float(delta.norm()) > 0
     _, again = span.project(delta)
     assert again["kept_share"] > 0.99, again
