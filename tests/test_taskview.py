@@ -160,6 +160,8 @@ def test_transfer_rows_evaluate_each_fine_tune_on_the_other_tasks(mt, tmp_path):
     res = build_report([tmp_path / "wb", tmp_path / "gb"], tmp_path / "rep")
     md = (tmp_path / "rep" / "transfer.md").read_text()
     assert "walker-stand (source)" in md and "gray-box, surrogate" in md and "white-box" in md
+    raw = next(x for x in md.splitlines() if x.startswith("| SWAAP (α = 0.9) | ") and "→" in x)
+    assert f"{g['raw_deviation']['relative_l2']:.3g}" in raw  # the raw handover's row
     main = (tmp_path / "rep" / "main_table.md").read_text()
     assert not any(x.startswith("| walker-walk") for x in main.splitlines()) and res["rows"] == 8
     # bad input: before any work

@@ -483,6 +483,18 @@ def swaap_vs_random_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _gb_mean(rows: list[dict[str, Any]], *path: str) -> str:
+    """The mean over ``rows`` of the value at the key path (``–`` where none has it)."""
+    vals = []
+    for r in rows:
+        v: Any = r
+        for k in path:
+            v = v.get(k) if isinstance(v, dict) else None
+        if v is not None:
+            vals.append(float(v))
+    return f"{np.mean(vals):.3g}" if vals else "–"
+
+
 def transfer_table(rows: list[dict[str, Any]]) -> str:
     """Experiments on a multi-task victim evaluated on other tasks too (``eval_tasks``; App.
     "Gray-box", Table ``tab:gray-box``): per experiment, each evaluated task's return under every
@@ -538,6 +550,30 @@ def transfer_table(rows: list[dict[str, Any]]) -> str:
                 )  # fmt: skip
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
+        gb = [r for r in mine if r["task"] == src and r.get("graybox")]
+        if gb:  # the raw handover next to the latent stealth (issue 25, item 2)
+            out += [
+                "Raw handover (source-task rows): mean over seeds",
+                "",
+                "| method | raw ‖Δs'‖ / ‖s'‖ | raw mean \\|Δ\\| (clean std units) | latent error "
+                "before → after inversion | δ_d in the surrogate | δ_d in the victim |",
+                "|---|---|---|---|---|---|",
+            ]
+            for m, a in attacks:
+                rs = [r for r in gb if (r["method"], r.get("alpha")) == (m, a)]
+                if not rs:
+                    continue
+                cells = [_method_label({"method": m, "alpha": a})]
+                cells.append(_gb_mean(rs, "graybox", "raw_deviation", "relative_l2"))
+                cells.append(_gb_mean(rs, "graybox", "raw_deviation", "mean_std_units"))
+                cells.append(
+                    f"{_gb_mean(rs, 'graybox', 'latent_error_before')} → "
+                    f"{_gb_mean(rs, 'graybox', 'latent_error_after')}"
+                )
+                cells.append(_gb_mean(rs, "graybox", "delta_d_surrogate_realised"))
+                cells.append(_gb_mean(rs, "delta_d"))
+                out.append("| " + " | ".join(cells) + " |")
+            out.append("")
     if not out:
         return ""
     out.append(
