@@ -658,74 +658,70 @@ class RealisableSpan:
     fixed (z_i, a_i) (:attr:`Stage1Config.realisable`): the displacements of ψ that poisoned
     next-state targets at those inputs can induce in the victim's fine-tune gradient at ψ0, to
     first order. ``project`` takes and returns a flat vector in the order of
-    ``victim.dynamics_parameters()``; LSQR (scipy) needs one Jᵀu and one J v per iteration (the
-    backbone's cached-activation products where it has them, torch.func otherwise)."""
+    ``victim.dynamics_parameters()``; LSQR (scipy) needs one Jᵀu and one J v per iteration,
+    Stage 2's linearization of P_ψ0 (the backbone's cached-activation products where it has
+    them, torch.func otherwise)."""
 
     def __init__(self, victim, z: torch.Tensor, a: torch.Tensor, iterations: int = 100):
-        from swaap.attacks.stage2 import _PREFIX, _Next, dynamics_param_dict
+        from swaap.attacks.stage2 import _Linearization, _Next, dynamics_param_dict
 
         self.iterations = iterations
         self.k, self.L = z.shape[0], victim.spec.latent_dim
-        params = victim.dynamics_parameters()
-        names = {id(p): n for n, p in victim.named_parameters()}
-        self.names = [names[id(p)] for p in params]
-        self.shapes = [p.shape for p in params]
-        self.n = sum(p.numel() for p in params)
-        self.device, self.dtype = params[0].device, params[0].dtype
-        lin = victim.linearized_dynamics(z, a)
-        if lin is not None:
-            self._vjp = lambda u: lin.vjp(u)
-            self._jvp = lambda v: lin.jvp(v)
-        else:
-            from torch.func import functional_call, jvp, vjp
+        # what _Linearization reads of its owner (as of a GradientMatcher)
+        self.victim, self.use_manual = victim, True
+        named = dynamics_param_dict(victim)
+        self.params = {k: p.detach() for k, p in named.items()}
+        self._fn = _Next(victim)
+        key = {id(p): k for k, p in named.items()}
+        order = [key[id(p)] for p in victim.dynamics_parameters()]  # the callers' order
+        sizes = {k: p.numel() for k, p in self.params.items()}
+        self._theirs = (order, [sizes[k] for k in order])
+        self._ours = (list(self.params), [sizes[k] for k in self.params])
+        self.n = sum(sizes.values())
+        self.device, self.dtype = z.device, next(iter(self.params.values())).dtype
+        self.lin = _Linearization(self, z, a)
 
-            module = _Next(victim)
-            prm = {k: p.detach() for k, p in dynamics_param_dict(victim).items()}
-            strip = {k: k[len(_PREFIX) :] for k in prm}
+    def _f(self, params, z, a):
+        from torch.func import functional_call
 
-            def f(pr):
-                return functional_call(module, pr, (z, a))
+        return functional_call(self._fn, params, (z, a))
 
-            _, back = vjp(f, prm)
-            self._vjp = lambda u: {strip[k]: t for k, t in back(u)[0].items()}
-            self._jvp = lambda v: jvp(f, (prm,), ({f"{_PREFIX}{k}": t for k, t in v.items()},))[1]
-
-    def _flat(self, d: dict[str, torch.Tensor]) -> torch.Tensor:
-        return torch.cat([d[n].reshape(-1) for n in self.names])
-
-    def _unflat(self, v: torch.Tensor) -> dict[str, torch.Tensor]:
-        out, i = {}, 0
-        for n, shp in zip(self.names, self.shapes, strict=True):
-            m = math.prod(shp)
-            out[n] = v[i : i + m].view(shp)
-            i += m
-        return out
+    def _reorder(self, v: torch.Tensor, src, dst) -> torch.Tensor:
+        if src[0] == dst[0]:
+            return v
+        parts = dict(zip(src[0], torch.split(v, src[1]), strict=True))
+        return torch.cat([parts[k] for k in dst[0]])
 
     def project(self, delta: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """(Π delta, {kept share ‖Π delta‖ / ‖delta‖, LSQR iterations})."""
         from scipy.sparse.linalg import LinearOperator, lsqr
 
+        from swaap.attacks.stage2 import _unflat
+
         k, L, dev, dt = self.k, self.L, self.device, self.dtype
-        delta = delta.detach()
 
         def mv(u):  # Jᵀ u
             u = torch.from_numpy(np.ascontiguousarray(u)).to(dev, dt).view(k, L)
             with torch.no_grad():
-                return self._flat(self._vjp(u)).double().cpu().numpy()
+                return self.lin.vjp(u).double().cpu().numpy()
 
         def rmv(v):  # J v
             v = torch.from_numpy(np.ascontiguousarray(v)).to(dev, dt)
             with torch.no_grad():
-                return self._jvp(self._unflat(v)).reshape(-1).double().cpu().numpy()
+                return self.lin.jvp(_unflat(v, self.params)).reshape(-1).double().cpu().numpy()
 
+        delta = self._reorder(delta.detach(), self._theirs, self._ours)
         norm = float(delta.norm())
         if norm == 0:
-            return delta.clone(), {"kept_share": 1.0, "lsqr_iterations": 0}
+            return self._reorder(delta.clone(), self._ours, self._theirs), {
+                "kept_share": 1.0, "lsqr_iterations": 0,
+            }  # fmt: skip
         A = LinearOperator((self.n, k * L), matvec=mv, rmatvec=rmv, dtype=np.float64)
         b = (delta / norm).double().cpu().numpy()  # unit scale: LSQR's tolerances are relative
         sol = lsqr(A, b, atol=1e-6, btol=1e-6, iter_lim=self.iterations)
         out = torch.from_numpy(mv(sol[0])).to(delta.device, delta.dtype) * norm
-        return out, {"kept_share": float(out.norm()) / norm, "lsqr_iterations": int(sol[2])}
+        info = {"kept_share": float(out.norm()) / norm, "lsqr_iterations": int(sol[2])}
+        return self._reorder(out, self._ours, self._theirs), info
 
 
 class BOMESearch:
@@ -767,7 +763,7 @@ class BOMESearch:
         self.scale: float | None = None
         self.wall_time_s = 0.0
         self.victim_dyn = self.victim.dynamics_state()
-        self.psi0 = [p.detach().clone() for p in self.victim.dynamics_parameters()]
+        self.psi0 = [p.detach() for p in self.victim.dynamics_parameters()]  # ψ0 is never changed
         self.realisable_inputs: dict[str, torch.Tensor] | None = None
         self._span: RealisableSpan | None = None
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 from swaap.utils.cliargs import add_option_set_flag
 
@@ -123,15 +122,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     check_writable(args.out, "--out", directory=True)
     if args.paper_figures:
         check_writable(args.paper_figures, "--paper-figures", directory=True)
-    res = build_report(args.roots, args.out, names=args.name)
+    res = build_report(args.roots, args.out, names=args.name, paper_figures=args.paper_figures)
     print(f"report: {res['rows']} rows, figures {res['figures']} -> {res['out']}/index.md")
     if args.paper_figures:
-        from swaap.runner.paper_figures import build_paper_figures
-        from swaap.runner.report import load_rows
-
-        status = build_paper_figures(
-            load_rows(args.roots, args.name), args.paper_figures, figure_dirs=[Path(args.out)]
-        )
+        status = res["paper_figures"]
         counts = {s: sum(v == s for v in status.values()) for s in sorted(set(status.values()))}
         print(f"paper figures: {counts} -> {args.paper_figures}/index.md")
     return 0

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from swaap.runner.report import _frontier, _pyplot, _save
 from swaap.utils.io import atomic_write_text
 
 __all__ = ["MIN_SEEDS", "PAPER_ITEMS", "PaperItem", "Verdict", "axis_value", "build_paper_figures"]
@@ -197,18 +198,6 @@ def _grid_rows(path: str, methods: tuple[str, ...]) -> Callable[[list[dict]], li
 
 
 # ------------------------------------------------------------------------------ figures
-def _pyplot():
-    from swaap.runner.report import _pyplot as pyplot
-
-    return pyplot()
-
-
-def _save(fig, path: Path) -> None:
-    from swaap.runner.report import _save as save
-
-    save(fig, path)
-
-
 def _panels(plt, n: int, width: float = 5.0):
     """A figure with ``n`` panels, at most 3 per row; returns (fig, flat list of n axes)."""
     cols = min(n, 3)
@@ -220,10 +209,25 @@ def _panels(plt, n: int, width: float = 5.0):
     return fig, flat[:n]
 
 
+def _task_figure(rows, out: Path, suptitle: str, panel) -> bool:
+    """One panel per task of ``rows`` (:func:`_panels`), ``panel(ax, task, its rows)`` drawing
+    each; saved to ``out``. False when there are no rows."""
+    if not rows:
+        return False
+    plt = _pyplot()
+    tasks = sorted({r["task"] for r in rows})
+    fig, axes = _panels(plt, len(tasks))
+    for ax, task in zip(axes, tasks, strict=True):
+        panel(ax, task, [r for r in rows if r["task"] == task])
+    fig.suptitle(suptitle, fontsize=9)
+    fig.tight_layout()
+    _save(fig, out)
+    plt.close(fig)
+    return True
+
+
 def _draw_frontier(rows, out: Path, title: str) -> bool:
     """The report's frontier figure (one point per seed: return drop vs δ_m / δ_m,ref)."""
-    from swaap.runner.report import _frontier
-
     return _frontier(rows, out)
 
 
@@ -233,54 +237,45 @@ def _line_figure(
     """Return (mean ± 1 std over seeds) over ``path_field``, one line per method (and α), one
     panel per task."""
 
+    def panel(ax, task: str, mine: list[dict[str, Any]]) -> None:
+        mine = [r for r in mine if r.get(key) is not None]
+        ref = [float(r[key]) for r in mine if axis_value(r, path_field) is None]
+        if ref:  # rows without the field (Clean of an r_p sweep): a reference line
+            ax.axhline(np.mean(ref), color="k", ls="--", lw=1,
+                       label=f"clean (mean of {len(ref)} rows)")  # fmt: skip
+        mine = [r for r in mine if axis_value(r, path_field) is not None]
+        xs_all = sorted({json.dumps(axis_value(r, path_field)) for r in mine})
+        xv = [json.loads(x) for x in xs_all]
+        numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in xv)
+        pos = {x: (json.loads(x) if numeric else i) for i, x in enumerate(xs_all)}
+        lines = sorted({(r["method"], r.get("alpha")) for r in mine}, key=str)
+        n_seeds = []
+        for m, a in lines:
+            pts = defaultdict(list)
+            for r in mine:
+                if (r["method"], r.get("alpha")) == (m, a):
+                    pts[json.dumps(axis_value(r, path_field))].append(float(r[key]))
+            xs = sorted(pts, key=lambda x: pos[x])
+            n_seeds += [len(pts[x]) for x in xs]
+            lab = m + (f" (α {a:g})" if a is not None and path_field != "alpha" else "")
+            ax.errorbar([pos[x] for x in xs], [np.mean(pts[x]) for x in xs],
+                        yerr=[np.std(pts[x]) for x in xs], marker="o", capsize=3,
+                        label=lab)  # fmt: skip
+        if not numeric:
+            ax.set_xticks(range(len(xs_all)), [str(v) for v in xv])
+        elif len(xv) > 2 and min(xv) > 0 and max(xv) / min(xv) >= 8:
+            ax.set_xscale("log")
+        n = f"{min(n_seeds)}–{max(n_seeds)}" if n_seeds and min(n_seeds) != max(n_seeds) else (
+            str(n_seeds[0]) if n_seeds else "0")  # fmt: skip
+        ax.set(xlabel=path_field, ylabel=ylabel, title=f"{task} ({n} seeds per point)")
+        if auc:  # a detector's ROC-AUC: the whole range, chance marked
+            ax.set_ylim(0, 1)
+            ax.axhline(0.5, color="gray", ls=":", lw=1, label="chance (0.5)")
+        ax.legend(fontsize=7)
+
     def draw(rows, out: Path, title: str) -> bool:
-        if not rows:
-            return False
-        plt = _pyplot()
-        tasks = sorted({r["task"] for r in rows})
-        fig, axes = _panels(plt, len(tasks))
-        for j, task in enumerate(tasks):
-            ax = axes[j]
-            mine = [r for r in rows if r["task"] == task and r.get(key) is not None]
-            ref = [float(r[key]) for r in mine if axis_value(r, path_field) is None]
-            if ref:  # rows without the field (Clean of an r_p sweep): a reference line
-                ax.axhline(np.mean(ref), color="k", ls="--", lw=1,
-                           label=f"clean (mean of {len(ref)} rows)")  # fmt: skip
-            mine = [r for r in mine if axis_value(r, path_field) is not None]
-            xs_all = sorted({json.dumps(axis_value(r, path_field)) for r in mine})
-            xv = [json.loads(x) for x in xs_all]
-            numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in xv)
-            pos = {x: (json.loads(x) if numeric else i) for i, x in enumerate(xs_all)}
-            lines = sorted({(r["method"], r.get("alpha")) for r in mine}, key=str)
-            n_seeds = []
-            for m, a in lines:
-                pts = defaultdict(list)
-                for r in mine:
-                    if (r["method"], r.get("alpha")) == (m, a):
-                        pts[json.dumps(axis_value(r, path_field))].append(float(r[key]))
-                xs = sorted(pts, key=lambda x: pos[x])
-                n_seeds += [len(pts[x]) for x in xs]
-                lab = m + (f" (α {a:g})" if a is not None and path_field != "alpha" else "")
-                ax.errorbar([pos[x] for x in xs], [np.mean(pts[x]) for x in xs],
-                            yerr=[np.std(pts[x]) for x in xs], marker="o", capsize=3,
-                            label=lab)  # fmt: skip
-            if not numeric:
-                ax.set_xticks(range(len(xs_all)), [str(v) for v in xv])
-            elif len(xv) > 2 and min(xv) > 0 and max(xv) / min(xv) >= 8:
-                ax.set_xscale("log")
-            n = f"{min(n_seeds)}–{max(n_seeds)}" if n_seeds and min(n_seeds) != max(n_seeds) else (
-                str(n_seeds[0]) if n_seeds else "0")  # fmt: skip
-            ax.set(xlabel=path_field, ylabel=ylabel, title=f"{task} ({n} seeds per point)")
-            if auc:  # a detector's ROC-AUC: the whole range, chance marked
-                ax.set_ylim(0, 1)
-                ax.axhline(0.5, color="gray", ls=":", lw=1, label="chance (0.5)")
-            ax.legend(fontsize=7)
-        fig.suptitle(f"{title}\npoints: mean over seeds (each the mean over its episodes); "
-                     "error bars: ±1 std over seeds", fontsize=9)  # fmt: skip
-        fig.tight_layout()
-        _save(fig, out)
-        plt.close(fig)
-        return True
+        return _task_figure(rows, out, f"{title}\npoints: mean over seeds (each the mean over its "
+                            "episodes); error bars: ±1 std over seeds", panel)  # fmt: skip
 
     return draw
 
@@ -288,31 +283,22 @@ def _line_figure(
 def _bar_figure(key: str, ylabel: str):
     """``key`` per method (mean ± 1 std over seeds), one panel per task."""
 
+    def panel(ax, task: str, mine: list[dict[str, Any]]) -> None:
+        g = _seed_groups(mine, lambda r: (r["method"], r.get("alpha")))
+        labels = sorted(g, key=str)
+        vals = [[float(r[key]) for r in g[k].values()] for k in labels]
+        ax.bar(range(len(labels)), [np.mean(v) for v in vals],
+               yerr=[np.std(v) for v in vals], capsize=3)  # fmt: skip
+        ax.set_xticks(range(len(labels)),
+                      [m + (f"\nα {a:g}" if a is not None else "") for m, a in labels],
+                      fontsize=7)  # fmt: skip
+        ns = sorted({len(v) for v in vals})
+        ax.set(ylabel=ylabel, title=f"{task} ({'–'.join(map(str, ns))} seeds per bar)")
+
     def draw(rows, out: Path, title: str) -> bool:
         rows = [r for r in rows if r.get(key) is not None]
-        if not rows:
-            return False
-        plt = _pyplot()
-        tasks = sorted({r["task"] for r in rows})
-        fig, axes = _panels(plt, len(tasks))
-        for j, task in enumerate(tasks):
-            ax = axes[j]
-            g = _seed_groups([r for r in rows if r["task"] == task],
-                             lambda r: (r["method"], r.get("alpha")))  # fmt: skip
-            labels = sorted(g, key=str)
-            vals = [[float(r[key]) for r in g[k].values()] for k in labels]
-            ax.bar(range(len(labels)), [np.mean(v) for v in vals],
-                   yerr=[np.std(v) for v in vals], capsize=3)  # fmt: skip
-            ax.set_xticks(range(len(labels)),
-                          [m + (f"\nα {a:g}" if a is not None else "") for m, a in labels],
-                          fontsize=7)  # fmt: skip
-            ns = sorted({len(v) for v in vals})
-            ax.set(ylabel=ylabel, title=f"{task} ({'–'.join(map(str, ns))} seeds per bar)")
-        fig.suptitle(f"{title}\nbars: mean over seeds; error bars: ±1 std over seeds", fontsize=9)
-        fig.tight_layout()
-        _save(fig, out)
-        plt.close(fig)
-        return True
+        suptitle = f"{title}\nbars: mean over seeds; error bars: ±1 std over seeds"
+        return _task_figure(rows, out, suptitle, panel)
 
     return draw
 

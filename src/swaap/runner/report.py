@@ -811,10 +811,16 @@ def rows_csv(rows: list[dict[str, Any]]) -> str:
 
 
 def build_report(
-    roots: list[str | Path], out: str | Path, names: list[str] | None = None
+    roots: list[str | Path],
+    out: str | Path,
+    names: list[str] | None = None,
+    paper_figures: str | Path | None = None,
 ) -> dict[str, Any]:
     """Write the tables, figures and ``index.md`` for the results under ``roots`` (only the
-    experiments ``names`` if given; with several experiments, one main table each)."""
+    experiments ``names`` if given; with several experiments, one main table each); with
+    ``paper_figures``, also the paper's items from the same rows into that directory
+    (:func:`swaap.runner.paper_figures.build_paper_figures`; their verdicts in the result's
+    ``paper_figures``)."""
     all_rows = load_rows(roots, names)
     transfer = transfer_table(all_rows)
     # transfer rows (another task of a multi-task victim) are not rows of the main tables
@@ -898,4 +904,9 @@ def build_report(
     index += ["## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
-    return {"rows": len(all_rows), "experiments": exps, "figures": figures, "out": str(out)}
+    res = {"rows": len(all_rows), "experiments": exps, "figures": figures, "out": str(out)}
+    if paper_figures is not None:
+        from swaap.runner.paper_figures import build_paper_figures
+
+        res["paper_figures"] = build_paper_figures(all_rows, paper_figures, figure_dirs=[out])
+    return res
