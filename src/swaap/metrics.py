@@ -6,6 +6,9 @@ All deviations are in latent space z = enc(s), with P the deployed (or reference
 * reference   δ_d,ref = 1/|D|  Σ ‖P_ψ0(s, a) − s'‖ / ‖P_ψ0(s, a)‖   over the clean data
 * model-level δ_m     = 1/T    Σ ‖s' − P_ψ(s, a)‖ / ‖s'‖             over rollout transitions
 * reference   δ_m,ref = the same with P_ψ0.
+
+Where a latent carries a part P_ψ does not predict (DINO-WM's goal frame), every norm is taken
+over the predicted part only (:meth:`~swaap.worldmodels.base.WorldModel.state_slice`).
 """
 
 from __future__ import annotations
@@ -14,6 +17,12 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+
+
+def _part(model, x: torch.Tensor) -> torch.Tensor:
+    """The predicted part of latents ``x`` (all of z for most backbones)."""
+    sl = model.state_slice() if hasattr(model, "state_slice") else slice(None)
+    return x[..., sl]
 
 
 @torch.no_grad()
@@ -31,23 +40,25 @@ def predict_next(model, z: torch.Tensor, action: torch.Tensor, chunk: int = 8192
 @torch.no_grad()
 def residuals(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) -> torch.Tensor:
     """e_ψ(s, a, s') = ‖s' − P_ψ(s, a)‖₂ per transition (N,)."""
-    return (next_z.float().cpu() - predict_next(model, z, action)).norm(dim=-1)
+    diff = next_z.float().cpu() - predict_next(model, z, action)
+    return _part(model, diff).norm(dim=-1)
 
 
 @torch.no_grad()
 def delta_d(reference_model, data) -> float:
     """δ_d on ``data`` (δ_d,ref when ``data`` is the clean D): the mean of
     ‖P_ψ0(s, a) − s̃'‖ / ‖P_ψ0(s, a)‖ with ψ0 = ``reference_model``."""
-    pred = predict_next(reference_model, data.z, data.action)
-    return float(((pred - data.next_z).norm(dim=-1) / pred.norm(dim=-1)).mean())
+    pred = _part(reference_model, predict_next(reference_model, data.z, data.action))
+    target = _part(reference_model, data.next_z.float().cpu())
+    return float(((pred - target).norm(dim=-1) / pred.norm(dim=-1)).mean())
 
 
 @torch.no_grad()
 def delta_m(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) -> float:
     """δ_m of ``model`` on rollout transitions: the mean of ‖s' − P_ψ(s, a)‖ / ‖s'‖ (δ_m,ref
     when ``model`` is the clean ψ0)."""
-    pred = predict_next(model, z, action)
-    next_z = next_z.float().cpu()
+    pred = _part(model, predict_next(model, z, action))
+    next_z = _part(model, next_z.float().cpu())
     return float(((next_z - pred).norm(dim=-1) / next_z.norm(dim=-1)).mean())
 
 
@@ -55,8 +66,8 @@ def delta_m(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) 
 def model_distance(model_a, model_b, z: torch.Tensor, action: torch.Tensor) -> float:
     """δ_m(P_a, P_b) in the paper's App. "Realization Bottleneck": the mean of
     ‖P_a(s, a) − P_b(s, a)‖ / ‖P_a(s, a)‖ on the given (s, a), with P_a the reference."""
-    pa = predict_next(model_a, z, action)
-    pb = predict_next(model_b, z, action)
+    pa = _part(model_a, predict_next(model_a, z, action))
+    pb = _part(model_a, predict_next(model_b, z, action))
     return float(((pa - pb).norm(dim=-1) / pa.norm(dim=-1)).mean())
 
 

@@ -1,5 +1,5 @@
-"""``swaap pretrain | pretrain-wm | export``: train a victim, continue it on a large clean buffer,
-export a run's last checkpoint.
+"""``swaap pretrain | pretrain-wm | pretrain-dinowm | export``: train a victim, continue it on a
+large clean buffer, train a DINO-WM victim on Push-T, export a run's last checkpoint.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add this module's verbs to ``sub``."""
     add_pretrain(sub)
     add_pretrain_wm(sub)
+    add_pretrain_dinowm(sub)
     add_export(sub)
 
 
@@ -102,6 +103,52 @@ def cmd_pretrain_wm(args: argparse.Namespace) -> int:
         f"{w['buffer_transitions']} transitions ({w['mpc_chunks']}/{w['chunks']} chunks MPC), "
         f"{w['updates']} {w['train']} updates in {w['wall_time_s']:.0f} s; model: "
         f"{summary['model']} (swaap zoo add {args.run_dir} --name ...)"
+    )
+    return 0
+
+
+# ---------------------------------------------------------------------------------- DINO-WM
+def add_pretrain_dinowm(sub: argparse._SubParsersAction) -> None:
+    from swaap.utils.cliargs import add_config_flags
+    from swaap.worldmodels.registry import tool
+
+    p = sub.add_parser(
+        "pretrain-dinowm",
+        help="train a DINO-WM victim on goal-conditioned Push-T (data, encoder, predictor, "
+        "surrogate agent, CEM evaluation)",
+    )
+    config = tool("dinowm", "config")  # light: the trainer loads at run time
+    add_config_flags(
+        p.add_argument_group("the run (DinoWMPretrainConfig)"),
+        config.DinoWMPretrainConfig,
+        skip=("overrides",),
+    )
+    p.add_argument("--resume", action="store_true", help="continue a stopped run")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a DinoWMConfig field, e.g. --set depth=4 (repeatable)",
+    )
+    p.set_defaults(func=cmd_pretrain_dinowm)
+
+
+def cmd_pretrain_dinowm(args: argparse.Namespace) -> int:
+    from swaap.utils.cliargs import config_overrides
+    from swaap.worldmodels.registry import tool
+
+    trainer = tool("dinowm", "pretrain")
+    config = tool("dinowm", "config")
+    cfg = config.DinoWMPretrainConfig(
+        **config_overrides(args, config.DinoWMPretrainConfig),
+        overrides=parse_set(args.set, config.DinoWMConfig),
+    )
+    s = trainer.pretrain(cfg, resume=args.resume)
+    ev, rnd = s["evaluation"], s["random_policy"]
+    print(
+        f"success rate {ev['success_rate']:.2f} over {ev['episodes']} goal-conditioned episodes "
+        f"(random policy {rnd['success_rate']:.2f}); model: {s['checkpoint']}"
     )
     return 0
 

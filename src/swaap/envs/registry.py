@@ -11,10 +11,11 @@ training take any registered suite's tasks.
 Built in: ``dmc:`` (the DeepMind Control Suite), ``mw:`` (Meta-World's 50 tasks, TD-MPC2's
 ``mw-push`` names; ``pip install 'swaap[metaworld]'``), ``myo:`` (MyoSuite's 10 hand tasks,
 ``myo-reach``; ``pip install 'swaap[myosuite]'``), ``ms:`` (ManiSkill3's cube tasks,
-``pick-cube``; ``pip install 'swaap[maniskill]'`` and a Vulkan device), and ``gym:`` (any
-registered Gymnasium id, e.g. ``gym:Pendulum-v1``; needs ``pip install 'swaap[gym]'``, and is
-imported only when a ``gym:`` task is used). Gymnasium ids always carry the prefix: bare names
-are not looked up there.
+``pick-cube``; ``pip install 'swaap[maniskill]'`` and a Vulkan device), ``pusht:``
+(goal-conditioned Push-T from pixels, DINO-WM's semantics; ``pip install 'swaap[pusht]'``), and
+``gym:`` (any registered Gymnasium id, e.g. ``gym:Pendulum-v1``; needs
+``pip install 'swaap[gym]'``, and is imported only when a ``gym:`` task is used). Gymnasium
+ids always carry the prefix: bare names are not looked up there.
 """
 
 from __future__ import annotations
@@ -155,6 +156,7 @@ def _builtin() -> None:
 
     gym_suite, mw_suite = _lazy("gym"), _lazy("metaworld")
     myo_suite, ms_suite = _lazy("myosuite"), _lazy("maniskill")
+    pusht_suite = _lazy("pusht")
 
     register_suite(
         Suite(
@@ -202,6 +204,18 @@ def _builtin() -> None:
             knows=lambda bare: ms_suite().is_task(bare),
             hint="pick-cube, push-cube, stack-cube (ManiSkill3 has no lift-cube; needs "
             "swaap[maniskill] and a Vulkan device)",
+        )
+    )
+
+    register_suite(
+        Suite(
+            prefix="pusht",
+            title="Push-T (goal-conditioned, pixels)",
+            tasks=lambda: ("pusht", "pusht-32", "pusht-224"),
+            make=lambda bare, seed: pusht_suite().PushTEnv(bare, seed=seed),
+            episode_length=lambda bare: pusht_suite().EPISODE_LENGTH,
+            knows=lambda bare: pusht_suite().is_task(bare),
+            hint="pusht (64-px frames) or pusht-N (N-px frames); needs swaap[pusht]",
         )
     )
 

@@ -121,6 +121,11 @@ class WorldModel(nn.Module, abc.ABC):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
+    def state_slice(self) -> slice:
+        """The part of z that P_ψ predicts: all of it unless the latent also carries a constant
+        of the episode (DINO-WM's goal frame), which deviations and losses then leave out."""
+        return slice(None)
+
     # ------------------------------------------------------------------ the model
     @abc.abstractmethod
     def encode(self, obs: torch.Tensor, task: Any = None) -> torch.Tensor:

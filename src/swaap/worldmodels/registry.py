@@ -202,8 +202,9 @@ def _register_builtin() -> None:
     if _BUILTIN_DONE:
         return
     _BUILTIN_DONE = True
-    from swaap.worldmodels import tdmpc2
+    from swaap.worldmodels import dinowm, tdmpc2
     from swaap.worldmodels.tdmpc2 import gaussian
 
     register(tdmpc2.backbone())
     register(gaussian.backbone())
+    register(dinowm.backbone())
