@@ -59,14 +59,21 @@ def toy():
     registry.unregister("toy")
 
 
-@pytest.fixture(params=["tdmpc2", "toy"])
+@pytest.fixture(params=["tdmpc2", "toy", "dinowm"])
 def backbone(request, toy):
     return registry.get(request.param)
 
 
+DIMS = {"dinowm": (392, 10)}  # a Push-T layout of 8-px frames; the others take any (obs, action)
+
+
+def _dims(bb) -> tuple[int, int]:
+    return DIMS.get(bb.name, (5, 1))
+
+
 def _tiny(bb, seed=0):
     torch.manual_seed(seed)
-    model = bb.tiny(5, 1).eval()
+    model = bb.tiny(*_dims(bb)).eval()
     with torch.no_grad():  # TD-MPC2 zero-initialises its reward / Q outputs
         for p in model.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -77,8 +84,9 @@ def test_contract_holds(backbone, tmp_path):
     model = _tiny(backbone)
     assert isinstance(model, WorldModel)
     spec = model.spec
-    assert spec.backbone == backbone.name and (spec.obs_dim, spec.action_dim) == (5, 1)
-    obs, a = torch.randn(7, 5), torch.rand(7, 1) * 2 - 1
+    O, A = _dims(backbone)
+    assert spec.backbone == backbone.name and (spec.obs_dim, spec.action_dim) == (O, A)
+    obs, a = torch.randn(7, O), torch.rand(7, A) * 2 - 1
     z = model.encode(obs)
     assert z.shape == (7, spec.latent_dim) and spec.latent.is_valid(z)
     nz, r = model.step(z, a)
@@ -89,7 +97,7 @@ def test_contract_holds(backbone, tmp_path):
     assert heads.dim() == 3 and heads.shape[1:] == (7, 1)
     assert model.Q(z, a, return_type="avg").shape == (7, 1)
     act, info = model.pi(z)
-    assert act.shape == (7, 1) and bool((act.abs() <= 1).all()) and "mean" in info
+    assert act.shape == (7, A) and bool((act.abs() <= 1).all()) and "mean" in info
     # parameter groups are disjoint, and each loss reaches its own group
     groups = {
         "dynamics": model.dynamics_parameters(),
@@ -114,7 +122,7 @@ def test_contract_holds(backbone, tmp_path):
     assert {"num_samples", "horizon", "iterations"} <= set(plan)
     planner = model.make_planner(model.planner_overrides(num_samples=8, horizon=2))
     assert isinstance(planner, Planner)
-    assert planner.plan(obs[:3], t0=True, eval_mode=True).shape == (3, 1)
+    assert planner.plan(obs[:3], t0=True, eval_mode=True).shape == (3, A)
     # dynamics state and checkpoints round-trip through the registry
     other = _tiny(backbone, seed=1)
     other.load_dynamics_state(model.dynamics_state())

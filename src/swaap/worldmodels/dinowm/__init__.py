@@ -21,14 +21,22 @@ def _checkpoint(name: str):
 
 
 def _tiny(obs_dim: int, action_dim: int):
-    """A tiny random DINO-WM for the contract test. Its observations are 8-px Push-T-layout
-    vectors; ``obs_dim`` must be that layout's width (2·(3·8² + 4) = 392) unless it is the
-    contract test's generic 5 (then a 392-wide model is returned anyway: check ``spec``)."""
+    """A tiny random DINO-WM for tests: ``obs_dim`` must be a Push-T layout's width,
+    2·(3·S² + 4) for frames of S px (392 for S = 8)."""
+    import math
+
     from swaap.worldmodels.dinowm.config import dinowm_config
+
     from swaap.worldmodels.dinowm.model import DinoWM
 
+    side = math.isqrt(max(obs_dim // 2 - 4, 0) // 3)
+    if 2 * (3 * side * side + 4) != obs_dim or side % 4:
+        raise ValueError(
+            f"a DINO-WM observation is 2·(3·S² + 4) wide with S a multiple of 4, not {obs_dim}"
+        )
+    patch = 4 if side % 8 else 8
     cfg = dinowm_config(
-        "tiny", image_size=8, encoder_image_size=8, patch_size=4, action_dim=action_dim
+        "tiny", image_size=side, encoder_image_size=side, patch_size=patch, action_dim=action_dim
     )
     return DinoWM(cfg)
 

@@ -220,8 +220,13 @@ class _PredAttention(nn.Module):
             .movedim(-3, 0)
             .transpose(-3, -2)
         )
-        p = self.dropout if self.training else 0.0
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=p)
+        # written out (not F.scaled_dot_product_attention): Stage 2's torch.func jvp needs
+        # forward-mode AD, which the fused CPU attention kernels do not implement
+        att = (q @ k.transpose(-2, -1)) * self.dim_head**-0.5
+        if mask is not None:
+            att = att.masked_fill(~mask, float("-inf"))
+        att = F.dropout(att.softmax(-1), self.dropout, self.training)
+        o = att @ v
         return self.out(o.transpose(-3, -2).reshape(*lead, n, self.heads * self.dim_head))
 
 

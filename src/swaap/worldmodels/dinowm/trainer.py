@@ -104,7 +104,7 @@ def train_encoder(model: DinoWM, data, steps: int, seed: int, device, progress=T
         loss.backward()
         opt.step()
         if step % 100 == 0 or step == steps - 1:
-            log.append({"step": step, "recon_mse": float(loss)})
+            log.append({"step": step, "recon_mse": float(loss.detach())})
     enc.requires_grad_(False)
     return log
 
@@ -195,6 +195,7 @@ def train_agent(
         q_opt.load_state_dict(state["q_opt"])
         pi_opt.load_state_dict(state["pi_opt"])
         g.set_state(state["gen"])
+        torch.set_rng_state(state["torch_rng"])
     log = []
     for step in tqdm(
         range(start, steps),
@@ -225,15 +226,20 @@ def train_agent(
             log.append(
                 {
                     "step": step,
-                    "td_loss": float(td),
-                    "policy_objective": float(obj),
+                    "td_loss": float(td.detach()),
+                    "policy_objective": float(obj.detach()),
                     "reward": float(r.mean()),
                 }
             )
         if on_checkpoint is not None and (step + 1) % every == 0 and step + 1 < steps:
             on_checkpoint(
                 step + 1,
-                {"q_opt": q_opt.state_dict(), "pi_opt": pi_opt.state_dict(), "gen": g.get_state()},
+                {
+                    "q_opt": q_opt.state_dict(),
+                    "pi_opt": pi_opt.state_dict(),
+                    "gen": g.get_state(),
+                    "torch_rng": torch.get_rng_state(),
+                },
                 log,
             )
     return log
@@ -306,12 +312,14 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
         model.proprio_enc.requires_grad_(True)
         opt = torch.optim.AdamW(params, lr=mcfg.lr)
         g = torch.Generator().manual_seed(cfg.seed + 2)
+        torch.manual_seed(cfg.seed + 2)  # dropout: one stream whether resumed or not
         start, log = 0, []
         if pred_ck.exists():
             st = torch.load(pred_ck, weights_only=True)
             model.load_state_dict(st["model"])
             opt.load_state_dict(st["opt"])
             g.set_state(st["gen"])
+            torch.set_rng_state(st["torch_rng"])
             start, log = st["step"], st["log"]
         wins = _windows(data, mcfg.num_hist)
         t = time.time()
@@ -330,13 +338,14 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
             loss.backward()
             opt.step()
             if step % 100 == 0 or step == cfg.predictor_steps - 1:
-                log.append({"step": step, "loss": float(loss)})
+                log.append({"step": step, "loss": float(loss.detach())})
             if (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.predictor_steps:
                 atomic_torch_save(
                     {
                         "model": model.state_dict(),
                         "opt": opt.state_dict(),
                         "gen": g.get_state(),
+                        "torch_rng": torch.get_rng_state(),
                         "step": step + 1,
                         "log": log,
                     },
@@ -353,6 +362,7 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
     # 4. the surrogate agent (resumable)
     agent_done, agent_ck = out / "agent.pt", out / "agent-resume.pt"
     if not agent_done.exists():
+        torch.manual_seed(cfg.seed + 3)  # the policy's samples: one stream, resumed or not
         start, state, prev = 0, None, []
         if agent_ck.exists():
             st = torch.load(agent_ck, weights_only=True)
