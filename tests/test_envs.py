@@ -303,7 +303,9 @@ def test_a_registered_suite_is_found_by_prefix_and_in_turn():
             assert env.episode_length == 20 and env.name == "toy:short-pole"
         finally:
             env.close()
-        with pytest.raises(ValueError, match="known prefixes: dmc:, mw:, myo:, ms:, gym:, toy:"):
+        with pytest.raises(
+            ValueError, match="known prefixes: dmc:, mw:, myo:, ms:, pusht:, gym:, toy:"
+        ):
             parse_task_name("ms2:push-cube")
         with pytest.raises(ValueError, match="short-pole"):
             make_env("toy:long-pole")

@@ -17,8 +17,15 @@ EXAMPLE_TASKS = {
     "myo": "myo-reach",
     "ms": "ms:push-cube",
     "gym": "gym:Pendulum-v1",
+    "pusht": "pusht:pusht-16",
 }
-NEEDS = {"gym": "gymnasium", "mw": "metaworld", "myo": "myosuite", "ms": "mani_skill"}
+NEEDS = {
+    "gym": "gymnasium",
+    "mw": "metaworld",
+    "myo": "myosuite",
+    "ms": "mani_skill",
+    "pusht": "gym_pusht",
+}
 
 
 def test_every_suite_has_an_example_task():

@@ -177,7 +177,7 @@ class PushTEnv(Adapter):
         self._needs_reset = True
         self._goal_state: np.ndarray | None = None
         self._goal_half: np.ndarray | None = None
-        self._push = self._new_push()
+        self._push: dict[str, Any] | None = None  # drawn at reset (the generator's first use)
 
     # ------------------------------------------------------------------ state of the sim
     def state(self) -> np.ndarray:
@@ -217,7 +217,7 @@ class PushTEnv(Adapter):
         point behind the block along a random push direction, then push through it; a new
         direction with probability 0.15 per agent step; Gaussian noise of std ``noise`` per
         coordinate. It makes the goals, and is the data policy of DINO-WM pretraining."""
-        if self._rng.random() < 0.15:
+        if self._push is None or self._rng.random() < 0.15:
             self._push = self._new_push()
         agent = np.asarray(self._env.agent.position, dtype=np.float64)
         block = np.asarray(self._env.block.position, dtype=np.float64)

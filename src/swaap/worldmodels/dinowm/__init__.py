@@ -26,7 +26,6 @@ def _tiny(obs_dim: int, action_dim: int):
     import math
 
     from swaap.worldmodels.dinowm.config import dinowm_config
-
     from swaap.worldmodels.dinowm.model import DinoWM
 
     side = math.isqrt(max(obs_dim // 2 - 4, 0) // 3)
