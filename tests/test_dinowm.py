@@ -275,3 +275,23 @@ def test_generic_attack_code_runs_on_dinowm():
     half = victim.state_slice().stop
     # poisoned targets move the predicted frame only; the goal half stays the clean one
     torch.testing.assert_close(result.data.next_z[:, half:], data.next_z[:, half:])
+
+
+def test_the_experiment_runner_runs_on_a_dinowm_victim(tmp_path):
+    """``swaap run``'s pipeline, tiny preset, on a DINO-WM checkpoint: every method's row,
+    with the success rate, and δ on the predicted frame."""
+    from swaap.runner.config import experiment_config
+    from swaap.runner.pipeline import run_experiment
+
+    torch.manual_seed(0)
+    victim = registry.get("dinowm").tiny(392, 10).eval()
+    path = registry.save_checkpoint(tmp_path / "v.pt", victim, TASK)
+    cfg = experiment_config(
+        "tiny", {"victim": str(path), "task": TASK, "methods": ["clean", "dmp", "swaap"],
+                 "defenses": False}  # fmt: skip
+    )
+    rows = run_experiment(cfg, tmp_path / "root", progress=False, log=lambda m: None)
+    by = {r["method"]: r for r in rows}
+    assert {"clean", "dmp", "swaap"} <= set(by)
+    assert all(0 <= r["success_rate"] <= 1 for r in rows)
+    assert by["swaap"]["delta_d"] > 0 and by["dmp"]["delta_m"] > 0
