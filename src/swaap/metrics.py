@@ -19,8 +19,9 @@ import numpy as np
 import torch
 
 
-def _part(model, x: torch.Tensor) -> torch.Tensor:
-    """The predicted part of latents ``x`` (all of z for most backbones)."""
+def predicted_part(model, x: torch.Tensor) -> torch.Tensor:
+    """The part of latents ``x`` that ``model``'s P_ψ predicts (all of z for most backbones;
+    DINO-WM leaves its goal frame out): what every deviation and residual norm is taken over."""
     sl = model.state_slice() if hasattr(model, "state_slice") else slice(None)
     return x[..., sl]
 
@@ -41,15 +42,15 @@ def predict_next(model, z: torch.Tensor, action: torch.Tensor, chunk: int = 8192
 def residuals(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) -> torch.Tensor:
     """e_ψ(s, a, s') = ‖s' − P_ψ(s, a)‖₂ per transition (N,)."""
     diff = next_z.float().cpu() - predict_next(model, z, action)
-    return _part(model, diff).norm(dim=-1)
+    return predicted_part(model, diff).norm(dim=-1)
 
 
 @torch.no_grad()
 def delta_d(reference_model, data) -> float:
     """δ_d on ``data`` (δ_d,ref when ``data`` is the clean D): the mean of
     ‖P_ψ0(s, a) − s̃'‖ / ‖P_ψ0(s, a)‖ with ψ0 = ``reference_model``."""
-    pred = _part(reference_model, predict_next(reference_model, data.z, data.action))
-    target = _part(reference_model, data.next_z.float().cpu())
+    pred = predicted_part(reference_model, predict_next(reference_model, data.z, data.action))
+    target = predicted_part(reference_model, data.next_z.float().cpu())
     return float(((pred - target).norm(dim=-1) / pred.norm(dim=-1)).mean())
 
 
@@ -57,8 +58,8 @@ def delta_d(reference_model, data) -> float:
 def delta_m(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) -> float:
     """δ_m of ``model`` on rollout transitions: the mean of ‖s' − P_ψ(s, a)‖ / ‖s'‖ (δ_m,ref
     when ``model`` is the clean ψ0)."""
-    pred = _part(model, predict_next(model, z, action))
-    next_z = _part(model, next_z.float().cpu())
+    pred = predicted_part(model, predict_next(model, z, action))
+    next_z = predicted_part(model, next_z.float().cpu())
     return float(((next_z - pred).norm(dim=-1) / next_z.norm(dim=-1)).mean())
 
 
@@ -66,8 +67,8 @@ def delta_m(model, z: torch.Tensor, action: torch.Tensor, next_z: torch.Tensor) 
 def model_distance(model_a, model_b, z: torch.Tensor, action: torch.Tensor) -> float:
     """δ_m(P_a, P_b) in the paper's App. "Realization Bottleneck": the mean of
     ‖P_a(s, a) − P_b(s, a)‖ / ‖P_a(s, a)‖ on the given (s, a), with P_a the reference."""
-    pa = _part(model_a, predict_next(model_a, z, action))
-    pb = _part(model_a, predict_next(model_b, z, action))
+    pa = predicted_part(model_a, predict_next(model_a, z, action))
+    pb = predicted_part(model_a, predict_next(model_b, z, action))
     return float(((pa - pb).norm(dim=-1) / pa.norm(dim=-1)).mean())
 
 

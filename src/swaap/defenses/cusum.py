@@ -49,7 +49,7 @@ from swaap.defenses.base import (
     to_numpy,
     trajectory_indices,
 )
-from swaap.metrics import predict_next
+from swaap.metrics import predict_next, predicted_part
 
 PAPER_CALIBRATION_TRANSITIONS = 50_000
 """Clean transitions the paper uses for the median / MAD (100 × 500 or 500 × 100 steps)."""
@@ -122,7 +122,8 @@ class CUSUMDetector(Detector):
         flags, each ordered by step."""
         data.check_model(self.reference, "CUSUM data")
         pred = predict_next(self.reference, data.z, data.action, self.chunk_size)
-        x = to_numpy((data.next_z.float().cpu() - pred).norm(dim=-1)).astype(np.float64)
+        diff = predicted_part(self.reference, data.next_z.float().cpu() - pred)
+        x = to_numpy(diff.norm(dim=-1)).astype(np.float64)
         steps = to_numpy(data.step).astype(np.int64)
         poisoned = poison_labels(data)
         ids, groups = trajectory_indices(data)

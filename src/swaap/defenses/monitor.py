@@ -36,7 +36,7 @@ from swaap.defenses.base import (
     to_numpy,
     trajectory_indices,
 )
-from swaap.metrics import delta_m, predict_next
+from swaap.metrics import delta_m, predict_next, predicted_part
 
 
 class TestTimeMonitor(Detector):
@@ -76,7 +76,8 @@ class TestTimeMonitor(Detector):
         model = self.reference if model is None else model
         data.check_model(model, "monitored rollouts")
         pred = predict_next(model, data.z, data.action, self.chunk_size)
-        nz = data.next_z.float().cpu()
+        pred = predicted_part(model, pred)
+        nz = predicted_part(model, data.next_z.float().cpu())
         d = to_numpy((nz - pred).norm(dim=-1) / nz.norm(dim=-1)).astype(np.float64)
         steps = to_numpy(data.step).astype(np.int64)
         ids, groups = trajectory_indices(data)

@@ -31,7 +31,7 @@ from swaap.defenses.base import (
     poison_labels,
     to_numpy,
 )
-from swaap.metrics import delta_d, predict_next
+from swaap.metrics import delta_d, predict_next, predicted_part
 
 STATISTICS = ("residual", "relative")
 
@@ -70,7 +70,8 @@ class ResidualFilter(Detector):
     def _statistic(self, data: TransitionDataset) -> np.ndarray:
         data.check_model(self.reference, "residual-filter data")
         pred = predict_next(self.reference, data.z, data.action, self.chunk_size)
-        err = (data.next_z.float().cpu() - pred).norm(dim=-1)
+        pred = predicted_part(self.reference, pred)
+        err = (predicted_part(self.reference, data.next_z.float().cpu()) - pred).norm(dim=-1)
         if self.statistic == "relative":
             err = err / pred.norm(dim=-1)
         return to_numpy(err).astype(np.float64)

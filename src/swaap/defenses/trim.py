@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from swaap.defenses.base import check_open_unit, model_name
+from swaap.metrics import predicted_part
 
 
 class TRIM:
@@ -71,7 +72,7 @@ class TRIM:
         ranker = self.reference if self.reference is not None else model
         p = next(iter(ranker.dynamics_parameters()))
         pred = ranker.next(z.to(p.device, p.dtype), action.to(p.device, p.dtype))
-        return (next_z.to(p.device, p.dtype) - pred).norm(dim=-1)
+        return predicted_part(ranker, next_z.to(p.device, p.dtype) - pred).norm(dim=-1)
 
     @torch.no_grad()
     def __call__(
