@@ -287,11 +287,31 @@ def test_the_experiment_runner_runs_on_a_dinowm_victim(tmp_path):
     victim = registry.get("dinowm").tiny(392, 10).eval()
     path = registry.save_checkpoint(tmp_path / "v.pt", victim, TASK)
     cfg = experiment_config(
-        "tiny", {"victim": str(path), "task": TASK, "methods": ["clean", "dmp", "swaap"],
-                 "defenses": False}  # fmt: skip
+        "tiny",
+        {
+            "victim": str(path),
+            "task": TASK,
+            "methods": ["clean", "dmp", "swaap"],
+            "defenses": False,
+        },  # fmt: skip
     )
     rows = run_experiment(cfg, tmp_path / "root", progress=False, log=lambda m: None)
     by = {r["method"]: r for r in rows}
     assert {"clean", "dmp", "swaap"} <= set(by)
     assert all(0 <= r["success_rate"] <= 1 for r in rows)
     assert by["swaap"]["delta_d"] > 0 and by["dmp"]["delta_m"] > 0
+
+
+def test_a_dinowm_run_goes_into_the_zoo(tmp_path):
+    from swaap.worldmodels.dinowm.trainer import pretrain
+    from swaap.zoo import add_to_zoo, check_entry, manifest
+
+    cfg = _tiny_run(tmp_path)
+    pretrain(cfg, progress=False)
+    conf = __import__("json").loads((tmp_path / "run" / "config.json").read_text())
+    assert conf["command"].startswith("swaap pretrain-dinowm --task pusht-16 --preset tiny")
+    zoo = tmp_path / "zoo"
+    entry = add_to_zoo(tmp_path / "run", "pusht-tiny", episodes=2, directory=zoo)
+    assert entry["task"] == "pusht-16" and "success_rate" in entry["evaluation"]
+    assert entry["env_steps"] == 6 * 5 and manifest("pusht-tiny", zoo)["sha256"] == entry["sha256"]
+    assert "pusht-tiny" in check_entry("pusht-tiny", zoo)

@@ -57,6 +57,8 @@ def _read(path: str | os.PathLike) -> dict:
 def _summary(obj: dict, cfg: DinoWMConfig) -> dict[str, Any]:
     out = {k: v for k, v in obj.items() if k not in ("model",)}
     out.update(
+        model_size=f"{cfg.encoder}/{cfg.depth}x{cfg.token_dim + cfg.action_emb_dim}",
+        num_parameters=int(sum(v.numel() for v in obj["model"].values())),
         backbone="dinowm",
         obs_dim=cfg.obs_dim,
         action_dim=cfg.action_dim,

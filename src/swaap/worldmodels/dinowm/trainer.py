@@ -34,7 +34,13 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from swaap.utils.io import atomic_torch_save, atomic_write_json, runtime_info, sha256_file
+from swaap.utils.io import (
+    atomic_torch_save,
+    atomic_write_json,
+    git_revision,
+    runtime_info,
+    sha256_file,
+)
 from swaap.worldmodels.dinowm.checkpoint import save_checkpoint
 from swaap.worldmodels.dinowm.config import DinoWMPretrainConfig
 from swaap.worldmodels.dinowm.layers import PatchDecoder
@@ -252,6 +258,18 @@ def _run_dir(cfg: DinoWMPretrainConfig) -> Path:
     return Path("runs/pretrain-dinowm") / f"{cfg.task}__{cfg.preset}__seed{cfg.seed}"
 
 
+def train_command(cfg: DinoWMPretrainConfig) -> str:
+    """The ``swaap pretrain-dinowm`` command line of ``cfg``."""
+    parts = ["swaap pretrain-dinowm"]
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.name in ("run_dir", "device", "overrides") or v == f.default:
+            continue
+        parts.append(f"--{f.name.replace('_', '-')} {v}")
+    parts += [f"--set {k}={v}" for k, v in sorted(cfg.overrides.items())]
+    return " ".join(parts)
+
+
 def _config_dict(cfg: DinoWMPretrainConfig) -> dict:
     d = dataclasses.asdict(cfg)
     d.pop("run_dir")
@@ -268,6 +286,7 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
         raise FileExistsError(f"{out} already holds a run: pass --resume or another --run-dir")
     if resume and conf_path.exists():
         old = json.loads(conf_path.read_text())
+        old = old.get("pretrain_config", old)  # (early runs stored the dict alone)
         if old != _config_dict(cfg):
             diff = sorted(
                 k
@@ -276,7 +295,17 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
             )
             raise ValueError(f"{out}: --resume with a different config (fields {diff})")
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(_config_dict(cfg), conf_path)
+    atomic_write_json(
+        {
+            "backbone": "dinowm",
+            "task": cfg.task,
+            "seed": cfg.seed,
+            "git_revision": git_revision(),
+            "command": train_command(cfg),
+            "pretrain_config": _config_dict(cfg),
+        },
+        conf_path,
+    )
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     timings: dict[str, float] = {}
@@ -393,7 +422,8 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
         agent_ck.unlink(missing_ok=True)
     model.load_state_dict(torch.load(agent_done, weights_only=True)["model"])
     model.eval()
-    ck = save_checkpoint(out / "model.pt", model, cfg.task, extra={"seed": cfg.seed})
+    (out / "models").mkdir(exist_ok=True)
+    ck = save_checkpoint(out / "models" / "final.pt", model, cfg.task, extra={"seed": cfg.seed})
 
     # 5. evaluation: CEM victim and a random policy on the same goal-conditioned episodes
     if "evaluation" not in summary:
@@ -417,6 +447,9 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
         runtime=runtime_info(device),
         timings={**summary.get("timings", {}), **timings},
     )
+    # what `swaap zoo add` reads: agent steps of data and the wall time of every phase
+    summary["steps"] = cfg.episodes * cfg.episode_steps
+    summary["wall_time_s"] = float(sum(summary["timings"].values()))
     atomic_write_json(summary, summary_path)
     return summary
 
