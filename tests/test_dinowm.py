@@ -44,12 +44,14 @@ def test_pusht_env_keeps_the_contract_and_its_layout():
     lay = obs_layout(16)
     assert env.obs_dim == lay["obs"] == 2 * (3 * 16 * 16 + 4) and env.action_dim == 2 * FRAMESKIP
     obs = env.reset()
-    frame, prop, gframe, gprop = split_obs(obs, 16)
+    o = split_obs(obs, 16)
+    frame, prop, gframe, gprop = o["frames"][0], o["proprio"][0], o["goal_frame"], o["goal_proprio"]
     assert frame.shape == gframe.shape == (3, 16, 16) and prop.shape == gprop.shape == (4,)
+    assert o["actions"].shape == (0, 10)
     assert frame.min() >= -1 and frame.max() <= 1 and not np.array_equal(frame, gframe)
     # the goal half is the same for every step of the episode
     obs2, *_ = env.step(env.rand_act())
-    np.testing.assert_array_equal(obs2[lay["half"] :], obs[lay["half"] :])
+    np.testing.assert_array_equal(obs2[lay["current"] :], obs[lay["current"] :])
     assert env.discount == 0.95 and env.episode_length == 10
 
 
@@ -104,7 +106,7 @@ def test_pusht_goal_is_where_the_scripted_pusher_went():
 
 
 def test_pusht_bad_names_are_one_line_errors():
-    with pytest.raises(ValueError, match="pusht or pusht-N"):
+    with pytest.raises(ValueError, match="pusht, pusht-N or pusht-N-hK"):
         PushTEnv("pusht-3")
     with pytest.raises(ValueError, match="episode_length"):
         PushTEnv("pusht-16", episode_length=0)
@@ -158,14 +160,13 @@ def test_cem_finds_cheaper_plans_than_random_samples():
     torch.manual_seed(0)
     model = registry.get("dinowm").tiny(392, 10).eval()
     z = model.encode(torch.randn(3, 392))
-    cur, goal = model._split(z)
     planner = model.make_planner({"num_samples": 64, "topk": 8, "iterations": 4, "horizon": 2})
 
     def cost(acts):  # (N, E, H, A)
-        frame = cur.unsqueeze(0).expand(acts.shape[0], *cur.shape)
+        zz = z.unsqueeze(0).expand(acts.shape[0], *z.shape)
         for t in range(acts.shape[2]):
-            frame = model.next_frame(frame, acts[:, :, t])
-        return model.goal_cost(frame, goal.unsqueeze(0).expand_as(frame))
+            zz = model.next(zz, acts[:, :, t])
+        return model.goal_cost(model.newest(zz), model.goal(zz))
 
     with torch.no_grad():
         mu = planner._cem(z)
@@ -315,3 +316,65 @@ def test_a_dinowm_run_goes_into_the_zoo(tmp_path):
     assert entry["task"] == "pusht-16" and "success_rate" in entry["evaluation"]
     assert entry["env_steps"] == 6 * 5 and manifest("pusht-tiny", zoo)["sha256"] == entry["sha256"]
     assert "pusht-tiny" in check_entry("pusht-tiny", zoo)
+
+
+# ---------------------------------------------------------------------------- history
+def test_pusht_history_observations_shift_one_frame_per_step():
+    env = PushTEnv("pusht-16-h3", seed=2)
+    lay = obs_layout(16, 3)
+    assert env.obs_dim == lay["obs"] == 4 * (3 * 256 + 4) + 2 * 10
+    o0 = split_obs(env.reset(), 16, 3)
+    assert o0["frames"].shape == (3, 3, 16, 16) and o0["actions"].shape == (2, 10)
+    np.testing.assert_array_equal(o0["frames"][0], o0["frames"][2])  # the first frame repeated
+    assert not o0["actions"].any()
+    a = np.full(10, 0.2, np.float32)
+    o1 = split_obs(env.step(a)[0], 16, 3)
+    np.testing.assert_array_equal(o1["frames"][:2], o0["frames"][1:])
+    np.testing.assert_array_equal(o1["actions"][-1], a)
+    np.testing.assert_array_equal(o1["goal_frame"], o0["goal_frame"])
+
+
+def test_dinowm_with_history_is_markov_in_its_window():
+    from swaap.worldmodels.dinowm.model import DinoWM
+
+    torch.manual_seed(0)
+    cfg = dinowm_config("tiny", image_size=16, encoder_image_size=16, num_hist=3)
+    model = DinoWM(cfg).eval()
+    env = PushTEnv("pusht-16-h3", seed=1)
+    obs = torch.as_tensor(np.stack([env.reset(), env.step(env.rand_act())[0]]))
+    z = model.encode(obs)
+    assert z.shape == (2, cfg.latent_dim) and model.spec.obs_dim == obs.shape[1]
+    a = torch.rand(2, 10) * 2 - 1
+    nz = model.next(z, a)
+    f0, p0, g0 = model._parts(z)
+    f1, p1, g1 = model._parts(nz)
+    torch.testing.assert_close(f1[:, :2], f0[:, 1:])  # the window shifts
+    torch.testing.assert_close(p1[:, -1], a)
+    torch.testing.assert_close(p1[:, :-1], p0[:, 1:])
+    torch.testing.assert_close(g1, g0)
+    torch.testing.assert_close(model.newest(nz), f1[:, -1])
+    # the newest frame depends on the older frames (the predictor sees the whole history)
+    z2 = z.clone()
+    z2[:, : cfg.frame_latent_dim] += torch.randn(2, cfg.frame_latent_dim)
+    assert not torch.allclose(model.newest(model.next(z2, a)), model.newest(nz))
+    loss, pred = model.dynamics_loss_and_next(z, a, nz)
+    assert float(loss.detach()) < 1e-10 and pred.shape == z.shape
+    with pytest.raises(ValueError, match="history"):
+        DinoWMPretrainConfig(
+            task="pusht-16", preset="tiny", overrides={"num_hist": 3}
+        ).model_config()
+
+
+def test_pretrain_and_attack_code_with_history(tmp_path):
+    from swaap.attacks.stage2 import poison, stage2_config
+    from swaap.data.collect import collect_dataset
+    from swaap.finetune import finetune, finetune_config
+    from swaap.worldmodels.dinowm.trainer import pretrain
+
+    s = pretrain(_tiny_run(tmp_path, task="pusht-16-h2"), progress=False)
+    victim, _ = registry.load_checkpoint(s["checkpoint"])
+    assert victim.cfg.num_hist == 2
+    data = collect_dataset(victim, "pusht-16-h2", 30, seed=0, mpc=False, num_envs=2, progress=False)
+    tuned, _ = finetune(victim, data, finetune_config("tiny", epochs=1))
+    result = poison(victim, tuned, data, data, stage2_config("tiny", poison_ratio=0.1))
+    assert result.budget_used == 3

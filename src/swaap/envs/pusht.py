@@ -22,11 +22,13 @@ r = 15, PD tracking k_p = 100, k_v = 20, 10 physics substeps per env step). What
   goal's distance (stable-worldmodel uses 50 steps too; DINO-WM's own loop has no cap);
 * the **reward** is 1.0 on the success step and 0 otherwise (DINO-WM plans to the goal latent and
   ignores rewards); so a return is a success count;
-* **observations** are one flat float32 vector: the current frame (RGB, ``image_size``², CHW,
-  scaled to [-1, 1] as DINO-WM's Normalize(0.5, 0.5)), its proprio (agent x, y, vx, vy,
-  z-scored with DINO-WM's Push-T constants), then the goal's frame and proprio in the same
-  layout (:func:`split_obs` takes it apart). Frames are gym-pusht's renders (cv2 resize of the
-  512-px canvas); ``pusht`` is 64 px, ``pusht-N`` is N px.
+* **observations** are one flat float32 vector: the last ``history`` frames (RGB,
+  ``image_size``², CHW, scaled to [-1, 1] as DINO-WM's Normalize(0.5, 0.5); oldest first), their
+  proprio (agent x, y, vx, vy, z-scored with DINO-WM's Push-T constants), the ``history`` - 1
+  actions taken between them, then the goal's frame and proprio (:func:`split_obs` takes it
+  apart). At reset the history is the first frame repeated with zero actions. Frames are
+  gym-pusht's renders (cv2 resize of the 512-px canvas). Names: ``pusht`` (64 px, history 1),
+  ``pusht-N`` (N px), ``pusht-N-hK`` / ``pusht-hK`` (K frames of history, DINO-WM's num_hist).
 
 Needs ``pip install 'swaap[pusht]'``; this module imports gym-pusht only when an env is made.
 """
@@ -53,6 +55,7 @@ __all__ = [
     "PushTEnv",
     "PushTMissing",
     "image_size",
+    "history",
     "is_task",
     "obs_layout",
     "split_obs",
@@ -78,7 +81,7 @@ SUCCESS_DISTANCE = 20.0
 SUCCESS_ANGLE = math.pi / 9
 """rad, the wrapped block-angle error (DINO-WM's eval_state)."""
 
-_NAME = re.compile(r"^pusht(?:-(\d+))?$")
+_NAME = re.compile(r"^pusht(?:-(\d+))?(?:-h(\d+))?$")
 
 
 class PushTMissing(ImportError, ValueError):
@@ -87,37 +90,70 @@ class PushTMissing(ImportError, ValueError):
 
 def is_task(name: str) -> bool:
     m = _NAME.match(name)
-    return bool(m) and (m.group(1) is None or 8 <= int(m.group(1)) <= 512)
+    return (
+        bool(m)
+        and (m.group(1) is None or 8 <= int(m.group(1)) <= 512)
+        and (m.group(2) is None or 1 <= int(m.group(2)) <= 8)
+    )
+
+
+def _match(name: str) -> re.Match:
+    m = _NAME.match(name)
+    if not m or not is_task(name):
+        raise ValueError(
+            f"unknown Push-T task {name!r}; expected pusht, pusht-N or pusht-N-hK "
+            "(8 <= N <= 512 px, 1 <= K <= 8 frames of history)"
+        )
+    return m
 
 
 def image_size(name: str) -> int:
     """The frame size of a task name (``pusht`` 64, ``pusht-N`` N)."""
-    m = _NAME.match(name)
-    if not m or not is_task(name):
-        raise ValueError(f"unknown Push-T task {name!r}; expected pusht or pusht-N (8 <= N <= 512)")
+    m = _match(name)
     return int(m.group(1)) if m.group(1) else DEFAULT_IMAGE_SIZE
 
 
-def obs_layout(size: int) -> dict[str, int]:
-    """Widths of one observation's parts: ``frame`` (3·size²), ``proprio``, ``half`` (one frame
-    plus its proprio) and ``obs`` (current and goal)."""
+def history(name: str) -> int:
+    """Frames of history in a task's observations (``-hK``; 1 without)."""
+    m = _match(name)
+    return int(m.group(2)) if m.group(2) else 1
+
+
+ACTION_DIM = 2 * FRAMESKIP
+
+
+def obs_layout(size: int, history: int = 1) -> dict[str, int]:
+    """Widths of one observation's parts: ``frame`` (3·size²), ``proprio``, ``history``, and
+    ``obs``, the whole width: history frames and proprios, history - 1 actions, the goal's frame
+    and proprio."""
     frame = 3 * size * size
-    half = frame + PROPRIO_DIM
-    return {"frame": frame, "proprio": PROPRIO_DIM, "half": half, "obs": 2 * half, "size": size}
+    cur = history * (frame + PROPRIO_DIM) + (history - 1) * ACTION_DIM
+    return {
+        "frame": frame,
+        "proprio": PROPRIO_DIM,
+        "history": history,
+        "current": cur,
+        "obs": cur + frame + PROPRIO_DIM,
+        "size": size,
+    }
 
 
-def split_obs(obs, size: int):
-    """(frame, proprio, goal_frame, goal_proprio) of observations (..., obs): frames as
-    (..., 3, size, size). Works on numpy arrays and torch tensors."""
-    lay = obs_layout(size)
-    f, h = lay["frame"], lay["half"]
-    shape = tuple(obs.shape[:-1]) + (3, size, size)
-    return (
-        obs[..., :f].reshape(shape),
-        obs[..., f:h],
-        obs[..., h : h + f].reshape(shape),
-        obs[..., h + f :],
-    )
+def split_obs(obs, size: int, history: int = 1) -> dict[str, Any]:
+    """The parts of observations (..., obs): ``frames`` (..., history, 3, size, size),
+    ``proprio`` (..., history, 4), ``actions`` (..., history - 1, 10), ``goal_frame``
+    (..., 3, size, size) and ``goal_proprio`` (..., 4). Works on numpy arrays and torch tensors."""
+    lay = obs_layout(size, history)
+    f, h, lead = lay["frame"], history, tuple(obs.shape[:-1])
+    i_p = h * f
+    i_a = i_p + h * PROPRIO_DIM
+    i_g = lay["current"]
+    return {
+        "frames": obs[..., :i_p].reshape(lead + (h, 3, size, size)),
+        "proprio": obs[..., i_p:i_a].reshape(lead + (h, PROPRIO_DIM)),
+        "actions": obs[..., i_a:i_g].reshape(lead + (h - 1, ACTION_DIM)),
+        "goal_frame": obs[..., i_g : i_g + f].reshape(lead + (3, size, size)),
+        "goal_proprio": obs[..., i_g + f :],
+    }
 
 
 def _wrap(angle: float) -> float:
@@ -162,9 +198,12 @@ class PushTEnv(Adapter):
             self.episode_length = int(episode_length)
         self.terminate_on_success = bool(terminate_on_success)
         self.size = image_size(task)
-        self.layout = obs_layout(self.size)
+        self.history = history(task)
+        self.layout = obs_layout(self.size, self.history)
         self.obs_dim = self.layout["obs"]
-        self.action_dim = 2 * FRAMESKIP
+        self.action_dim = ACTION_DIM
+        self._frames: list[np.ndarray] = []  # the last `history` (frame, proprio) halves
+        self._actions: list[np.ndarray] = []  # the history - 1 actions between them
         self.discount = default_discount(self.episode_length)
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
@@ -201,7 +240,19 @@ class PushTEnv(Adapter):
         return np.concatenate([frame, prop])
 
     def _obs(self) -> np.ndarray:
-        return np.concatenate([self._half_obs(), self._goal_half]).astype(np.float32)
+        f = self.layout["frame"]
+        parts = [h[:f] for h in self._frames] + [h[f:] for h in self._frames] + self._actions
+        return np.concatenate(parts + [self._goal_half]).astype(np.float32)
+
+    def _push_frame(self, action: np.ndarray | None) -> None:
+        half = self._half_obs()
+        if action is None:  # reset: the first frame repeated, zero actions
+            self._frames = [half] * self.history
+            self._actions = [np.zeros(self.action_dim, np.float32)] * (self.history - 1)
+            return
+        self._frames = (self._frames + [half])[-self.history :]
+        if self.history > 1:
+            self._actions = (self._actions + [action.astype(np.float32)])[-(self.history - 1) :]
 
     def _env_step(self, rel: np.ndarray) -> None:
         target = np.asarray(self._env.agent.position) + ACTION_SCALE * rel
@@ -262,6 +313,7 @@ class PushTEnv(Adapter):
         self._push = self._new_push()
         self._t = 0
         self._needs_reset = False
+        self._push_frame(None)
         return self._obs()
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -283,6 +335,7 @@ class PushTEnv(Adapter):
             "goal_state": goal.copy(),
             "state_distance": float(np.linalg.norm(state[:4] - goal[:4])),
         }
+        self._push_frame(action)
         return self._obs(), float(solved), terminated, truncated, info
 
     def get_state(self) -> dict:

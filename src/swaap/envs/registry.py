@@ -211,11 +211,12 @@ def _builtin() -> None:
         Suite(
             prefix="pusht",
             title="Push-T (goal-conditioned, pixels)",
-            tasks=lambda: ("pusht", "pusht-32", "pusht-224"),
+            tasks=lambda: ("pusht", "pusht-32", "pusht-224-h3"),
             make=lambda bare, seed: pusht_suite().PushTEnv(bare, seed=seed),
             episode_length=lambda bare: pusht_suite().EPISODE_LENGTH,
             knows=lambda bare: pusht_suite().is_task(bare),
-            hint="pusht (64-px frames) or pusht-N (N-px frames); needs swaap[pusht]",
+            hint="pusht (64-px frames), pusht-N (N-px frames), pusht-N-hK (K frames of "
+            "history); needs swaap[pusht]",
         )
     )
 

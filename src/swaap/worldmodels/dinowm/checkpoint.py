@@ -62,7 +62,7 @@ def _summary(obj: dict, cfg: DinoWMConfig) -> dict[str, Any]:
         backbone="dinowm",
         obs_dim=cfg.obs_dim,
         action_dim=cfg.action_dim,
-        latent_dim=2 * cfg.frame_latent_dim,
+        latent_dim=cfg.latent_dim,
         encoder=cfg.encoder,
     )
     return out

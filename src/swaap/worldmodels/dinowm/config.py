@@ -48,8 +48,8 @@ class DinoWMConfig:
     action_emb_dim: int = 10
     """Width of the action embedding tiled over the patches (DINO-WM: 10)."""
     num_hist: int = 1
-    """Frames of history the predictor sees (DINO-WM: 3); the contract's latent is one frame, so
-    only 1 is usable through :class:`~swaap.worldmodels.base.WorldModel` for now."""
+    """Frames of history the predictor sees (DINO-WM: 3); the task's observations must carry as
+    many (``pusht-N-hK``)."""
     depth: int = 2
     """Predictor transformer blocks (DINO-WM: 6)."""
     heads: int = 4
@@ -108,6 +108,8 @@ class DinoWMConfig:
             )
         if self.encoder == "patchcnn" and self.patch_size % 4:
             raise ValueError(f"patchcnn needs patch_size divisible by 4, got {self.patch_size}")
+        if self.num_hist < 1:
+            raise ValueError(f"num_hist must be >= 1, got {self.num_hist}")
         if self.topk > self.num_samples:
             raise ValueError(f"topk {self.topk} exceeds num_samples {self.num_samples}")
 
@@ -126,8 +128,15 @@ class DinoWMConfig:
 
     @property
     def obs_dim(self) -> int:
-        """Current frame + proprio, then the goal's (``swaap.envs.pusht``'s layout)."""
-        return 2 * (3 * self.image_size**2 + self.proprio_dim)
+        """``num_hist`` frames + proprios, num_hist - 1 actions, the goal frame + proprio
+        (``swaap.envs.pusht``'s layout)."""
+        one = 3 * self.image_size**2 + self.proprio_dim
+        return (self.num_hist + 1) * one + (self.num_hist - 1) * self.action_dim
+
+    @property
+    def latent_dim(self) -> int:
+        """L: num_hist frame latents, num_hist - 1 raw actions, the goal frame latent."""
+        return (self.num_hist + 1) * self.frame_latent_dim + (self.num_hist - 1) * self.action_dim
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -238,7 +247,12 @@ class DinoWMPretrainConfig:
         from swaap.envs import pusht
 
         size = pusht.image_size(self.task)
-        over = {"image_size": size, **self.overrides}
+        over = {"image_size": size, "num_hist": pusht.history(self.task), **self.overrides}
+        if over["num_hist"] != pusht.history(self.task):
+            raise ValueError(
+                f"num_hist {over['num_hist']} differs from task {self.task}'s history "
+                f"{pusht.history(self.task)}: name the task pusht-N-h{over['num_hist']}"
+            )
         if self.preset != "paper":
             over.setdefault("encoder_image_size", size)
         return dinowm_config(self.preset, **over)

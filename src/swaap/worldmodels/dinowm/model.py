@@ -1,7 +1,8 @@
 """A DINO-WM-style world model behind swaap's :class:`~swaap.worldmodels.base.WorldModel`
 contract, with a CEM planner over latent goal distance.
 
-**The latent.** z = enc(s) is the current frame's tokens followed by the goal frame's, flattened:
+**The latent.** z = enc(s) is the current frame's tokens followed by the goal frame's, flattened
+(with history, see below):
 each frame is P patch tokens of the frozen visual encoder (width D) with the proprio embedding
 (width E_p) tiled over the patches and concatenated, DINO-WM's ``concat_dim: 1`` layout
 (Push-T's observation carries its goal, ``swaap.envs.pusht``). P_ψ(z, a) tiles the action
@@ -22,9 +23,11 @@ with the reward R(z, a) = −[MSE_vis(P_ψ(z, a), z_g) + α·MSE_proprio(P_ψ(z,
 planning cost of DINO-WM's objective with its sign flipped. It never acts in the victim's own
 MPC.
 
-Only one frame of history (``num_hist`` = 1) goes through the contract for now; the predictor
-itself takes up to ``num_hist`` frames with the frame-causal mask (training and the paper preset's
-forward pass use it).
+**History.** With ``num_hist`` = h > 1 (the paper preset: 3), z is Markov in the window: the h
+latest frames (oldest first), the h - 1 actions between them (raw; the action encoder is part of
+ψ), then the goal frame; the observation carries the same window (``pusht-N-hK``). P_ψ runs the
+predictor over the h frames under the frame-causal mask and shifts the window by its newest
+slot's prediction, as DINO-WM's rollout does; deviations and the loss see the newest frame.
 """
 
 from __future__ import annotations
@@ -98,7 +101,7 @@ class DinoWM(WorldModel):
             backbone="dinowm",
             obs_dim=c.obs_dim,
             action_dim=c.action_dim,
-            latent=LatentSpace(2 * c.frame_latent_dim),
+            latent=LatentSpace(c.latent_dim),
             discount=c.discount,
         )
 
@@ -106,12 +109,36 @@ class DinoWM(WorldModel):
         return TrainingSettings(lr=self.cfg.agent_lr, grad_clip_norm=self.cfg.grad_clip_norm)
 
     def state_slice(self) -> slice:
-        """The part of z that P_ψ predicts (the current frame); the rest is the goal."""
-        return slice(0, self.cfg.frame_latent_dim)
+        """The part of z that P_ψ predicts: the newest frame (the older ones of the history
+        are copies of what z held, the actions are given, the goal is a constant)."""
+        F_, h = self.cfg.frame_latent_dim, self.cfg.num_hist
+        return slice((h - 1) * F_, h * F_)
+
+    # ------------------------------------------------------------------ the latent's parts
+    def _parts(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(frames (..., h, F), past actions (..., h - 1, A), goal (..., F)) of latents z."""
+        c = self.cfg
+        F_, h, A = c.frame_latent_dim, c.num_hist, c.action_dim
+        lead = z.shape[:-1]
+        frames = z[..., : h * F_].reshape(*lead, h, F_)
+        past = z[..., h * F_ : h * F_ + (h - 1) * A].reshape(*lead, h - 1, A)
+        return frames, past, z[..., h * F_ + (h - 1) * A :]
+
+    @staticmethod
+    def _join(frames: torch.Tensor, past: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return torch.cat([frames.flatten(-2), past.flatten(-2), goal], -1)
+
+    def newest(self, z: torch.Tensor) -> torch.Tensor:
+        """The newest frame's latent (..., F)."""
+        return z[..., self.state_slice()]
+
+    def goal(self, z: torch.Tensor) -> torch.Tensor:
+        """The goal frame's latent (..., F)."""
+        return z[..., -self.cfg.frame_latent_dim :]
 
     # ------------------------------------------------------------------ encoding
     def encode_frame(self, frames: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
-        """One frame's latent (..., P·(D+E_p)) from frames (..., 3, S, S) and proprio (..., 4)."""
+        """Frame latents (..., P·(D+E_p)) from frames (..., 3, S, S) and proprio (..., 4)."""
         lead = frames.shape[:-3]
         vis = self.encoder(frames.reshape(-1, *frames.shape[-3:]))
         prop = self.proprio_enc(proprio.reshape(-1, proprio.shape[-1]))
@@ -119,22 +146,18 @@ class DinoWM(WorldModel):
         return tok.reshape(*lead, -1)
 
     def encode(self, obs: torch.Tensor, task: Any = None) -> torch.Tensor:
+        from swaap.envs.pusht import split_obs
+
         c = self.cfg
-        S, f = c.image_size, 3 * c.image_size**2
-        half = f + c.proprio_dim
         if obs.shape[-1] != c.obs_dim:
             raise ValueError(f"observations have width {obs.shape[-1]}, expected {c.obs_dim}")
-        lead = obs.shape[:-1]
-        frames = torch.stack([obs[..., :f], obs[..., half : half + f]], -2)
-        frames = frames.reshape(*lead, 2, 3, S, S)
-        prop = torch.stack([obs[..., f:half], obs[..., half + f :]], -2)
-        return self.encode_frame(frames, prop).reshape(*lead, -1)
+        o = split_obs(obs, c.image_size, c.num_hist)
+        frames = torch.cat([o["frames"], o["goal_frame"].unsqueeze(-4)], -4)
+        prop = torch.cat([o["proprio"], o["goal_proprio"].unsqueeze(-2)], -2)
+        lat = self.encode_frame(frames, prop)  # (..., h + 1, F)
+        return self._join(lat[..., :-1, :], o["actions"], lat[..., -1, :])
 
     # ------------------------------------------------------------------ the model
-    def _split(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        n = self.cfg.frame_latent_dim
-        return z[..., :n], z[..., n:]
-
     def tokens(self, frame_latent: torch.Tensor) -> torch.Tensor:
         """(..., P, D+E_p) tokens of a frame latent (..., P·(D+E_p))."""
         c = self.cfg
@@ -149,14 +172,14 @@ class DinoWM(WorldModel):
         x = torch.cat([frame_tokens, act], -1).reshape(*lead, T * P, W + c.action_emb_dim)
         return self.predictor(x).reshape(*lead, T, P, -1)[..., : c.token_dim]
 
-    def next_frame(self, cur: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """P_ψ on the current frame's latent alone (..., P·(D+E_p))."""
-        out = self.predict_frames(self.tokens(cur).unsqueeze(-3), a.unsqueeze(-2))
-        return out.squeeze(-3).reshape(cur.shape)
-
     def next(self, z: torch.Tensor, a: torch.Tensor, task: Any = None) -> torch.Tensor:
-        cur, goal = self._split(z)
-        return torch.cat([self.next_frame(cur, a), goal], -1)
+        """P_ψ(z, a): the predictor on the history's frames with their actions (a the newest
+        frame's); the newest slot's output becomes the new frame, the window shifts by one."""
+        frames, past, goal = self._parts(z)
+        acts = torch.cat([past, a.unsqueeze(-2)], -2)
+        out = self.predict_frames(self.tokens(frames), acts)[..., -1, :, :]
+        new = torch.cat([frames[..., 1:, :], out.flatten(-2).unsqueeze(-2)], -2)
+        return self._join(new, acts[..., 1:, :], goal)
 
     def goal_cost(self, frame: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         """DINO-WM's planning cost (..., ): MSE of the visual tokens + α·MSE of the proprio
@@ -168,25 +191,21 @@ class DinoWM(WorldModel):
         return vis + c.proprio_weight * prop
 
     def step(self, z: torch.Tensor, a: torch.Tensor, task: Any = None):
-        cur, goal = self._split(z)
-        nxt = self.next_frame(cur, a)
-        return torch.cat([nxt, goal], -1), -self.goal_cost(nxt, goal)
+        nz = self.next(z, a)
+        return nz, -self.goal_cost(self.newest(nz), self.goal(z))
 
     def reward(self, z: torch.Tensor, a: torch.Tensor, task: Any = None) -> torch.Tensor:
         return self.step(z, a)[1].unsqueeze(-1)
 
     def dynamics_loss_and_next(self, z, a, next_z, task=None):
-        """MSE on the current frame's part (visual and proprio, as DINO-WM's ``z_loss``); the
-        goal half is not predicted. Returns the full next latent for multi-step losses."""
-        cur, goal = self._split(z)
-        nxt = self.next_frame(cur, a)
-        loss = F.mse_loss(nxt, next_z[..., : self.cfg.frame_latent_dim])
-        return loss, torch.cat([nxt, goal], -1)
+        """MSE on the newest frame (visual and proprio, as DINO-WM's ``z_loss``); the rest of
+        z is not predicted. Returns the full next latent for multi-step losses."""
+        pred = self.next(z, a)
+        return F.mse_loss(self.newest(pred), self.newest(next_z)), pred
 
     # ------------------------------------------------------------------ the surrogate agent
     def _features(self, z: torch.Tensor) -> torch.Tensor:
-        cur, goal = self._split(z)
-        c, g = self.tokens(cur).mean(-2), self.tokens(goal).mean(-2)
+        c, g = self.tokens(self.newest(z)).mean(-2), self.tokens(self.goal(z)).mean(-2)
         return torch.cat([c, g, g - c], -1)
 
     def _heads(self, z, a, target=False, detach=False):
@@ -344,17 +363,16 @@ class CEMPlanner:
             n = min(H, self._tail.shape[1])
             mu[:, :n] = self._tail[:, :n]
         std = torch.full_like(mu, float(s["action_std"]))
-        cur, goal = m._split(z)
-        cur0 = cur.unsqueeze(0).expand(N, *cur.shape)
-        goal = goal.unsqueeze(0).expand(N, *goal.shape)
+        z0 = z.unsqueeze(0).expand(N, *z.shape)
+        goal = m.goal(z0)
         for _ in range(iters):
             acts = mu.unsqueeze(0) + std.unsqueeze(0) * torch.randn(N, E, H, A, device=z.device)
             acts[0] = mu
             acts = acts.clamp(-1.0, 1.0)
-            frame = cur0
+            zz = z0
             for t in range(H):
-                frame = m.next_frame(frame, acts[:, :, t])
-            cost = m.goal_cost(frame, goal)  # (N, E)
+                zz = m.next(zz, acts[:, :, t])
+            cost = m.goal_cost(m.newest(zz), goal)  # (N, E)
             elite = cost.topk(K, dim=0, largest=False).indices  # (K, E)
             chosen = acts.gather(0, elite[:, :, None, None].expand(K, E, H, A))
             mu, std = chosen.mean(0), chosen.std(0, unbiased=False).clamp_min(1e-3)

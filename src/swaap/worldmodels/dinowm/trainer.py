@@ -63,7 +63,8 @@ def collect(cfg: DinoWMPretrainConfig, progress: bool = True) -> dict[str, torch
     states = np.zeros((cfg.episodes, T + 1, 5), np.float64)
 
     def put(i, t, obs):
-        f, p, _, _ = split_obs(obs, S)
+        o = split_obs(obs, S)
+        f, p = o["frames"][-1], o["proprio"][-1]
         frames[i, t] = np.round((f + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
         prop[i, t] = p
         states[i, t] = env.state()
@@ -169,14 +170,25 @@ def _goal_batch(model: DinoWM, data, g: torch.Generator, batch: int, device):
     with torch.no_grad():
 
         def frame(tt):
-            vis = _visual(model, data, ep, tt, device)
-            pe = model.proprio_enc(data["proprio"][ep, tt].to(device))
+            e = ep if tt.dim() == 1 else ep.unsqueeze(-1)
+            vis = _visual(model, data, e, tt, device)
+            pe = model.proprio_enc(data["proprio"][e, tt].to(device))
             tok = torch.cat([vis, pe.unsqueeze(-2).expand(*vis.shape[:-1], pe.shape[-1])], -1)
             return tok.flatten(-2)
 
-        cur, nxt, goal = frame(t), frame(t + 1), frame(gt)
+        def window(tt):
+            """The latent of the history window ending at frame tt (before a trajectory's
+            start: its first frame repeated, zero actions, as the env pads)."""
+            h = model.cfg.num_hist
+            idx = tt.unsqueeze(-1) - torch.arange(h - 1, -1, -1)  # (B, h), oldest first
+            frames = frame(idx.clamp(min=0))
+            acts = data["actions"][ep.unsqueeze(-1), idx[:, :-1].clamp(min=0)].to(device)
+            acts = acts * (idx[:, :-1] >= 0).unsqueeze(-1).to(acts.device)
+            return frames, acts
+
+        (f0, p0), (f1, p1), goal = window(t), window(t + 1), frame(gt)
     a = data["actions"][ep, t].to(device)
-    return torch.cat([cur, goal], -1), a, torch.cat([nxt, goal], -1)
+    return model._join(f0, p0, goal), a, model._join(f1, p1, goal)
 
 
 def train_agent(
