@@ -38,7 +38,7 @@ def _time(fn, repeats: int, device: torch.device) -> float:
 
 
 @torch.no_grad()
-def measure(preset: str, device: torch.device, repeats: int, batch: int) -> dict:
+def measure(preset: str, device: torch.device, repeats: int, batch: int, cem: bool = True) -> dict:
     from swaap.worldmodels.dinowm.config import dinowm_config
     from swaap.worldmodels.dinowm.model import DinoWM
 
@@ -55,7 +55,7 @@ def measure(preset: str, device: torch.device, repeats: int, batch: int) -> dict
     obs = torch.randn(1, cfg.obs_dim, device=device)
     z = model.encode(obs)
     planner = model.make_planner({"iterations": 1})
-    cem_s = _time(lambda: planner._cem(z), repeats, device)
+    cem_s = _time(lambda: planner._cem(z), repeats, device) if cem else float("nan")
     return {
         "preset": preset,
         "device": str(device),
@@ -84,24 +84,26 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--batch", type=int, default=32, help="frames / sequences per call")
+    ap.add_argument("--no-cem", action="store_true", help="time the encoder and predictor only")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     if args.presets is None:
         args.presets = ["cpu", "paper"] if device.type == "cuda" else ["cpu"]
     print(machine_line())
-    rows = [measure(p, device, args.repeats, args.batch) for p in args.presets]
+    rows = [measure(p, device, args.repeats, args.batch, not args.no_cem) for p in args.presets]
     ref = rows[0]
     print(
         f"| preset | device | tokens × width | encoder, {args.batch} frames (s) | "
-        f"predictor, {args.batch} seqs (s) | one CEM iteration (s) | full plan (s) | "
-        f"plan / {ref['preset']}'s |"
+        f"predictor, {args.batch} seqs (s) | predictor / {ref['preset']}'s | one CEM iteration "
+        f"(s) | full plan (s) | plan / {ref['preset']}'s |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['preset']} | {r['device']} | {r['tokens']} × {r['width']} | "
-            f"{r['encoder_s']:.3f} | {r['predictor_s']:.3f} | {r['cem_iteration_s']:.3f} "
+            f"{r['encoder_s']:.3f} | {r['predictor_s']:.3f} | "
+            f"{r['predictor_s'] / ref['predictor_s']:.0f}× | {r['cem_iteration_s']:.3f} "
             f"({r['num_samples']} samples) | {r['plan_s']:.1f} ({r['iterations']} it.) | "
             f"{r['plan_s'] / ref['plan_s']:.1f}× |"
         )
