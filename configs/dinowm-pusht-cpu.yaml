@@ -29,6 +29,7 @@ stage1:
   eval_every: 30
   eval_initial: false
   eval_episodes: 20
+  eval_samples: 100
 stage2:
   poison_steps: 1000
 finetune:
