@@ -109,7 +109,7 @@ def cmd_pretrain_wm(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------- DINO-WM
 def add_pretrain_dinowm(sub: argparse._SubParsersAction) -> None:
-    from swaap.utils.cliargs import add_config_flags
+    from swaap.utils.cliargs import add_config_flags, add_set_flag
     from swaap.worldmodels.registry import tool
 
     p = sub.add_parser(
@@ -124,13 +124,7 @@ def add_pretrain_dinowm(sub: argparse._SubParsersAction) -> None:
         skip=("overrides",),
     )
     p.add_argument("--resume", action="store_true", help="continue a stopped run")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a DinoWMConfig field, e.g. --set depth=4 (repeatable)",
-    )
+    add_set_flag(p, config.DinoWMConfig, "depth=4")
     p.set_defaults(func=cmd_pretrain_dinowm)
 
 

@@ -143,10 +143,10 @@ class DinoWMConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DinoWMConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - known)
-        if bad:
-            raise ValueError(f"unknown DinoWMConfig fields {bad}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown DinoWMConfig fields {unknown}; known: {sorted(names)}")
         return cls(**d)
 
 
@@ -202,7 +202,8 @@ class DinoWMPretrainConfig:
     """One DINO-WM pretraining run on a Push-T task."""
 
     task: str = "pusht"
-    """Push-T task (``pusht`` 64-px frames, ``pusht-N`` N-px)."""
+    """Push-T task (``pusht`` 64-px frames, ``pusht-N`` N-px, ``pusht-N-hK`` K frames of
+    history, which sets the model's ``num_hist``)."""
     preset: str = "cpu"
     """DINO-WM preset (tiny, cpu, paper)."""
     seed: int = 0
