@@ -212,6 +212,7 @@ def test_pretrain_runs_every_phase_and_resumes_identically(tmp_path):
     cfg = _tiny_run(tmp_path)
     s = pretrain(cfg, progress=False)
     assert 0 <= s["evaluation"]["success_rate"] <= 1 and "success_rate" in s["random_policy"]
+    assert all((tmp_path / "run" / f"{p}.csv").exists() for p in ("encoder", "predictor", "agent"))
     loaded, info = registry.load_checkpoint(s["checkpoint"])
     assert isinstance(loaded, DinoWM) and info["task"] == "pusht-16"
     with pytest.raises(FileExistsError, match="--resume"):

@@ -463,7 +463,32 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
     summary["steps"] = cfg.episodes * cfg.episode_steps
     summary["wall_time_s"] = float(sum(summary["timings"].values()))
     atomic_write_json(summary, summary_path)
+    write_logs(out)
     return summary
+
+
+def write_logs(run_dir: str | Path) -> list[Path]:
+    """Each finished phase's loss log as CSV (``encoder.csv``, ``predictor.csv``,
+    ``agent.csv``), from the phase files of a run directory."""
+    import csv
+    import io
+
+    from swaap.utils.io import atomic_write_text
+
+    run_dir, written = Path(run_dir), []
+    for phase in ("encoder", "predictor", "agent"):
+        path = run_dir / f"{phase}.pt"
+        if not path.exists():
+            continue
+        log = torch.load(path, map_location="cpu", weights_only=True).get("log") or []
+        if not log:
+            continue
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(log[0]))
+        w.writeheader()
+        w.writerows(log)
+        written.append(atomic_write_text(buf.getvalue(), run_dir / f"{phase}.csv"))
+    return written
 
 
 def evaluate_success(
