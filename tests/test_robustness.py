@@ -159,6 +159,9 @@ def test_cpu_experiments_take_the_victims_setting(tiny_entry, tmp_path, monkeypa
     with pytest.warns(FinetuneSettingWarning, match="no clean fine-tune robustness record"):
         cfg = experiment_config("cpu", {"victim": "cp-tiny"})
     assert cfg.finetune.epochs == 1
+    # an experiment that sets its own epochs is told its setting is unmeasured, not the paper's
+    with pytest.warns(FinetuneSettingWarning, match="the config's 7 epoch"):
+        experiment_config("cpu", {"victim": "cp-tiny", "finetune": {"epochs": 7}})
     entry = zoo.manifest("cp-tiny", directory)
     setting = {"epochs": 100, "lr": 1e-4, "horizon": 1, "batch_size": 256, "rho": 0.5}
     rec = {"setting": setting, "passes": True, "paper_setting": True}

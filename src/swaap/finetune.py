@@ -121,11 +121,19 @@ def resolve_for_victim(
             if entry is None
             else "has no clean fine-tune robustness record that passes (a zoo v1 victim)"
         )
+        if {"epochs", "lr"} & set(explicit):  # the experiment chose its own setting
+            what = (
+                f"fine-tuning at the config's {cfg.epochs} epoch(s), lr {cfg.lr:g}, a setting "
+                "no robustness record has measured"
+            )
+        else:
+            what = (
+                f"fine-tuning for {cfg.epochs} epoch(s) at lr {cfg.lr:g}, not the paper's 100, "
+                "because the paper's fine-tune lowered the clean return of the v1 victims "
+                "(walker-walk-1: 926.5 -> 604.7)"
+            )
         warnings.warn(
-            f"victim {victim} {why}: fine-tuning for {cfg.epochs} epoch(s) at lr {cfg.lr:g}, "
-            "not the paper's 100, because the paper's fine-tune lowered the clean return of the "
-            "v1 victims (walker-walk-1: 926.5 -> 604.7); `swaap zoo robustness` measures a "
-            "victim's setting",
+            f"victim {victim} {why}: {what}; `swaap zoo robustness` measures a victim's setting",
             FinetuneSettingWarning,
             stacklevel=2,
         )
