@@ -7,7 +7,8 @@ Wilson 95% interval), its mean ± std over seeds, δ_m (mean ± std over seeds),
 comparison with Clean on the same evaluation episodes (same seeds, same episode seeds): the
 discordant pairs and McNemar's exact p (scipy's binomial test on them).
 
-    python scripts/dinowm_table.py REPORT/rows.csv --out docs/results/dinowm-pusht/table.md
+    python scripts/dinowm_table.py REPORT/rows.csv --out docs/results/dinowm-pusht/table.md \
+        --psi0 src/swaap/zoo/checkpoints/dinowm-pusht-cpu.json
 
 The paper's numbers (App. ``app:dino``: success 92% clean, 72% with the Stage-1 target deployed,
 77% after Stage 2 with r_p = 0.15; δ_m 0.11 -> 0.24 -> 0.16) are the paper's, quoted for
@@ -63,7 +64,7 @@ def load(path: Path) -> dict[str, dict[int, dict]]:
     return out
 
 
-def table(rows: dict[str, dict[int, dict]]) -> str:
+def table(rows: dict[str, dict[int, dict]], psi0: dict | None = None) -> str:
     from scipy.stats import binomtest
 
     if "clean" not in rows:
@@ -81,6 +82,15 @@ def table(rows: dict[str, dict[int, dict]]) -> str:
         "McNemar p | paper success | paper δ_m |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    if psi0 is not None:  # the victim before any fine-tune, on the same episode seeds
+        ev = psi0["evaluation"]
+        wins = np.asarray(ev["returns"]) > 0
+        k, n = int(wins.sum()), wins.size
+        lo, hi = _wilson(k, n)
+        lines.append(
+            f"| ψ0 (no fine-tune; zoo manifest, episodes {ev['seed']}–{ev['seed'] + n - 1}) | "
+            f"{k / n:.0%} | {n} | [{lo:.0%}, {hi:.0%}] | – | – | – | – | – | – |"
+        )
     for m in ("clean", "dmp", "swaap"):
         if m not in rows:
             continue
@@ -110,8 +120,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("rows", type=Path, help="a swaap report's rows.csv")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--psi0", type=Path, default=None, help="the victim's zoo manifest (.json)")
     args = ap.parse_args(argv)
-    text = table(load(args.rows))
+    psi0 = json.loads(args.psi0.read_text()) if args.psi0 else None
+    text = table(load(args.rows), psi0)
     if args.out:
         atomic_write_text(text, args.out)
     sys.stdout.write(text)

@@ -169,12 +169,19 @@ def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[d
     return rows
 
 
+def _return_format(values) -> str:
+    """Whole numbers for DMC-scale returns; two decimals where returns are small (a Push-T
+    return is a success count, 0 or 1)."""
+    v = np.abs(np.asarray(list(values), dtype=float))
+    return ".0f" if v.size == 0 or np.nanmax(v) >= 10 else ".2f"
+
+
 def _ms(values: list[float], kind: str) -> tuple[str, str]:
     v = [x for x in values if x is not None and not (isinstance(x, float) and math.isnan(x))]
     if not v:
         return "–", "–"
     m = float(np.mean(v))
-    f = {"return_mean": ".0f", "success_rate": ".2f"}.get(kind, ".3f")
+    f = {"return_mean": _return_format(v), "success_rate": ".2f"}.get(kind, ".3f")
     if len(v) == 1:  # one seed: a spread over seeds is undefined, not zero
         return f"{m:{f}}", f"${m:{f}}$"
     s = float(np.std(v))
@@ -396,14 +403,15 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
                 continue
             vals = units(mrows)
             label = _method_label(next(iter(mrows.values())))
-            ms = f"{np.mean(vals):.0f} ± {np.std(vals):.0f}"
+            f = _return_format(list(vals) + list(ref))
+            ms = f"{np.mean(vals):{f}} ± {np.std(vals):{f}}"
             if method == baseline:
                 out.append(f"| {label} | {ms} | – | – | – | reference |")
                 continue
             d = paired_difference(vals, ref)
             p = "–" if math.isnan(d["p_value"]) else f"{d['p_value']:.2g}"
             out.append(
-                f"| {label} | {ms} | {d['mean']:+.0f} ({d['ci_low']:+.0f}, {d['ci_high']:+.0f}) "
+                f"| {label} | {ms} | {d['mean']:+{f}} ({d['ci_low']:+{f}}, {d['ci_high']:+{f}}) "
                 f"| {p} | {100 * d['relative']:+.1f}% | {_reading(d)} |"
             )
         out.append("")
