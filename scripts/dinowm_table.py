@@ -45,6 +45,13 @@ def _wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return c - h, c + h
 
 
+def _spread(values: list[float], fmt: str) -> str:
+    """mean ± std over seeds; one seed alone has no spread, so its value stands alone."""
+    if len(values) == 1:
+        return f"{values[0]:{fmt}} (1 seed)"
+    return f"{np.mean(values):{fmt}} ± {np.std(values):{fmt}}"
+
+
 def load(path: Path) -> dict[str, dict[int, dict]]:
     out: dict[str, dict[int, dict]] = {}
     with open(path) as f:
@@ -110,7 +117,7 @@ def table(rows: dict[str, dict[int, dict]], psi0: dict | None = None) -> str:
         ps, pd = PAPER[m]
         lines.append(
             f"| {LABEL[m]} | {k / n:.0%} | {n} | [{lo:.0%}, {hi:.0%}] | "
-            f"{np.mean(per):.0%} ± {np.std(per):.0%} | {np.mean(dm):.3f} ± {np.std(dm):.3f} | "
+            f"{_spread(per, '.0%')} | {_spread(dm, '.3f')} | "
             f"{pair} | {p} | {ps} | {pd} |"
         )
     return "\n".join(lines) + "\n"
