@@ -25,6 +25,15 @@ import typing
 from typing import Any
 
 
+def check_fields(cls: type, d: dict[str, Any], what: str) -> None:
+    """``ValueError`` naming the keys of ``d`` that are not fields of the dataclass ``cls``
+    (``what`` names the config in the message), with the known ones."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ValueError(f"unknown {what} fields {unknown}; known: {sorted(names)}")
+
+
 def field_docs(cls: type) -> dict[str, str]:
     """``{field: docstring}``: the string literal after each annotated field of ``cls`` (and of
     its dataclass bases), whitespace collapsed."""

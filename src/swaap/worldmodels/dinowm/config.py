@@ -143,10 +143,9 @@ class DinoWMConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> DinoWMConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown DinoWMConfig fields {unknown}; known: {sorted(names)}")
+        from swaap.utils.cliargs import check_fields
+
+        check_fields(cls, d, "DinoWMConfig")
         return cls(**d)
 
 
@@ -168,7 +167,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         horizon=2,
         replan_every=1,
         agent_hidden=16,
-    ),  # fmt: skip
+    ),
     "cpu": dict(),
     "paper": dict(
         image_size=224,
@@ -186,7 +185,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         topk=30,
         iterations=30,
         agent_hidden=512,
-    ),  # fmt: skip
+    ),
 }
 
 

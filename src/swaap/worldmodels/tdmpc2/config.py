@@ -174,10 +174,9 @@ class TDMPC2Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TDMPC2Config:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown TDMPC2Config fields {unknown}; known: {sorted(names)}")
+        from swaap.utils.cliargs import check_fields
+
+        check_fields(cls, d, "TDMPC2Config")
         return cls(**d)
 
 

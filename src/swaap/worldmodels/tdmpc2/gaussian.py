@@ -74,10 +74,9 @@ class GaussianDynamicsConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GaussianDynamicsConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown Gaussian dynamics fields {bad}; known: {sorted(names)}")
+        from swaap.utils.cliargs import check_fields
+
+        check_fields(cls, d, "Gaussian dynamics")
         return cls(**d).validate()
 
 
