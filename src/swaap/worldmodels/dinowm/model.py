@@ -137,12 +137,17 @@ class DinoWM(WorldModel):
         return z[..., -self.cfg.frame_latent_dim :]
 
     # ------------------------------------------------------------------ encoding
+    def frame_tokens(self, visual: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """A frame's tokens (..., P, D+E_p): its visual patch tokens (..., P, D) with the
+        proprio embedding of ``proprio`` (..., 4) tiled over the patches."""
+        prop = self.proprio_enc(proprio)
+        return torch.cat([visual, prop.unsqueeze(-2).expand(*visual.shape[:-1], -1)], -1)
+
     def encode_frame(self, frames: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
         """Frame latents (..., P·(D+E_p)) from frames (..., 3, S, S) and proprio (..., 4)."""
         lead = frames.shape[:-3]
         vis = self.encoder(frames.reshape(-1, *frames.shape[-3:]))
-        prop = self.proprio_enc(proprio.reshape(-1, proprio.shape[-1]))
-        tok = torch.cat([vis, prop.unsqueeze(1).expand(-1, vis.shape[1], -1)], -1)
+        tok = self.frame_tokens(vis, proprio.reshape(-1, proprio.shape[-1]))
         return tok.reshape(*lead, -1)
 
     def encode(self, obs: torch.Tensor, task: Any = None) -> torch.Tensor:

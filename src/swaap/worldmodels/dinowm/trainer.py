@@ -153,9 +153,8 @@ def predictor_loss(model: DinoWM, data, idx: torch.Tensor, device) -> torch.Tens
     ep, st = idx[:, 0:1], idx[:, 1:2] + torch.arange(h + 1)
     prop = data["proprio"][ep, st].to(device)
     acts = data["actions"][ep, st[:, :h]].to(device)  # (B, h, A)
-    vis = _visual(model, data, ep, st, device)
-    pe = model.proprio_enc(prop)  # trained here, frozen afterwards
-    tok = torch.cat([vis, pe.unsqueeze(-2).expand(*vis.shape[:-1], pe.shape[-1])], -1)
+    # the proprio encoder is trained here, frozen afterwards
+    tok = model.frame_tokens(_visual(model, data, ep, st, device), prop)
     pred = model.predict_frames(tok[:, :h], acts)
     return F.mse_loss(pred, tok[:, 1:].detach())
 
@@ -171,10 +170,8 @@ def _goal_batch(model: DinoWM, data, g: torch.Generator, batch: int, device):
 
         def frame(tt):
             e = ep if tt.dim() == 1 else ep.unsqueeze(-1)
-            vis = _visual(model, data, e, tt, device)
-            pe = model.proprio_enc(data["proprio"][e, tt].to(device))
-            tok = torch.cat([vis, pe.unsqueeze(-2).expand(*vis.shape[:-1], pe.shape[-1])], -1)
-            return tok.flatten(-2)
+            prop = data["proprio"][e, tt].to(device)
+            return model.frame_tokens(_visual(model, data, e, tt, device), prop).flatten(-2)
 
         def window(tt):
             """The latent of the history window ending at frame tt (before a trajectory's
@@ -299,12 +296,9 @@ def pretrain(cfg: DinoWMPretrainConfig, resume: bool = False, progress: bool = T
     if resume and conf_path.exists():
         old = json.loads(conf_path.read_text())
         old = old.get("pretrain_config", old)  # (early runs stored the dict alone)
-        if old != _config_dict(cfg):
-            diff = sorted(
-                k
-                for k in set(old) | set(_config_dict(cfg))
-                if old.get(k) != _config_dict(cfg).get(k)
-            )
+        new = _config_dict(cfg)
+        if old != new:
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise ValueError(f"{out}: --resume with a different config (fields {diff})")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(
