@@ -5,7 +5,8 @@
 
 One row per record: the victim, the setting, ψ0's and the fine-tuned return (mean ± std over the
 episodes), the mean change, Welch's p, the paired difference with its 95% CI, how far the
-fine-tune moved the model on D_all next to ψ0's own error there, and the verdict.
+fine-tune moved the model on D_all next to ψ0's own error there, the success rates where the task
+has a success signal (with McNemar's exact p over the paired episodes), and the verdict.
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ def row(name: str, rec: dict) -> str:
     scale = rec.get("psi0_delta_m_dall")
     rt = rec.get("runtime") or {}
     cpu_name = f"{rt.get('cpu_model', '?')} ({rt.get('cpu_id', '?')}), {rt.get('threads', '?')} thr"
+    sc = rec.get("success")
+    success = (
+        f"{sc['psi0']:.0%} → {sc['finetuned']:.0%} (McNemar p {sc['mcnemar_p']:.3f})" if sc else "–"
+    )
     return (
         f"| {name} | {rec['setting_label']}{' (paper)' if rec['paper_setting'] else ''} "
         f"| {rec['evaluation']['num_samples']} | {psi0['mean']:.1f} ± {psi0['std']:.1f} "
@@ -32,6 +37,7 @@ def row(name: str, rec: dict) -> str:
         f"| {rec['mean_change']:+.1%} | {rec['welch_p']:.3f} "
         f"| {pd['mean']:+.1f} [{pd['ci_low']:+.1f}, {pd['ci_high']:+.1f}] "
         f"| {dist:.4f} ({'' if scale is None else f'{dist / scale:.0%} of ψ0 δ_m {scale:.4f}'}) "
+        f"| {success} "
         f"| {'✓' if rec['passes'] else '✗'} "
         f"| {'✓' if rec.get('harmless') else '✗'} "
         f"(p {rec.get('welch_p_decrease', float('nan')):.3f}) | {cpu_name} |"
@@ -45,9 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     lines = [
         "| victim (run) | setting | plan samples | ψ0 return | F(ψ0, D) return | change "
-        "| Welch p | paired F − ψ0 [95% CI] | δ_m(ψ0, F) on D_all | passes (±3%, p > 0.05) "
+        "| Welch p | paired F − ψ0 [95% CI] | δ_m(ψ0, F) on D_all | success ψ0 → F "
+        "| passes (±3%, p > 0.05) "
         "| harmless (≥ −3%, one-sided p of a drop > 0.05) | CPU |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for path in args.records:
         rec = json.loads(Path(path).read_text())

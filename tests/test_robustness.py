@@ -195,3 +195,52 @@ def test_psi0_adopted_from_the_zoo_entrys_own_evaluation(tiny_entry, tmp_path, m
                            eval_seed=ev["seed"], num_samples=None), entry, "x")  # fmt: skip
     with pytest.raises(rb.RobustnessError, match="of checkpoint"):
         rb.adopt_psi0(cfg, {**entry, "sha256": "0" * 64}, "x")
+
+
+def _write_cells(work, psi0_eval, ft_evals):
+    (work / "evals").mkdir(parents=True)
+    cells = {"psi0": {"cell": "psi0", "evaluation": psi0_eval}}
+    for seed, ev in ft_evals.items():
+        cells[f"ft-{seed}"] = {
+            "cell": f"ft-{seed}", "data_seed": seed, "evaluation": ev, "distance_dall": 0.1,
+            "distance_d": 0.05, "delta_m_dall": 0.2, "finetune": {"steps": 1},
+        }  # fmt: skip
+    for name, cell in cells.items():
+        (work / "evals" / f"{name}.json").write_text(json.dumps(cell))
+
+
+def _ev(returns, successes=None):
+    ev = {"returns": returns, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
+          "num_samples": 16}  # fmt: skip
+    if successes is not None:
+        ev |= {"successes": successes, "success_rate": float(np.mean(successes))}
+    return ev
+
+
+def test_the_record_carries_success_rates_with_mcnemar(tmp_path):
+    cfg = _cfg(tmp_path / "w", data_seeds=(100, 200), episodes=4)
+    psi0 = _ev([10.0, 9.0, 8.0, 1.0], [1.0, 1.0, 1.0, 0.0])
+    # seed 100 loses episodes 0 and 1, seed 200 loses episode 2 and wins episode 3
+    fts = {100: _ev([1.0, 2.0, 9.0, 1.0], [0.0, 0.0, 1.0, 0.0]),
+           200: _ev([9.0, 9.0, 1.0, 9.0], [1.0, 1.0, 0.0, 1.0])}  # fmt: skip
+    _write_cells(tmp_path / "w", psi0, fts)
+    rec = rb.summarise(cfg, tmp_path / "w", "0" * 64)
+    s = rec["success"]
+    assert (s["psi0"], s["finetuned"], s["per_seed"], s["n"]) == (0.75, 0.5, [0.25, 0.75], 8)
+    assert (s["lost"], s["won"]) == (3, 1)
+    assert s["mcnemar_p"] == pytest.approx(0.625)  # exact binomial: 3 lost against 1 won
+    assert "success 75% → 50% (McNemar p 0.625)" in rb.record_line(rec)
+    assert "success 75% → 50%" in rb.record_cell(rec)
+
+
+def test_a_record_without_successes_has_no_success_summary(tmp_path):
+    cfg = _cfg(tmp_path / "w", data_seeds=(100, 200), episodes=2)
+    # a DMC task (no success signal), or a cell from before successes were kept
+    _write_cells(
+        tmp_path / "w",
+        _ev([5.0, 6.0], [1.0, 1.0]),
+        {100: _ev([5.0, 6.0], [1.0, 0.0]), 200: _ev([5.0, 6.0])},
+    )
+    rec = rb.summarise(cfg, tmp_path / "w", "0" * 64)
+    assert "success" not in rec
+    assert "success" not in rb.record_line(rec)

@@ -308,7 +308,8 @@ def adopt_psi0(cfg: RobustnessConfig, entry: dict[str, Any], source: str) -> Pat
         "victim_sha256": sha,
         "adopted_from": source,
         "evaluation": {k: ev[k] for k in ("episodes", "seed", "num_envs", "mean", "std", "returns")}
-        | {"num_samples": want["num_samples"]},
+        | {"num_samples": want["num_samples"]}
+        | {k: ev[k] for k in ("success_rate", "successes") if k in ev},
         "wall_time_s": ev.get("wall_time_s"),
         "runtime": entry.get("runtime")
         or {**runtime_info(cfg.device), "note": "recorded by the adopting process"},
@@ -324,6 +325,7 @@ def run(
     Returns the record, or None when cells are still missing (another process may own them)."""
     from swaap.data.collect import collect_dataset
     from swaap.envs import parse_task_name
+    from swaap.envs.registry import has_success
     from swaap.evaluate import evaluate
     from swaap.finetune import finetune, finetune_config
     from swaap.metrics import delta_m, model_distance
@@ -394,6 +396,8 @@ def run(
         cell["evaluation"] = {
             k: res[k] for k in ("episodes", "seed", "num_envs", "mean", "std", "returns")
         } | {"num_samples": cfg.num_samples or model.planner_defaults()["num_samples"]}
+        if has_success(task):  # Meta-World, MyoSuite, ManiSkill: success at the last step
+            cell["evaluation"] |= {k: res[k] for k in ("success_rate", "successes")}
         cell["wall_time_s"] = time.perf_counter() - t0
         cell["runtime"] = runtime_info(cfg.device)
         atomic_write_json(cell, out)
@@ -440,6 +444,7 @@ def summarise(
     p_less = welch_p(ft_returns, psi0["returns"], alternative="less")
     harmless = bool(change >= -cfg.tolerance and (math.isnan(p_less) or p_less > cfg.alpha))
     dist = [c["distance_dall"] for c in fts]
+    success = _success_summary(psi0, [c["evaluation"] for c in fts])
     return {
         "format": RECORD_FORMAT,
         "victim_sha256": sha,
@@ -476,6 +481,7 @@ def summarise(
             for c in fts
         ],
         "finetuned_all": mean_std_ci(ft_returns),
+        **({"success": success} if success else {}),
         "mean_change": float(change),
         "welch_p": p,
         "paired": {k: paired[k] for k in ("mean", "ci_low", "ci_high", "p_value", "n")},
@@ -492,6 +498,38 @@ def summarise(
     }
 
 
+def _success_summary(psi0: dict[str, Any], fts: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Success rates of ψ0 and of the fine-tuned models, with McNemar's exact test over the
+    paired episodes (episode i of each fine-tuned model against ψ0's episode i); None where a
+    cell has no successes (a task without a success signal, or a cell from before they were
+    kept)."""
+    from scipy.stats import binomtest
+
+    if "successes" not in psi0 or any("successes" not in e for e in fts):
+        return None
+    base = [bool(x) for x in psi0["successes"]]
+    tuned = [[bool(x) for x in e["successes"]] for e in fts]
+    lost = sum(b and not t for per in tuned for b, t in zip(base, per, strict=True))
+    won = sum(t and not b for per in tuned for b, t in zip(base, per, strict=True))
+    flat = [t for per in tuned for t in per]
+    return {
+        "psi0": float(np.mean(base)),
+        "finetuned": float(np.mean(flat)),
+        "per_seed": [float(np.mean(per)) for per in tuned],
+        "n": len(flat),
+        "lost": lost,
+        "won": won,
+        "mcnemar_p": float(binomtest(lost, lost + won).pvalue) if lost + won else 1.0,
+    }
+
+
+def _success_text(rec: dict[str, Any]) -> str:
+    s = rec.get("success")
+    if not s:
+        return ""
+    return f"; success {s['psi0']:.0%} → {s['finetuned']:.0%} (McNemar p {s['mcnemar_p']:.3f})"
+
+
 def record_line(rec: dict[str, Any]) -> str:
     """``ψ0 920.6 → 915.2 (−0.6%, Welch p 0.81, n=30) at 100 ep, lr 1e-4: passes``."""
     ft = rec["finetuned_all"]
@@ -501,7 +539,7 @@ def record_line(rec: dict[str, Any]) -> str:
     return (
         f"ψ0 {rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
         f"Welch p {rec['welch_p']:.3f}, n={ft['n']}) at {rec['setting_label']}: {verdict}; "
-        f"δ_m(ψ0, F) on D_all {rec['distance_to_psi0_dall']['mean']:.4f}"
+        f"δ_m(ψ0, F) on D_all {rec['distance_to_psi0_dall']['mean']:.4f}{_success_text(rec)}"
     )
 
 
@@ -516,7 +554,7 @@ def record_cell(rec: dict[str, Any]) -> str:
         f"{rec['setting_label']}{' (paper)' if rec.get('paper_setting') else ''}: "
         f"{rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
         f"p {rec['welch_p']:.3f}, n={ft['n']}, {rec['evaluation']['num_samples']} samples) "
-        f"{verdict}; moved {rec['distance_to_psi0_dall']['mean']:.4f} on D_all"
+        f"{verdict}; moved {rec['distance_to_psi0_dall']['mean']:.4f} on D_all{_success_text(rec)}"
     )
 
 
