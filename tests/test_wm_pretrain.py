@@ -83,8 +83,47 @@ def test_stop_and_resume_equals_one_run(base, tmp_path, monkeypatch, short_episo
     moved = [k for k in sa if not torch.equal(sa[k], s0[k])]
     if train == "dynamics":
         assert moved and all(k.startswith("_dynamics") for k in moved)
+        assert "initial_scale" not in info
     else:
         assert any(k.startswith("_pi") for k in moved) and any(k.startswith("_Qs") for k in moved)
+        # the scale starts at Q's 5-95 range on a first batch, and the resumed run reports it too
+        assert info["scale_init"] == "estimate" and info["initial_scale"] >= 1.0
+        cut = json.loads((tmp_path / "cut" / "summary.json").read_text())["pretrain_wm"]
+        assert cut["initial_scale"] == info["initial_scale"]
+
+
+def test_warm_started_scale_is_the_q_range_of_the_batch(base, monkeypatch):
+    from swaap.worldmodels.tdmpc2.agent import TDMPC2Agent
+
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(base))
+    model, _ = load_checkpoint(zoo.zoo_path("cp-wm-tiny"))
+    agent = TDMPC2Agent(model.cfg, model=model)
+    assert float(agent.scale.value) == 1.0
+    torch.manual_seed(0)
+    obs = torch.randn(model.cfg.horizon + 1, 64, model.cfg.obs_dim) * 3
+    # Q's output layer starts at zero (TD-MPC2's init), so the tiny entry's Q is flat: give it
+    # random output weights, spread over a range > 1, so the estimate is not the clamp's floor
+    with torch.no_grad():
+        for name, q in model._Qs.named_parameters():
+            if name == "params.2.weight":
+                q.normal_(0.0, 1.0)
+    torch.manual_seed(1)  # π(z) samples its action, as in the policy update
+    got = agent.warm_start_scale(obs)
+    torch.manual_seed(1)
+    z = model.encode(obs[0])
+    with torch.no_grad():
+        qs = model.Q(z, model.pi(z)[0], return_type="avg", detach=True)
+    want = float(agent.scale.percentile_range(qs))
+    assert want > 1.0  # not the clamp: the estimate is the range itself
+    assert got == pytest.approx(want, rel=1e-5)
+    assert float(agent.scale.value) == pytest.approx(want, rel=1e-5)
+    assert float(agent.state_dict()["scale"]["value"]) == pytest.approx(want, rel=1e-5)
+
+
+def test_scale_init_one_keeps_the_fresh_scale(base, tmp_path, monkeypatch, short_episodes):
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(base))
+    out = wp.pretrain_wm(_cfg(tmp_path / "one", updates=1, scale_init="one"), progress=False)
+    assert out["pretrain_wm"]["initial_scale"] == 1.0
 
 
 def test_settings_change_is_refused_and_zoo_add_keeps_the_makeup(
@@ -108,6 +147,7 @@ def test_settings_change_is_refused_and_zoo_add_keeps_the_makeup(
         (["--updates", "0"], "updates must be >= 1"),
         (["--transitions", "0"], "transitions must be >= 1"),
         (["--mpc-share", "2"], "mpc_share must be in"),
+        (["--scale-init", "zero"], "scale_init must be one of"),
     ],
 )
 def test_bad_input_is_one_line(tmp_path, capsys, argv, match):

@@ -151,6 +151,21 @@ class TDMPC2Agent:
             **pi_info,
         }
 
+    @torch.no_grad()
+    def warm_start_scale(self, obs: torch.Tensor, task=None) -> float:
+        """Set the RunningScale to the 5–95 percentile range of Q(z, π(z)) on ``obs`` (a batch of
+        sub-trajectories, (H+1, B, O); its first step, as the policy update's ``qs[0]``): the
+        value a scale carried over from the agent's own training would be near. A checkpoint
+        without its scale (the zoo's) otherwise restarts it at 1, and with Q in the hundreds the
+        first policy updates then weigh Q against the entropy term ~100 times more than they
+        should. Returns the scale."""
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        z = self.model.encode(obs[0], task)
+        action, _ = self.model.pi(z, task)
+        qs = self.model.Q(z, action, task, return_type="avg", detach=True)
+        self.scale.value = self.scale.percentile_range(qs).to(self.scale.value.device)
+        return float(self.scale.value)
+
     def update_pi(self, zs: torch.Tensor, task=None) -> dict[str, float]:
         """Policy loss: mean over t of rho^t * mean_B[-(entropy_coef * scaled_entropy + Q/S)]."""
         cfg = self.cfg

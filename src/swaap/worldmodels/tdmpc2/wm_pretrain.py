@@ -25,6 +25,7 @@ It collects ceil(transitions / episode_length) episodes; in a task whose episode
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -42,6 +43,7 @@ STATE_FORMAT = "swaap-pretrain-wm-state"
 CHUNK_FORMAT = "swaap-pretrain-wm-chunk"
 TRAIN_MODES = ("agent", "dynamics")
 DYNAMICS = ("keep", "gaussian")
+SCALE_INITS = ("estimate", "one")
 
 
 class PretrainWMError(ValueError):
@@ -85,6 +87,11 @@ class PretrainWMConfig:
     """Sub-trajectories per update (default: the agent's, 256)."""
     lr: float | None = None
     """Learning rate (default: the agent's, 3e-4)."""
+    scale_init: str = "estimate"
+    """TD-MPC2's RunningScale of Q at the start (``train=agent``): ``estimate`` sets it to the
+    5–95 percentile range of Q(z, π(z)) on a first batch of the buffer (the zoo's checkpoints do
+    not carry the scale of their own training); ``one`` restarts it at 1, as a fresh agent does
+    (runs made before this field)."""
     checkpoint_every: int = 500
     """Save a resume checkpoint every this many updates."""
     device: str = "cpu"
@@ -113,12 +120,21 @@ class PretrainWMConfig:
                 "dynamics=gaussian trains the Gaussian head by its NLL: it needs train=dynamics, "
                 f"got train={self.train!r}"
             )
+        if self.scale_init not in SCALE_INITS:
+            raise PretrainWMError(
+                f"scale_init must be one of {list(SCALE_INITS)}, got {self.scale_init!r}"
+            )
         if self.batch_size is not None and self.batch_size < 1:
             raise PretrainWMError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.lr is not None and not self.lr > 0:
             raise PretrainWMError(f"lr must be > 0, got {self.lr}")
         torch.device(self.device)
         return self
+
+
+def _initial_scale(run_dir: Path) -> float | None:
+    p = run_dir / "initial_scale.json"
+    return json.loads(p.read_text()).get("initial_scale") if p.exists() else None
 
 
 def chunk_is_mpc(k: int, share: float) -> bool:
@@ -253,6 +269,8 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     model, info = load_checkpoint(vpath, device=cfg.device)
     task = parse_task_name(info.get("task") or "")
     key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("run_dir", "device")}
+    if cfg.scale_init == "one":  # runs started before the scale's estimate resume unchanged
+        key.pop("scale_init")
     if cfg.dynamics == "keep":  # runs started before the Gaussian option resume unchanged
         key.pop("dynamics")
         key.pop("std_init")
@@ -337,6 +355,15 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
             state_path,
         )
 
+    if step == 0:
+        if cfg.train == "agent" and cfg.scale_init == "estimate":
+            obs, *_ = buffer.sample(batch, agent_cfg.horizon)
+            initial_scale = agent.warm_start_scale(obs)
+        else:
+            initial_scale = float(agent.scale.value)
+        atomic_write_json({"initial_scale": initial_scale}, run_dir / "initial_scale.json")
+    else:  # a resumed run's scale came back with the agent's state
+        initial_scale = _initial_scale(run_dir)
     bar = tqdm(total=cfg.updates, initial=step, desc=f"train ({cfg.train})", disable=not progress)
     rows: list[dict[str, float]] = []
     while step < cfg.updates:
@@ -389,6 +416,11 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
             "updates": cfg.updates,
             "batch_size": batch,
             "lr": agent_cfg.lr,
+            **(
+                {"scale_init": cfg.scale_init, "initial_scale": initial_scale}
+                if cfg.train == "agent"
+                else {}
+            ),  # fmt: skip
             "wall_time_s": wall,
             "collect_wall_time_s": collect_wall,
         },
