@@ -155,3 +155,30 @@ def test_bad_input_is_one_line(tmp_path, capsys, argv, match):
     err = capsys.readouterr().err
     assert code == 2 and match in err
     assert not (tmp_path / "x").exists()
+
+
+def test_buffer_from_copies_another_runs_chunks(base, tmp_path, monkeypatch, short_episodes):
+    monkeypatch.setenv("SWAAP_ZOO_DIR", str(base))
+    wp.pretrain_wm(_cfg(tmp_path / "a", updates=1), progress=False)
+
+    def no_rollout(*a, **k):
+        raise AssertionError("the buffer was collected again")
+
+    import swaap.data.collect
+
+    monkeypatch.setattr(swaap.data.collect, "rollout", no_rollout)
+    b = tmp_path / "b"  # another training setting on the same buffer
+    out = wp.pretrain_wm(
+        _cfg(b, updates=2, scale_init="one", buffer_from=str(tmp_path / "a")), progress=False
+    )
+    chunks = sorted(p.name for p in (tmp_path / "a" / "buffer").glob("chunk-*.pt"))
+    assert out["pretrain_wm"]["copied_chunks"] == len(chunks) == 4
+    for name in chunks:
+        assert (b / "buffer" / name).read_bytes() == (tmp_path / "a" / "buffer" / name).read_bytes()
+    with pytest.raises(wp.PretrainWMError, match="collected with other settings: mpc_share"):
+        wp.pretrain_wm(
+            _cfg(tmp_path / "c", mpc_share=0.5, buffer_from=str(tmp_path / "a")), progress=False
+        )
+    with pytest.raises(wp.PretrainWMError, match="not a pretrain-wm run"):
+        wp.pretrain_wm(_cfg(tmp_path / "d", buffer_from=str(tmp_path)), progress=False)
+    assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())

@@ -44,6 +44,11 @@ CHUNK_FORMAT = "swaap-pretrain-wm-chunk"
 TRAIN_MODES = ("agent", "dynamics")
 DYNAMICS = ("keep", "gaussian")
 SCALE_INITS = ("estimate", "one")
+#: what a buffer depends on (with the victim): a run may copy another's chunks where these match
+COLLECT_FIELDS = (
+    "transitions", "random_action_prob", "mpc_share", "mpc_samples", "chunk_episodes", "num_envs",
+    "seed",
+)  # fmt: skip
 
 
 class PretrainWMError(ValueError):
@@ -92,6 +97,11 @@ class PretrainWMConfig:
     5–95 percentile range of Q(z, π(z)) on a first batch of the buffer (the zoo's checkpoints do
     not carry the scale of their own training); ``one`` restarts it at 1, as a fresh agent does
     (runs made before this field)."""
+    buffer_from: str = ""
+    """Another ``pretrain-wm`` run directory to copy buffer chunks from instead of collecting
+    them. Its victim (sha256) and collection settings (:data:`COLLECT_FIELDS`) must equal this
+    run's; the buffer does not depend on the training settings, so training variants can share
+    one collection. Not part of the run's key (the copied chunks are the ones it would collect)."""
     checkpoint_every: int = 500
     """Save a resume checkpoint every this many updates."""
     device: str = "cpu"
@@ -167,10 +177,42 @@ def _episodes(transitions: dict[str, np.ndarray], ell: int) -> dict[str, torch.T
     }
 
 
-def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: bool):
+def _check_buffer_source(cfg: PretrainWMConfig, vsha: str) -> Path:
+    """``cfg.buffer_from`` as a path, after checking that its chunks are this run's."""
+    src = Path(cfg.buffer_from)
+    meta_path = src / "config.json"
+    if not meta_path.is_file():
+        raise PretrainWMError(f"--buffer-from {src}: not a pretrain-wm run (no config.json)")
+    meta = json.loads(meta_path.read_text())
+    theirs = meta.get("pretrain_wm_config") or {}
+    if meta.get("victim_sha256") != vsha:
+        raise PretrainWMError(
+            f"--buffer-from {src}: its victim is {str(meta.get('victim_sha256'))[:12]}…, "
+            f"this run's is {vsha[:12]}…"
+        )
+    ours = dataclasses.asdict(cfg)
+    differ = [f"{k} {theirs.get(k)!r} (here {ours[k]!r})" for k in COLLECT_FIELDS
+              if theirs.get(k) != ours[k]]  # fmt: skip
+    if differ:
+        raise PretrainWMError(
+            f"--buffer-from {src}: its buffer was collected with other settings: "
+            + ", ".join(differ)
+        )
+    return src / "buffer"
+
+
+def _collect(
+    cfg: PretrainWMConfig,
+    model,
+    task: str,
+    run_dir: Path,
+    progress: bool,
+    source: Path | None = None,
+):
     """The buffer: each chunk loaded from ``run_dir/buffer`` when a stopped run wrote it, else
-    collected and written, and its episodes added as they come (each chunk is read or made once).
-    Returns (buffer, stats)."""
+    copied from ``source`` (another run's buffer, checked by :func:`_check_buffer_source`) where
+    it has the chunk, else collected and written, and its episodes added as they come (each
+    chunk is read or made once). Returns (buffer, stats)."""
     from swaap.data.collect import rollout
     from swaap.envs import episode_length
     from swaap.worldmodels.tdmpc2.buffer import EpisodeBuffer
@@ -192,6 +234,13 @@ def _collect(cfg: PretrainWMConfig, model, task: str, run_dir: Path, progress: b
         n_ep = min(cfg.chunk_episodes, episodes - k * cfg.chunk_episodes)
         mpc = chunk_is_mpc(k, cfg.mpc_share)
         stats["mpc_chunks"] += int(mpc)
+        if not path.exists() and source is not None and (source / path.name).is_file():
+            import shutil
+
+            tmp = path.with_name(path.name + ".tmp")
+            shutil.copyfile(source / path.name, tmp)
+            tmp.replace(path)
+            stats["copied_chunks"] = stats.get("copied_chunks", 0) + 1
         if path.exists():
             chunk = torch.load(path, weights_only=True, map_location="cpu")
             if chunk.get("format") != CHUNK_FORMAT or int(chunk["episodes"]) != n_ep:
@@ -268,7 +317,12 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     vsha = sha256_file(vpath)
     model, info = load_checkpoint(vpath, device=cfg.device)
     task = parse_task_name(info.get("task") or "")
-    key = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("run_dir", "device")}
+    key = {
+        k: v
+        for k, v in dataclasses.asdict(cfg).items()
+        if k not in ("run_dir", "device", "buffer_from")
+    }
+    source = _check_buffer_source(cfg, vsha) if cfg.buffer_from else None
     if cfg.scale_init == "one":  # runs started before the scale's estimate resume unchanged
         key.pop("scale_init")
     if cfg.dynamics == "keep":  # runs started before the Gaussian option resume unchanged
@@ -311,7 +365,7 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
         raise PretrainWMError(f"{state_path} is not a pretrain-wm checkpoint")
     wall_before = 0.0 if st is None else float(st["wall_time_s"])
 
-    buffer, stats = _collect(cfg, model, task, run_dir, progress)
+    buffer, stats = _collect(cfg, model, task, run_dir, progress, source)
     collect_wall = time.perf_counter() - t0
 
     if cfg.dynamics == "gaussian":
@@ -407,6 +461,11 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
             "buffer_transitions": buffer.num_transitions,
             "buffer_episodes": stats["episodes"],
             "mpc_chunks": stats["mpc_chunks"],
+            **(
+                {"buffer_from": cfg.buffer_from, "copied_chunks": stats.get("copied_chunks", 0)}
+                if cfg.buffer_from
+                else {}
+            ),  # fmt: skip
             "chunks": stats["chunks"],
             "random_action_prob": cfg.random_action_prob,
             "buffer_return_mean": float(np.mean(stats["returns"])),
