@@ -244,3 +244,19 @@ def test_a_record_without_successes_has_no_success_summary(tmp_path):
     rec = rb.summarise(cfg, tmp_path / "w", "0" * 64)
     assert "success" not in rec
     assert "success" not in rb.record_line(rec)
+
+
+@pytest.mark.parametrize(
+    "task, epochs, lr, paper",
+    [
+        ("walker-walk", 100, 1e-4, True),
+        ("walker-walk", 500, 1e-4, False),
+        ("mw-drawer-close", 500, 1e-4, True),  # the paper: 500 epochs for the non-DMC suites
+        ("mw-drawer-close", 100, 1e-4, False),
+        ("myo-reach", 500, 1e-2, True),  # and lr 1e-2 for MyoSuite
+        ("myo-reach", 500, 1e-4, False),
+    ],
+)
+def test_the_paper_setting_is_the_suites(task, epochs, lr, paper):
+    cfg = rb.RobustnessConfig(victim="not-a-zoo-entry", epochs=epochs, lr=lr)
+    assert cfg.is_paper_setting(task) is paper

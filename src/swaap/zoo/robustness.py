@@ -140,10 +140,14 @@ class RobustnessConfig:
     def setting(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in SETTING_FIELDS}
 
-    def is_paper_setting(self) -> bool:
+    def is_paper_setting(self, task: str | None = None) -> bool:
+        """Whether the setting is the paper's fine-tune for the victim's suite (App.
+        "Hyperparameters": 100 epochs for DMControl, 500 for the others; lr 1e-2 for MyoSuite,
+        1e-4 for the others), on |D| = 5,000. ``task``: the victim's, when known."""
         from swaap.finetune import finetune_config
+        from swaap.runner.config import suite_protocol
 
-        paper = finetune_config("paper")
+        paper = finetune_config("paper", **suite_protocol(self.victim, task).get("finetune", {}))
         return all(getattr(paper, k) == getattr(self, k) for k in SETTING_FIELDS) and (
             self.data_size == 5000
         )
@@ -403,7 +407,9 @@ def run(
         atomic_write_json(cell, out)
     if not all((work / "evals" / f"{n}.json").exists() for n in names):
         return None
-    record = summarise(cfg, work, sha, psi0_dall=delta_m(model, dall.z, dall.action, dall.next_z))
+    record = summarise(
+        cfg, work, sha, psi0_dall=delta_m(model, dall.z, dall.action, dall.next_z), task=task
+    )
     atomic_write_json(record, work / "record.json")
     return record
 
@@ -427,7 +433,11 @@ def welch_p(a: list[float], b: list[float], alternative: str = "two-sided") -> f
 
 
 def summarise(
-    cfg: RobustnessConfig, work: Path, sha: str, psi0_dall: float | None = None
+    cfg: RobustnessConfig,
+    work: Path,
+    sha: str,
+    psi0_dall: float | None = None,
+    task: str | None = None,
 ) -> dict[str, Any]:
     """The record from the saved cells."""
     from swaap.metrics import mean_std_ci, paired_difference
@@ -450,7 +460,7 @@ def summarise(
         "victim_sha256": sha,
         "setting": cfg.setting(),
         "setting_label": setting_label(cfg.setting()),
-        "paper_setting": cfg.is_paper_setting(),
+        "paper_setting": cfg.is_paper_setting(task),
         "data": {
             "size": cfg.data_size,
             "seeds": list(cfg.data_seeds),
