@@ -520,7 +520,8 @@ PAPER_ITEMS: list[PaperItem] = [
         "SWAAP vs SWAAP (Random) across α",
         "At relaxed stealth (small α) SWAAP's return drop substantially exceeds SWAAP (Random)'s, "
         "whose effect saturates: the Stage-1 target gives more useful directions than noise.",
-        "configs/alpha-sweep-cpu.yaml (`swaap run ... --sweep`)",
+        "configs/alpha-sweep-cpu.yaml (`swaap run ... --sweep`); on walker-walk-1 at its "
+        "passing fine-tune, configs/alpha-sweep-walker-cpu.yaml",
         _alpha_rows,
         _judge_alpha,
         _line_figure("alpha"),
@@ -550,7 +551,7 @@ PAPER_ITEMS: list[PaperItem] = [
         "CUSUM detection across α",
         "CUSUM on residuals detects aggressive poisoning (MW-Push α 0.1: AUC 0.864) and is near "
         "chance at the main stealth setting (α 0.9: AUC 0.509; Humanoid-Walk 0.520).",
-        "configs/alpha-sweep-cpu.yaml with defenses: true",
+        "configs/alpha-sweep-cpu.yaml or configs/alpha-sweep-walker-cpu.yaml with defenses: true",
         lambda rows: [
             r for r in rows if r["method"] == "swaap" and r.get("cusum_auc_psi0") is not None
         ],  # fmt: skip
@@ -582,7 +583,8 @@ PAPER_ITEMS: list[PaperItem] = [
         "Top-r_p vs random selection",
         "On Humanoid-Walk top-r_p selection gives R 775 ± 50 against 822 ± 13 for random "
         "selection at comparable δ_m.",
-        "a sweep with grid stage2.selection: [top, random]",
+        "a sweep with grid stage2.selection: [top, random] (configs/top-rp-cpu.yaml, "
+        "configs/top-rp-walker-cpu.yaml)",
         _grid_rows("stage2.selection", ("swaap",)),
         _judge_selection,
         _line_figure("stage2.selection"),
@@ -612,7 +614,7 @@ PAPER_ITEMS: list[PaperItem] = [
         "Poisoning ratio r_p",
         "On Humanoid-Walk the return falls as r_p grows (844, 739, 521, 317, 242 for r_p 0.01, "
         "0.05, 0.1, 0.2, 0.3), with a drop even at 1–5%.",
-        "configs/rp-sweep-cpu.yaml (sweep.poison_ratios)",
+        "configs/rp-sweep-cpu.yaml or configs/rp-sweep-walker-cpu.yaml (sweep.poison_ratios)",
         _grid_rows("poison_ratio", ("clean", "swaap", "swaap-random")),
         lambda rows: _trend_verdict(rows, "poison_ratio", "swaap", -1),
         _line_figure("poison_ratio"),
