@@ -217,6 +217,28 @@ def test_report_keeps_experiments_apart_and_refuses_mixed_configs(tmp_path):
         build_report([tmp_path], tmp_path / "y")
 
 
+def test_an_rp_sweeps_shared_clean_row_counts_once(tmp_path):
+    """Each trial of an r_p sweep writes the Clean row of its cached stages under its own trial
+    hash: one result, not two seeds; a Clean row that measured something else is still refused."""
+    from swaap.runner.report import ReportError, load_rows
+
+    base = {"name": "rp", "task": "walker-walk", "victim": "v", "seed": 0, "return_std": 5.0,
+            "delta_d": 0.3, "delta_d_ref": 0.3, "delta_m": 0.2, "delta_m_ref": 0.2}  # fmt: skip
+    rows = [dict(base, method="clean", alpha=None, poison_ratio=None, return_mean=900.0,
+                 config_hash=f"c{rp}") for rp in (5, 10, 30)]  # fmt: skip
+    rows += [dict(base, method="swaap", alpha=0.9, poison_ratio=rp / 100, return_mean=880.0 - rp,
+                  config_hash=f"c{rp}") for rp in (5, 10, 30)]  # fmt: skip
+    with ResultStore(tmp_path / "a" / "results.sqlite") as s:
+        for r in rows:
+            s.upsert(r)
+    got = load_rows([tmp_path / "a"])
+    assert [r["method"] for r in got].count("clean") == 1 and len(got) == 4
+    with ResultStore(tmp_path / "a" / "results.sqlite") as s:  # another Clean for the same cell
+        s.upsert(dict(rows[0], config_hash="c99", return_mean=901.0))
+    with pytest.raises(ReportError, match="different configs"):
+        load_rows([tmp_path / "a"])
+
+
 def test_store_adds_new_columns_to_an_old_file(tmp_path):
     import sqlite3
 

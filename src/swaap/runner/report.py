@@ -155,10 +155,14 @@ def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[d
             raise ReportError(f"no results for experiment(s) {missing}; the stores hold {have}")
         rows = [r for r in rows if r.get("name") in names]
     seen: dict[tuple, dict[str, Any]] = {}
+    kept: list[dict[str, Any]] = []
     for r in rows:
         cell = (r.get("name"), r.get("task"), r.get("seed"), r["method"], r.get("alpha"),
                 r.get("poison_ratio"))  # fmt: skip
         o = seen.setdefault(cell, r)
+        if o is not r and _same_shared_result(o, r):
+            continue  # one cached Clean / DMP stage, written by each trial of an r_p or α sweep
+        kept.append(r)
         if o is not r and o.get("config_hash") != r.get("config_hash"):
             raise ReportError(
                 f"experiment {cell[0]!r} has two results for task {cell[1]}, seed {cell[2]}, "
@@ -166,7 +170,21 @@ def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[d
                 f"({o.get('config_hash')} in {o['_root']}, {r.get('config_hash')} in "
                 f"{r['_root']}): give the experiments different names or report one root"
             )
-    return rows
+    return kept
+
+
+#: what a row measured: two rows equal in all of these report one result
+_MEASURED = ("return_mean", "return_std", "delta_d", "delta_m", "delta_m_ref",
+             "distance_to_target", "eval_episodes", "plan_samples")  # fmt: skip
+
+
+def _same_shared_result(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether ``a`` and ``b`` are one result of a method that depends on neither α nor r_p (no
+    α, no r_p in the row: Clean, DMP) that two trials of a sweep over those wrote, each under its
+    own trial hash, from the same cached stages."""
+    if a.get("alpha") is not None or a.get("poison_ratio") is not None:
+        return False
+    return all(a.get(k) == b.get(k) for k in _MEASURED)
 
 
 def _return_format(values) -> str:
