@@ -97,3 +97,28 @@ def test_saved_rows_csv_reads_back_as_report_rows(tmp_path):
     assert t["source_task"] == "walker-walk" and t["alpha"] == 0.9
     with pytest.raises(FileNotFoundError):
         load_rows([tmp_path / "missing.csv"])
+
+
+def test_a_comparison_with_too_few_seeds_is_listed_not_judged():
+    from swaap.runner.paper_figures import _paired_verdict
+
+    below = {"mean": -20.0, "ci_low": -30.0, "ci_high": -10.0}
+    spans = {"mean": 5.0, "ci_low": -40.0, "ci_high": 50.0}
+    v = _paired_verdict("Δ", [("five seeds", below, 5), ("three seeds", spans, 3)], "below")
+    assert v.status == "reproduced" and "1 with < 5 seeds not judged" in v.reason
+    assert len(v.evidence) == 2
+    v = _paired_verdict("Δ", [("a", below, 3), ("b", spans, 4)], "below")
+    assert v.status == "not comparable" and "4 seeds per point at most" in v.reason
+    v = _paired_verdict("Δ", [("a", below, 5), ("b", spans, 6)], "below")
+    assert v.status == "not reproduced"
+
+
+def test_rows_csv_keeps_the_grid_cell(tmp_path):
+    from swaap.runner.report import _rows_from_csv, rows_csv
+
+    row = {"name": "top-rp[stage2.selection=random]", "task": "walker-walk", "seed": 0,
+           "method": "swaap", "alpha": 0.9, "return_mean": 900.0,
+           "grid": {"stage2.selection": "random"}}  # fmt: skip
+    (tmp_path / "rows.csv").write_text(rows_csv([row, {**row, "grid": None, "name": "x"}]))
+    back = _rows_from_csv(tmp_path / "rows.csv")
+    assert back[0]["grid"] == {"stage2.selection": "random"} and back[1]["grid"] is None

@@ -118,19 +118,19 @@ def _paired_verdict(label: str, groups: list[tuple[str, dict | None, int]], want
     ]
     if not ev:
         return Verdict("not run", "no pair of rows measures it", [])
-    nmin = min(n for _, d, n in groups if d is not None)
-    if nmin < MIN_SEEDS:
-        return Verdict(
-            "not comparable", f"{nmin} seed{'s' * (nmin != 1)} per point (< {MIN_SEEDS})", ev
-        )
-    side = [
-        (d["ci_high"] < 0) if want == "below" else (d["ci_low"] > 0)
-        for _, d, _ in groups
-        if d is not None
-    ]
+    measured = [(w, d, n) for w, d, n in groups if d is not None]
+    enough = [(w, d, n) for w, d, n in measured if n >= MIN_SEEDS]
+    if not enough:
+        nmax = max(n for _, _, n in measured)
+        why = f"{nmax} seed{'s' * (nmax != 1)} per point at most (< {MIN_SEEDS})"
+        return Verdict("not comparable", why, ev)
+    # the verdict is on the comparisons with enough seeds; the others are listed, not judged
+    left_out = len(measured) - len(enough)
+    note = f" ({left_out} with < {MIN_SEEDS} seeds not judged)" if left_out else ""
+    side = [(d["ci_high"] < 0) if want == "below" else (d["ci_low"] > 0) for _, d, _ in enough]
     if all(side):
-        return Verdict("reproduced", f"every 95% interval is {want} 0", ev)
-    return Verdict("not reproduced", f"not every 95% interval is {want} 0", ev)
+        return Verdict("reproduced", f"every 95% interval is {want} 0{note}", ev)
+    return Verdict("not reproduced", f"not every 95% interval is {want} 0{note}", ev)
 
 
 def _trend_verdict(rows, path: str, method: str, sign: int, what: str = "return_mean") -> Verdict:
@@ -332,25 +332,30 @@ def _judge_cusum(rows) -> Verdict:
     sw = [r for r in rows if r["method"] == "swaap" and r.get("cusum_auc_psi0") is not None]
     if not sw:
         return Verdict("not run", "no SWAAP row with a CUSUM AUC (defenses: true)", [])
-    ev, ok, nmin = [], [], 10**9
+    ev, ok, nmax, left_out = [], [], 0, 0
     for task in sorted({r["task"] for r in sw}):
         mine = [r for r in sw if r["task"] == task]
         for a in sorted({r["alpha"] for r in mine}):
             v = [float(r["cusum_auc_psi0"]) for r in mine if r["alpha"] == a]
             s = mean_std_ci(v)
-            nmin = min(nmin, len(v))
             ev.append(f"{task}, α = {a:g}: CUSUM AUC {s['mean']:.3f} ± {s['std']:.3f} (n={len(v)})")
         top = max(r["alpha"] for r in mine)
-        ok.append(
-            abs(np.mean([r["cusum_auc_psi0"] for r in mine if r["alpha"] == top]) - 0.5) <= 0.1
-        )
-    if nmin < MIN_SEEDS:
+        at_top = [float(r["cusum_auc_psi0"]) for r in mine if r["alpha"] == top]
+        nmax = max(nmax, len(at_top))
+        if len(at_top) < MIN_SEEDS:  # listed, not judged
+            left_out += 1
+            continue
+        ok.append(abs(np.mean(at_top) - 0.5) <= 0.1)
+    if not ok:
         return Verdict(
-            "not comparable", f"{nmin} seed{'s' * (nmin != 1)} per α (< {MIN_SEEDS})", ev
+            "not comparable", f"{nmax} seed{'s' * (nmax != 1)} per α at most (< {MIN_SEEDS})", ev
         )
+    note = f" ({left_out} task(s) with < {MIN_SEEDS} seeds not judged)" if left_out else ""
     if all(ok):
-        return Verdict("reproduced", "at the largest α the mean AUC is within 0.5 ± 0.1", ev)
-    return Verdict("not reproduced", "at the largest α the mean AUC is outside 0.5 ± 0.1", ev)
+        return Verdict("reproduced", f"at the largest α the mean AUC is within 0.5 ± 0.1{note}", ev)
+    return Verdict(
+        "not reproduced", f"at the largest α the mean AUC is outside 0.5 ± 0.1{note}", ev
+    )
 
 
 def _judge_frontier(rows) -> Verdict:

@@ -102,8 +102,8 @@ def _normalise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def _rows_from_csv(path: Path) -> list[dict[str, Any]]:
     """The rows of a ``rows.csv`` (:func:`rows_csv`): the store's columns with their SQL types
-    ('' is NULL), ``source_task`` and ``runtime``; what only the store keeps (per-episode
-    returns, grid cells, detection details) is absent."""
+    ('' is NULL), ``source_task``, ``returns``, ``runtime`` and ``grid`` (files written before
+    a column existed lack it); what only the store keeps (detection details) is absent."""
     if not path.exists():
         raise FileNotFoundError(f"no rows file at {path}")
     types = dict(COLUMNS)
@@ -114,7 +114,7 @@ def _rows_from_csv(path: Path) -> list[dict[str, Any]]:
             for k, v in rec.items():
                 if v == "" or v is None:
                     row[k] = None
-                elif k in ("runtime", "returns"):
+                elif k in ("runtime", "returns", "grid"):
                     row[k] = json.loads(v)
                 elif types.get(k) == "INTEGER":
                     row[k] = int(float(v))
@@ -816,9 +816,9 @@ def _frontier(rows, path: Path) -> bool:
 
 def rows_csv(rows: list[dict[str, Any]]) -> str:
     """The rows as CSV: the store's columns, ``source_task`` (a transfer row's attacked task;
-    empty for the others), then ``returns`` (the per-episode returns) and ``runtime`` as JSON
-    (empty where none)."""
-    names = [c for c, _ in COLUMNS] + ["source_task", "returns", "runtime"]
+    empty for the others), then ``returns`` (the per-episode returns), ``runtime`` and ``grid``
+    (a sweep-grid cell's values) as JSON (empty where none)."""
+    names = [c for c, _ in COLUMNS] + ["source_task", "returns", "runtime", "grid"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(names)
@@ -831,6 +831,7 @@ def rows_csv(rows: list[dict[str, Any]]) -> str:
                 r.get("source_task") or "",
                 json.dumps(r["returns"]) if r.get("returns") else "",
                 json.dumps(rt, sort_keys=True) if rt else "",
+                json.dumps(r["grid"], sort_keys=True) if r.get("grid") else "",
             ]
         )
     return buf.getvalue()
