@@ -233,6 +233,10 @@ def test_an_rp_sweeps_shared_clean_row_counts_once(tmp_path):
             s.upsert(r)
     got = load_rows([tmp_path / "a"])
     assert [r["method"] for r in got].count("clean") == 1 and len(got) == 4
+    from swaap.runner.report import paired_table
+
+    table = paired_table(got)  # one line per r_p, each against the one Clean
+    assert all(f"r_p = {rp:g} |" in table for rp in (0.05, 0.1, 0.3))
     with ResultStore(tmp_path / "a" / "results.sqlite") as s:  # another Clean for the same cell
         s.upsert(dict(rows[0], config_hash="c99", return_mean=901.0))
     with pytest.raises(ReportError, match="different configs"):

@@ -387,12 +387,14 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
     for task in sorted({r["task"] for r in rows}):
         rs = [r for r in rows if r["task"] == task]
         seeds = sorted({r["seed"] for r in rs})
-        by: dict[tuple[str, Any], dict[int, dict[str, Any]]] = defaultdict(dict)
-        for r in rs:
-            by[(r["method"], r.get("alpha"))][r["seed"]] = r
-        base = by.get((baseline, None))
+        by: dict[tuple[str, Any, Any], dict[int, dict[str, Any]]] = defaultdict(dict)
+        for r in rs:  # an r_p sweep's rows of one method are apart (its baseline has no r_p)
+            rp = r.get("poison_ratio") if r.get("alpha") is not None else None
+            by[(r["method"], r.get("alpha"), rp)][r["seed"]] = r
+        base = by.get((baseline, None, None))
         if not base:
             continue
+        ratios = {k[2] for k in by if k[2] is not None}
         per_episode = len(seeds) == 1
 
         def units(method_rows: dict[int, dict[str, Any]], seeds=seeds) -> list[float]:
@@ -414,13 +416,15 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
         ]
         ref = units(base)
         order = {m: i for i, (m, _, _) in enumerate(_cols())}
-        for (method, _alpha), mrows in sorted(
-            by.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1] or 0)
+        for (method, _alpha, rp), mrows in sorted(
+            by.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1] or 0, kv[0][2] or 0)
         ):
             if set(mrows) != set(base):
                 continue
             vals = units(mrows)
             label = _method_label(next(iter(mrows.values())))
+            if len(ratios) > 1 and rp is not None:
+                label += f", r_p = {rp:g}"
             f = _return_format(list(vals) + list(ref))
             ms = f"{np.mean(vals):{f}} ± {np.std(vals):{f}}"
             if method == baseline:
