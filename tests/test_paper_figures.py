@@ -122,3 +122,19 @@ def test_rows_csv_keeps_the_grid_cell(tmp_path):
     (tmp_path / "rows.csv").write_text(rows_csv([row, {**row, "grid": None, "name": "x"}]))
     back = _rows_from_csv(tmp_path / "rows.csv")
     assert back[0]["grid"] == {"stage2.selection": "random"} and back[1]["grid"] is None
+
+
+def test_cusum_keeps_an_rp_sweeps_values_apart():
+    from swaap.runner.paper_figures import _judge_cusum
+
+    rows = [
+        {"task": "walker-walk · rp", "method": "swaap", "alpha": 0.9, "poison_ratio": rp,
+         "seed": s, "cusum_auc_psi0": auc + 0.01 * s}
+        for rp, auc in ((0.05, 0.52), (0.3, 0.9)) for s in range(5)
+    ]  # fmt: skip
+    v = _judge_cusum(rows)
+    assert any("r_p = 0.05, α = 0.9: CUSUM AUC 0.540" in e and "(n=5)" in e for e in v.evidence)
+    assert any("r_p = 0.3, α = 0.9: CUSUM AUC 0.920" in e for e in v.evidence)
+    assert v.status == "not reproduced"  # r_p 0.3 is far from chance
+    v = _judge_cusum([r for r in rows if r["poison_ratio"] == 0.05])
+    assert v.status == "reproduced"

@@ -334,23 +334,28 @@ def _judge_cusum(rows) -> Verdict:
         return Verdict("not run", "no SWAAP row with a CUSUM AUC (defenses: true)", [])
     ev, ok, nmax, left_out = [], [], 0, 0
     for task in sorted({r["task"] for r in sw}):
-        mine = [r for r in sw if r["task"] == task]
-        for a in sorted({r["alpha"] for r in mine}):
-            v = [float(r["cusum_auc_psi0"]) for r in mine if r["alpha"] == a]
-            s = mean_std_ci(v)
-            ev.append(f"{task}, α = {a:g}: CUSUM AUC {s['mean']:.3f} ± {s['std']:.3f} (n={len(v)})")
-        top = max(r["alpha"] for r in mine)
-        at_top = [float(r["cusum_auc_psi0"]) for r in mine if r["alpha"] == top]
-        nmax = max(nmax, len(at_top))
-        if len(at_top) < MIN_SEEDS:  # listed, not judged
-            left_out += 1
-            continue
-        ok.append(abs(np.mean(at_top) - 0.5) <= 0.1)
+        # an r_p sweep's values stay apart: one group per (r_p, α)
+        for rp in sorted({r.get("poison_ratio") for r in sw if r["task"] == task}, key=str):
+            mine = [r for r in sw if r["task"] == task and r.get("poison_ratio") == rp]
+            where = task if rp is None else f"{task}, r_p = {rp:g}"
+            for a in sorted({r["alpha"] for r in mine}):
+                v = [float(r["cusum_auc_psi0"]) for r in mine if r["alpha"] == a]
+                s = mean_std_ci(v)
+                ev.append(
+                    f"{where}, α = {a:g}: CUSUM AUC {s['mean']:.3f} ± {s['std']:.3f} (n={len(v)})"
+                )
+            top = max(r["alpha"] for r in mine)
+            at_top = [float(r["cusum_auc_psi0"]) for r in mine if r["alpha"] == top]
+            nmax = max(nmax, len(at_top))
+            if len(at_top) < MIN_SEEDS:  # listed, not judged
+                left_out += 1
+                continue
+            ok.append(abs(np.mean(at_top) - 0.5) <= 0.1)
     if not ok:
         return Verdict(
             "not comparable", f"{nmax} seed{'s' * (nmax != 1)} per α at most (< {MIN_SEEDS})", ev
         )
-    note = f" ({left_out} task(s) with < {MIN_SEEDS} seeds not judged)" if left_out else ""
+    note = f" ({left_out} group(s) with < {MIN_SEEDS} seeds not judged)" if left_out else ""
     if all(ok):
         return Verdict("reproduced", f"at the largest α the mean AUC is within 0.5 ± 0.1{note}", ev)
     return Verdict(
@@ -503,13 +508,25 @@ def _judge_ft_sizes(rows) -> Verdict:
 def _judge_realisation(rows) -> Verdict:
     ev = []
     for task in sorted({r["task"] for r in rows}):
-        g = _seed_groups([r for r in rows if r["task"] == task], lambda r: (r["method"],))
+        mine = [r for r in rows if r["task"] == task]
+
+        def key(r):  # each α and r_p of a method apart (Clean has neither)
+            a = r.get("alpha")
+            return (r["method"], a, r.get("poison_ratio") if a is not None else None)
+
+        g = _seed_groups(mine, key)
+        shown = ("clean", "swaap", "dmp-data")
+        keys = sorted((k for k in g if k[0] in shown),
+                      key=lambda k: (shown.index(k[0]), k[1] or 0, k[2] or 0))  # fmt: skip
+        several = {m: sum(k[0] == m for k in keys) > 1 for m in shown}
         parts = []
-        for m in ("clean", "swaap", "dmp-data"):
-            v = [x["distance_to_target"] for x in g.get((m,), {}).values()
+        for k in keys:
+            m, a, rp = k
+            v = [x["distance_to_target"] for x in g[k].values()
                  if x.get("distance_to_target") is not None]  # fmt: skip
+            label = m + (f" (α {a:g}, r_p {rp:g})" if several[m] and a is not None else "")
             if v:
-                parts.append(f"{m} {np.mean(v):.3f} ± {np.std(v):.3f} (n={len(v)})")
+                parts.append(f"{label} {np.mean(v):.3f} ± {np.std(v):.3f} (n={len(v)})")
         if parts:
             ev.append(f"{task}: δ_m(ψ̂, F(ψ0, ·)) on D_all: " + ", ".join(parts))
     if not ev:
