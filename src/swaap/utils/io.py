@@ -52,6 +52,17 @@ def atomic_write_json(obj: Any, path: str | os.PathLike) -> Path:
     return atomic_write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n", path)
 
 
+def atomic_copy(src: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """Copy file ``src`` to ``path`` through a temporary file in ``path``'s folder."""
+    import shutil
+
+    def write(f) -> None:
+        with open(src, "rb") as g:
+            shutil.copyfileobj(g, f)
+
+    return _atomic_write(path, write)
+
+
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

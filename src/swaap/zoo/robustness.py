@@ -49,7 +49,13 @@ from typing import Any
 import numpy as np
 
 from swaap.finetune import SETTING_FIELDS
-from swaap.utils.io import atomic_write_json, git_revision, runtime_info, sha256_file
+from swaap.utils.io import (
+    atomic_copy,
+    atomic_write_json,
+    git_revision,
+    runtime_info,
+    sha256_file,
+)
 
 RECORD_FORMAT = "swaap-finetune-robustness"
 
@@ -237,7 +243,6 @@ def reuse_from(cfg: RobustnessConfig, other: str | Path) -> list[str]:
     ``cfg.work_dir``, so a search over settings measures ψ0 and collects D once; at the same
     setting (a screen on fewer data seeds) its fine-tune cells too. Returns the copied files;
     refuses a run whose data or evaluation settings differ."""
-    import shutil
 
     other = Path(other)
     have = (
@@ -271,9 +276,7 @@ def reuse_from(cfg: RobustnessConfig, other: str | Path) -> list[str]:
     for rel in rels:
         src, dst = other / rel, work / rel
         if src.exists() and not dst.exists():
-            tmp = dst.with_name(dst.name + ".tmp")
-            shutil.copyfile(src, tmp)
-            tmp.replace(dst)
+            atomic_copy(src, dst)
             copied.append(rel)
     return copied
 

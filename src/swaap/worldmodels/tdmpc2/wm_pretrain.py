@@ -37,7 +37,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision, runtime_info
+from swaap.utils.io import (
+    atomic_copy,
+    atomic_torch_save,
+    atomic_write_json,
+    git_revision,
+    runtime_info,
+)
 
 STATE_FORMAT = "swaap-pretrain-wm-state"
 CHUNK_FORMAT = "swaap-pretrain-wm-chunk"
@@ -235,11 +241,7 @@ def _collect(
         mpc = chunk_is_mpc(k, cfg.mpc_share)
         stats["mpc_chunks"] += int(mpc)
         if not path.exists() and source is not None and (source / path.name).is_file():
-            import shutil
-
-            tmp = path.with_name(path.name + ".tmp")
-            shutil.copyfile(source / path.name, tmp)
-            tmp.replace(path)
+            atomic_copy(source / path.name, path)
             stats["copied_chunks"] = stats.get("copied_chunks", 0) + 1
         if path.exists():
             chunk = torch.load(path, weights_only=True, map_location="cpu")
