@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from swaap.runner.report import _frontier, _pyplot, _save
+from swaap.runner.report import _frontier, _pyplot, _save, setting_key
 from swaap.utils.io import atomic_write_text
 
 __all__ = ["MIN_SEEDS", "PAPER_ITEMS", "PaperItem", "Verdict", "axis_value", "build_paper_figures"]
@@ -508,13 +508,7 @@ def _judge_ft_sizes(rows) -> Verdict:
 def _judge_realisation(rows) -> Verdict:
     ev = []
     for task in sorted({r["task"] for r in rows}):
-        mine = [r for r in rows if r["task"] == task]
-
-        def key(r):  # each α and r_p of a method apart (Clean has neither)
-            a = r.get("alpha")
-            return (r["method"], a, r.get("poison_ratio") if a is not None else None)
-
-        g = _seed_groups(mine, key)
+        g = _seed_groups([r for r in rows if r["task"] == task], setting_key)
         shown = ("clean", "swaap", "dmp-data")
         keys = sorted((k for k in g if k[0] in shown),
                       key=lambda k: (shown.index(k[0]), k[1] or 0, k[2] or 0))  # fmt: skip

@@ -372,6 +372,13 @@ def _reading(d: dict[str, float]) -> str:
     return "no measurable change (CI spans 0)"
 
 
+def setting_key(row: dict[str, Any]) -> tuple[str, Any, Any]:
+    """(method, α, r_p) of a row, r_p only where the method has an α: an r_p sweep's rows of
+    one attack stay apart, and Clean (no α) is one setting however many r_p values share it."""
+    a = row.get("alpha")
+    return (row["method"], a, row.get("poison_ratio") if a is not None else None)
+
+
 def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
     """Each method's return next to ``baseline``'s, as paired differences (Markdown).
 
@@ -388,9 +395,8 @@ def paired_table(rows: list[dict[str, Any]], baseline: str = "clean") -> str:
         rs = [r for r in rows if r["task"] == task]
         seeds = sorted({r["seed"] for r in rs})
         by: dict[tuple[str, Any, Any], dict[int, dict[str, Any]]] = defaultdict(dict)
-        for r in rs:  # an r_p sweep's rows of one method are apart (its baseline has no r_p)
-            rp = r.get("poison_ratio") if r.get("alpha") is not None else None
-            by[(r["method"], r.get("alpha"), rp)][r["seed"]] = r
+        for r in rs:
+            by[setting_key(r)][r["seed"]] = r
         base = by.get((baseline, None, None))
         if not base:
             continue
