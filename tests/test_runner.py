@@ -534,3 +534,25 @@ def test_a_local_ray_cluster_is_on_loopback():
         assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:")
     finally:
         ray.shutdown()
+
+
+def test_main_table_of_an_rp_sweep_shows_one_poison_ratio_not_three_pooled():
+    """An r_p sweep's SWAAP rows at 0.05, 0.1 and 0.3 are three cells, not 3x the seeds of one:
+    the main table keeps the paper's r_p = 0.1 and names the others."""
+    base = {"name": "rp", "task": "walker-walk", "victim": "v", "return_std": 5.0,
+            "delta_d": 0.3, "delta_d_ref": 0.3, "delta_m": 0.2, "delta_m_ref": 0.2}  # fmt: skip
+    rows = []
+    for seed in (0, 1):
+        rows.append(dict(base, seed=seed, method="clean", alpha=None, poison_ratio=None,
+                         return_mean=900.0, config_hash=f"c{seed}"))  # fmt: skip
+        for rp, ret in ((0.05, 100.0), (0.1, 800.0 + seed * 10), (0.3, 500.0)):
+            rows.append(dict(base, seed=seed, method="swaap", alpha=0.9, poison_ratio=rp,
+                             return_mean=ret, config_hash=f"c{seed}"))  # fmt: skip
+    md, _ = main_table(rows)
+    assert "SWAAP (α = 0.9, r_p = 0.1)" in md.splitlines()[0]
+    line = next(x for x in md.splitlines() if x.startswith("| walker-walk |"))
+    assert "| 805 ± 5 |" in line and "| 900 ± 0 |" in line  # r_p 0.1 only; Clean unchanged
+    assert "r_p = 0.05, 0.3 are not in this table" in md
+    one = [r for r in rows if r["poison_ratio"] in (None, 0.3)]  # one r_p: nothing filtered
+    md1, _ = main_table(one)
+    assert "r_p =" not in md1 and "| 500 ± 0 |" in md1

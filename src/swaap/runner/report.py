@@ -228,16 +228,34 @@ def _main_alpha(rows: list[dict[str, Any]]) -> float | None:
     return None
 
 
+def _main_rp(rows: list[dict[str, Any]]) -> float | None:
+    """The poison ratio of the main table when the rows hold several (an r_p sweep): the one
+    nearest the paper's main r_p = 0.1 (the smaller of two as near); None when they hold one
+    or none, so a table of one r_p is not filtered."""
+    rps = sorted({r["poison_ratio"] for r in rows if r.get("poison_ratio") is not None})
+    if len(rps) < 2:
+        return None
+    return min(rps, key=lambda x: (abs(x - 0.1), x))
+
+
 def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> tuple[str, str]:
     """(Markdown, LaTeX) of the main table. SWAAP's and SWAAP (Random)'s columns use
     ``main_alpha`` (default: the largest α of SWAAP present, the stealth-prioritised operating
-    point of the paper)."""
+    point of the paper). Rows of an r_p sweep are not seeds of one cell: the table shows the
+    poison ratio nearest the paper's 0.1, says so, and names the others (``paired.md`` has a
+    line for each)."""
     rows = _normalise(rows)
     if main_alpha is None:
         main_alpha = _main_alpha(rows)
+    main_rp = _main_rp(rows)
+    other_rps = sorted(
+        {r["poison_ratio"] for r in rows if r.get("poison_ratio") not in (None, main_rp)}
+    )
     by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
         if r["method"] in _alpha_methods() and r["alpha"] != main_alpha:
+            continue
+        if main_rp is not None and r.get("poison_ratio") not in (None, main_rp):
             continue
         by[(r["task"], r["method"])].append(r)
     tasks = sorted({r["task"] for r in rows})
@@ -247,7 +265,12 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
     head1 = ["Env."]
     head2 = [""]
     for m, _, keys in present:
-        title = _titles()[m] + (f" (α = {main_alpha:g})" if m in _alpha_methods() else "")
+        tags = [f"α = {main_alpha:g}"] if m in _alpha_methods() else []
+        if main_rp is not None and any(
+            r.get("poison_ratio") is not None for t in tasks for r in by.get((t, m), [])
+        ):
+            tags.append(f"r_p = {main_rp:g}")
+        title = _titles()[m] + (f" ({', '.join(tags)})" if tags else "")
         head1 += [title] + [""] * (len(keys) - 1)
         head2 += [_SYM[k][0] for k in keys]
     md = ["| " + " | ".join(head1) + " |", "| " + " | ".join(head2) + " |"]
@@ -265,6 +288,11 @@ def main_table(rows: list[dict[str, Any]], main_alpha: float | None = None) -> t
         tex_rows.append(" & ".join(tcells) + r" \\")
     md.append("")
     md.append(_seeds_note(rows, tasks))
+    if main_rp is not None:
+        md[-1] += (
+            f" Poisoning methods at r_p = {main_rp:g}; the rows at r_p = "
+            f"{', '.join(f'{x:g}' for x in other_rps)} are not in this table (paired.md has each)."
+        )
     if any(r.get("success_rate") is not None for r in rows):
         md[-1] += (
             " Success: the share of evaluation episodes solved at their last step (–: a suite"
