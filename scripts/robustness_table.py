@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from swaap.utils.io import atomic_write_text
-from swaap.zoo.robustness import RECORD_FORMAT
+from swaap.zoo.robustness import RECORD_FORMAT, change_text
 
 
 def row(name: str, rec: dict) -> str:
@@ -34,7 +34,7 @@ def row(name: str, rec: dict) -> str:
         f"| {name} | {rec['setting_label']}{' (paper)' if rec['paper_setting'] else ''} "
         f"| {rec['evaluation']['num_samples']} | {psi0['mean']:.1f} ± {psi0['std']:.1f} "
         f"(n={psi0['n']}) | {ft['mean']:.1f} ± {ft['std']:.1f} (n={ft['n']}; per D: {per_seed}) "
-        f"| {rec['mean_change']:+.1%} | {rec['welch_p']:.3f} "
+        f"| {change_text(rec)} | {rec['welch_p']:.3f} "
         f"| {pd['mean']:+.1f} [{pd['ci_low']:+.1f}, {pd['ci_high']:+.1f}] "
         f"| {dist:.4f} ({'' if scale is None else f'{dist / scale:.0%} of ψ0 δ_m {scale:.4f}'}) "
         f"| {success} "

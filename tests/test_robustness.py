@@ -260,3 +260,19 @@ def test_a_record_without_successes_has_no_success_summary(tmp_path):
 def test_the_paper_setting_is_the_suites(task, epochs, lr, paper):
     cfg = rb.RobustnessConfig(victim="not-a-zoo-entry", epochs=epochs, lr=lr)
     assert cfg.is_paper_setting(task) is paper
+
+
+@pytest.mark.parametrize(
+    "change, shown",
+    [
+        (0.030470029, "+3.05%"),
+        (-0.0071, "-0.7%"),
+        (0.02996, "+2.996%"),
+        (0.184, "+18.4%"),
+        (-0.0300049, "-3.0005%"),
+    ],  # fmt: skip
+)
+def test_the_change_is_never_rounded_onto_or_across_the_tolerance(change, shown):
+    from swaap.zoo.robustness import change_text
+
+    assert change_text({"mean_change": change, "criteria": {"tolerance": 0.03}}) == shown

@@ -543,6 +543,19 @@ def _success_text(rec: dict[str, Any]) -> str:
     return f"; success {s['psi0']:.0%} → {s['finetuned']:.0%} (McNemar p {s['mcnemar_p']:.3f})"
 
 
+def change_text(rec: dict[str, Any]) -> str:
+    """The record's mean change as a signed percentage, with one decimal unless that would round
+    it onto or across the criterion's tolerance (``+3.047%`` shows as ``+3.05%``, not ``+3.0%``
+    beside a verdict that it is outside ±3%)."""
+    c = float(rec["mean_change"])
+    tol = 100 * float((rec.get("criteria") or {}).get("tolerance", 0.03))
+    for d in (1, 2, 3, 4):
+        shown = round(abs(c) * 100, d)
+        if shown != tol and (shown > tol) == (abs(c) * 100 > tol):
+            break
+    return f"{c * 100:+.{d}f}%"
+
+
 def record_line(rec: dict[str, Any]) -> str:
     """``ψ0 920.6 → 915.2 (−0.6%, Welch p 0.81, n=30) at 100 ep, lr 1e-4: passes``."""
     ft = rec["finetuned_all"]
@@ -550,7 +563,7 @@ def record_line(rec: dict[str, Any]) -> str:
     if "harmless" in rec:
         verdict += f" (two-sided), {'harmless' if rec['harmless'] else 'harmful'} (one-sided)"
     return (
-        f"ψ0 {rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
+        f"ψ0 {rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({change_text(rec)}, "
         f"Welch p {rec['welch_p']:.3f}, n={ft['n']}) at {rec['setting_label']}: {verdict}; "
         f"δ_m(ψ0, F) on D_all {rec['distance_to_psi0_dall']['mean']:.4f}{_success_text(rec)}"
     )
@@ -565,7 +578,7 @@ def record_cell(rec: dict[str, Any]) -> str:
         verdict += "; harmless" if rec["harmless"] else "; lowers the return"
     return (
         f"{rec['setting_label']}{' (paper)' if rec.get('paper_setting') else ''}: "
-        f"{rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({rec['mean_change']:+.1%}, "
+        f"{rec['psi0']['mean']:.1f} → {ft['mean']:.1f} ({change_text(rec)}, "
         f"p {rec['welch_p']:.3f}, n={ft['n']}, {rec['evaluation']['num_samples']} samples) "
         f"{verdict}; moved {rec['distance_to_psi0_dall']['mean']:.4f} on D_all{_success_text(rec)}"
     )
