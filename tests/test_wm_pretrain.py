@@ -90,6 +90,16 @@ def test_stop_and_resume_equals_one_run(base, tmp_path, monkeypatch, short_episo
         assert info["scale_init"] == "estimate" and info["initial_scale"] >= 1.0
         cut = json.loads((tmp_path / "cut" / "summary.json").read_text())["pretrain_wm"]
         assert cut["initial_scale"] == info["initial_scale"]
+    # the collection time is the chunks' own, so resuming a finished run (which only loads its
+    # chunks) keeps it, and the wall time still counts collection and training
+    times = [
+        float(torch.load(p, weights_only=True)["wall_time_s"])
+        for p in sorted((tmp_path / "whole" / "buffer").glob("chunk-*.pt"))
+    ]
+    assert info["collect_wall_time_s"] == pytest.approx(sum(times)) and all(t > 0 for t in times)
+    again = wp.pretrain_wm(_cfg(tmp_path / "whole", train=train), resume=True, progress=False)
+    assert again["pretrain_wm"]["collect_wall_time_s"] == info["collect_wall_time_s"]
+    assert again["pretrain_wm"]["wall_time_s"] >= info["collect_wall_time_s"]
 
 
 def test_warm_started_scale_is_the_q_range_of_the_batch(base, monkeypatch):
@@ -173,6 +183,7 @@ def test_buffer_from_copies_another_runs_chunks(base, tmp_path, monkeypatch, sho
     )
     chunks = sorted(p.name for p in (tmp_path / "a" / "buffer").glob("chunk-*.pt"))
     assert out["pretrain_wm"]["copied_chunks"] == len(chunks) == 4
+    assert out["pretrain_wm"]["collect_wall_time_s"] == 0.0  # another run collected them
     for name in chunks:
         assert (b / "buffer" / name).read_bytes() == (tmp_path / "a" / "buffer" / name).read_bytes()
     with pytest.raises(wp.PretrainWMError, match="collected with other settings: mpc_share"):

@@ -234,20 +234,34 @@ def _collect(
         device=cfg.device,
     )  # fmt: skip
     over = sample_overrides(model.cfg, num_samples=cfg.mpc_samples)
-    stats = {"chunks": n_chunks, "episodes": episodes, "mpc_chunks": 0, "returns": []}
+    stats = {
+        "chunks": n_chunks, "episodes": episodes, "mpc_chunks": 0, "returns": [],
+        "collect_wall_time_s": 0.0,
+    }  # fmt: skip
     for k in tqdm(range(n_chunks), desc="collect", disable=not progress, unit="chunk"):
         path = chunk_dir / f"chunk-{k:04d}.pt"
         n_ep = min(cfg.chunk_episodes, episodes - k * cfg.chunk_episodes)
         mpc = chunk_is_mpc(k, cfg.mpc_share)
         stats["mpc_chunks"] += int(mpc)
+        copied = False
         if not path.exists() and source is not None and (source / path.name).is_file():
             atomic_copy(source / path.name, path)
             stats["copied_chunks"] = stats.get("copied_chunks", 0) + 1
+            copied = True
         if path.exists():
             chunk = torch.load(path, weights_only=True, map_location="cpu")
             if chunk.get("format") != CHUNK_FORMAT or int(chunk["episodes"]) != n_ep:
                 raise PretrainWMError(f"{path} is not chunk {k} of this run; use another run dir")
+            if copied:  # another run collected it: not this run's collection time
+                pass
+            elif "wall_time_s" in chunk:  # collected by an earlier process of this run
+                stats["collect_wall_time_s"] += float(chunk["wall_time_s"])
+            else:  # a chunk written before chunks kept their time
+                stats["collect_wall_time_unknown_chunks"] = (
+                    stats.get("collect_wall_time_unknown_chunks", 0) + 1
+                )
         else:
+            t_chunk = time.perf_counter()
             res = rollout(
                 model,
                 task,
@@ -269,6 +283,8 @@ def _collect(
                 "random_actions": int(res["random_actions"]),
                 **_episodes(res["transitions"], ell),
             }
+            chunk["wall_time_s"] = time.perf_counter() - t_chunk
+            stats["collect_wall_time_s"] += chunk["wall_time_s"]
             atomic_torch_save(chunk, path)
         stats["returns"].extend(chunk["returns"])
         # chunks written before episodes could end early hold whole ell-step episodes only
@@ -366,9 +382,14 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     if st is not None and st.get("format") != STATE_FORMAT:
         raise PretrainWMError(f"{state_path} is not a pretrain-wm checkpoint")
     wall_before = 0.0 if st is None else float(st["wall_time_s"])
+    # training time over every process (states written before it was kept: None, and the
+    # run's wall time is then this process's plus the stopped ones' as they measured it)
+    train_before = 0.0 if st is None else st.get("train_wall_time_s")
 
     buffer, stats = _collect(cfg, model, task, run_dir, progress, source)
-    collect_wall = time.perf_counter() - t0
+    # the chunks' own collection times, summed over every process of this run (a resumed run
+    # loads the chunks an earlier process collected: timing only this process would lose them)
+    collect_wall = stats["collect_wall_time_s"]
 
     if cfg.dynamics == "gaussian":
         from swaap.worldmodels.tdmpc2.gaussian import GaussianDynamicsConfig, from_deterministic
@@ -397,6 +418,10 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     if step == 0:
         torch.manual_seed(cfg.seed)
     logger = RunLogger(run_dir, resume_step=step if step else None)
+    t_train = time.perf_counter()
+
+    def train_wall() -> float | None:
+        return None if train_before is None else float(train_before) + time.perf_counter() - t_train
 
     def save(at: int) -> None:
         atomic_torch_save(
@@ -407,6 +432,7 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
                 "dyn_opt": dyn_opt.state_dict(),
                 "torch_rng": torch.get_rng_state(),
                 "wall_time_s": wall_before + time.perf_counter() - t0,
+                **({} if (tw := train_wall()) is None else {"train_wall_time_s": tw}),
             },
             state_path,
         )
@@ -450,7 +476,9 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
     bar.close()
     logger.close()
     model.eval()
-    wall = wall_before + time.perf_counter() - t0
+    tw = train_wall()
+    # collection (each chunk's own time) plus training, over every process of the run
+    wall = wall_before + time.perf_counter() - t0 if tw is None else collect_wall + tw
     summary = {
         "run_dir": str(run_dir),
         "model": str(run_dir / "models" / "final.pt"),
@@ -484,6 +512,11 @@ def pretrain_wm(cfg: PretrainWMConfig, resume: bool = False, progress: bool = Tr
             ),  # fmt: skip
             "wall_time_s": wall,
             "collect_wall_time_s": collect_wall,
+            **(
+                {"collect_wall_time_unknown_chunks": stats["collect_wall_time_unknown_chunks"]}
+                if "collect_wall_time_unknown_chunks" in stats
+                else {}
+            ),  # fmt: skip
         },
     }
     save_checkpoint(
