@@ -19,13 +19,30 @@ from swaap.utils.io import atomic_write_text
 from swaap.zoo.robustness import RECORD_FORMAT, change_text
 
 
-def row(name: str, rec: dict) -> str:
+def cpu_text(rec: dict, run_dir: Path | None = None) -> str:
+    """The CPU(s) and torch thread counts the record's cells ran on: each cell's own runtime
+    (``evals/*.json`` beside the record, where the run's folder has them; a ψ0 cell that only
+    knows its adopting process is left out), else the record's, which is that of the process
+    that assembled it."""
+    evals = run_dir / "evals" if run_dir is not None else None
+    rts = [
+        json.loads(p.read_text()).get("runtime")
+        for p in (sorted(evals.glob("*.json")) if evals is not None and evals.is_dir() else [])
+    ]
+    # a ψ0 cell adopted from a zoo entry before it copied the evaluation's runtime holds the
+    # adopting process's ("note"): not where ψ0 ran
+    rts = [r for r in rts if r and "note" not in r] or [rec.get("runtime") or {}]
+    cpus = sorted({f"{r.get('cpu_model', '?')} ({r.get('cpu_id', '?')})" for r in rts})
+    threads = sorted({str(r.get("threads", "?")) for r in rts})
+    return f"{'; '.join(cpus)}, {'/'.join(threads)} thr"
+
+
+def row(name: str, rec: dict, run_dir: Path | None = None) -> str:
     ft, psi0, pd = rec["finetuned_all"], rec["psi0"], rec["paired"]
     per_seed = ", ".join(f"{f['mean']:.1f}" for f in rec["finetuned"])
     dist = rec["distance_to_psi0_dall"]["mean"]
     scale = rec.get("psi0_delta_m_dall")
-    rt = rec.get("runtime") or {}
-    cpu_name = f"{rt.get('cpu_model', '?')} ({rt.get('cpu_id', '?')}), {rt.get('threads', '?')} thr"
+    cpu_name = cpu_text(rec, run_dir)
     sc = rec.get("success")
     success = (
         f"{sc['psi0']:.0%} → {sc['finetuned']:.0%} (McNemar p {sc['mcnemar_p']:.3f})" if sc else "–"
@@ -53,14 +70,14 @@ def main(argv: list[str] | None = None) -> int:
         "| victim (run) | setting | plan samples | ψ0 return | F(ψ0, D) return | change "
         "| Welch p | paired F − ψ0 [95% CI] | δ_m(ψ0, F) on D_all | success ψ0 → F "
         "| passes (±3%, p > 0.05) "
-        "| harmless (≥ −3%, one-sided p of a drop > 0.05) | CPU |",
+        "| harmless (≥ −3%, one-sided p of a drop > 0.05) | CPU (the cells') |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for path in args.records:
         rec = json.loads(Path(path).read_text())
         if rec.get("format") != RECORD_FORMAT:
             raise SystemExit(f"error: {path} is not a robustness record")
-        lines.append(row(Path(path).parent.name, rec))
+        lines.append(row(Path(path).parent.name, rec, Path(path).parent))
     text = "\n".join(lines) + "\n"
     if args.out:
         atomic_write_text(text, args.out)

@@ -62,7 +62,8 @@ def test_record_cells_resume_and_manifest(tiny_entry, tmp_path, monkeypatch, sho
         check=True, capture_output=True, text=True,
     ).stdout  # fmt: skip
     row = table.strip().splitlines()[-1]
-    assert row.startswith("| rb | 2 ep, lr 0.0001 | 16 |") and f"{rec['mean_change']:+.1%}" in row
+    assert row.startswith("| rb | 2 ep, lr 0.0001 | 16 |") and rb.change_text(rec) in row
+    assert row.endswith(" thr |") and "?" not in row.split(" | ")[-1]  # the cells' CPU
 
     # the record goes into the manifest; the chosen setting follows the passing records
     forced = {**rec, "passes": True, "harmless": True}
@@ -189,6 +190,13 @@ def test_psi0_adopted_from_the_zoo_entrys_own_evaluation(tiny_entry, tmp_path, m
     out = rb.adopt_psi0(cfg, entry, "the evaluation of zoo entry cp-tiny")
     cell = json.loads(out.read_text())
     assert cell["evaluation"]["returns"] == ev["returns"] and cell["adopted_from"]
+    if "runtime" in ev:  # where ψ0 ran (the manifest keeps it with the evaluation)
+        assert cell["runtime"] == ev["runtime"]
+    ran = {**entry, "evaluation": {**ev, "runtime": {"threads": 7, "cpu_id": "x"}}}
+    cell = json.loads(rb.adopt_psi0(_cfg(tmp_path / "ad3", episodes=ev["episodes"],
+                                         num_envs=ev["num_envs"], eval_seed=ev["seed"],
+                                         num_samples=None), ran, "y").read_text())  # fmt: skip
+    assert cell["runtime"] == {"threads": 7, "cpu_id": "x"}
     assert rb.adopt_psi0(cfg, entry, "again") is None  # an existing cell is kept
     with pytest.raises(rb.RobustnessError, match="not the psi0 cell's protocol: episodes"):
         rb.adopt_psi0(_cfg(tmp_path / "ad2", episodes=ev["episodes"] + 1, num_envs=ev["num_envs"],

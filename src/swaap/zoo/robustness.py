@@ -318,7 +318,9 @@ def adopt_psi0(cfg: RobustnessConfig, entry: dict[str, Any], source: str) -> Pat
         | {"num_samples": want["num_samples"]}
         | {k: ev[k] for k in ("success_rate", "successes") if k in ev},
         "wall_time_s": ev.get("wall_time_s"),
-        "runtime": entry.get("runtime")
+        # the evaluation's own runtime (a manifest keeps it under ``evaluation``)
+        "runtime": ev.get("runtime")
+        or entry.get("runtime")
         or {**runtime_info(cfg.device), "note": "recorded by the adopting process"},
     }
     atomic_write_json(cell, out)
