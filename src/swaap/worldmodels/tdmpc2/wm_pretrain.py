@@ -252,14 +252,12 @@ def _collect(
             chunk = torch.load(path, weights_only=True, map_location="cpu")
             if chunk.get("format") != CHUNK_FORMAT or int(chunk["episodes"]) != n_ep:
                 raise PretrainWMError(f"{path} is not chunk {k} of this run; use another run dir")
-            if copied:  # another run collected it: not this run's collection time
-                pass
-            elif "wall_time_s" in chunk:  # collected by an earlier process of this run
+            # an earlier process of this run collected it (a copied chunk is another run's time)
+            if not copied and "wall_time_s" in chunk:
                 stats["collect_wall_time_s"] += float(chunk["wall_time_s"])
-            else:  # a chunk written before chunks kept their time
-                stats["collect_wall_time_unknown_chunks"] = (
-                    stats.get("collect_wall_time_unknown_chunks", 0) + 1
-                )
+            elif not copied:  # a chunk written before chunks kept their time
+                n = stats.get("collect_wall_time_unknown_chunks", 0)
+                stats["collect_wall_time_unknown_chunks"] = n + 1
         else:
             t_chunk = time.perf_counter()
             res = rollout(
