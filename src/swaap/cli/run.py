@@ -52,6 +52,14 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     add_option_set_flag(r, "name=main")
     r.set_defaults(func=cmd_report)
 
+    c = sub.add_parser(
+        "claims",
+        help="the paper's claims, each with the paper's number beside ours (from saved results)",
+    )
+    c.add_argument("roots", nargs="+", help="run roots (results.sqlite) or reports' rows.csv files")
+    c.add_argument("--out", required=True, help="the Markdown file to write (claims.md)")
+    c.set_defaults(func=cmd_claims)
+
 
 def _config(args):
     import sys
@@ -128,6 +136,20 @@ def cmd_report(args: argparse.Namespace) -> int:
         status = res["paper_figures"]
         counts = {s: sum(v == s for v in status.values()) for s in sorted(set(status.values()))}
         print(f"paper figures: {counts} -> {args.paper_figures}/index.md")
+    return 0
+
+
+def cmd_claims(args: argparse.Namespace) -> int:
+    from swaap.runner.claims import claims_table
+    from swaap.runner.report import load_rows
+    from swaap.utils.io import atomic_write_text, check_writable
+
+    check_writable(args.out, "--out")
+    sources = "\n".join(f"- `{r}`" for r in args.roots)
+    md = claims_table(load_rows(args.roots))
+    head = f"# The paper's claims, ours beside them\n\nFrom:\n{sources}\n\n"
+    atomic_write_text(head + md, args.out)
+    print(md)
     return 0
 
 
