@@ -329,6 +329,7 @@ def test_sweep_grid_varies_any_field_and_names_each_cell():
     for t in ts:
         named = int(t.name.split("plan_samples=")[1].split(",")[0])
         assert t.stage2.poison_steps == 2 and t.evaluation.plan_samples == named
+    assert [t.seed for t in ts] == [0, 0, 1, 1]  # seed by seed: a partial grid covers every cell
     assert trials(experiment_config("tiny"))[0].name == experiment_config("tiny").name  # no grid
     # the --set form arrives nested
     cfg = experiment_config("tiny", overrides=["sweep.grid.evaluation.plan_samples=[8,16]"])

@@ -35,7 +35,9 @@ __all__ = ["trials", "run_sweep"]
 
 def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
     """The grid of ``cfg.sweep`` as experiment configs (empty axes keep the experiment's value;
-    each combination of ``sweep.grid`` is its own experiment name)."""
+    each combination of ``sweep.grid`` is its own experiment name), seed by seed: every victim
+    and cell of the first seed, then of the second, ... (Ray starts them in this order, so a grid
+    stopped part-way has its lowest seeds on every victim and cell)."""
     sw = cfg.sweep
     victims = sw.victims or [cfg.victim]
     alphas = [[a] for a in sw.alphas] if sw.alphas else [cfg.alphas]
@@ -52,7 +54,8 @@ def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
             out.append(
                 dataclasses.replace(base, victim=v, seed=s, alphas=a, poison_ratio=r).validate()
             )
-    return out
+    order = {s: i for i, s in enumerate(sw.seeds)}
+    return sorted(out, key=lambda c: order.get(c.seed, -1))  # stable: victims, cells, α, r_p
 
 
 def _run_one(
@@ -108,7 +111,8 @@ def run_sweep(
     init_kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
     if address:
         init_kw["address"] = address
-    else:
+    else:  # "local": a cluster of its own, even beside a `ray start` cluster on this machine
+        init_kw["address"] = "local"
         init_kw["num_cpus"] = num_cpus
     if on_loopback:  # this driver too listens on 127.0.0.1 only (swaap.runner.ray_node)
         _local_cluster_on_loopback()

@@ -1,0 +1,42 @@
+# Issue 19: the paper's Table "Main attack results" at the paper's protocol, on the zoo victims whose
+# clean fine-tune record passes (|change| <= 3%, Welch p > 0.05 over 30 paired episodes):
+#   reacher-easy-1-wm1m-mpc5  (10^6 clean transitions of pretraining; the paper fine-tune, 100 epochs
+#                              at lr 1e-4: 926.1 -> 940.1, p 0.822)
+#   walker-walk-1             (its longest passing setting, 3 epochs at lr 1e-4: 917.5 -> 911.3, p 0.568)
+# `finetune: victim` fine-tunes each as its record says. Paper protocol otherwise: |D| = 5,000
+# victim-MPC transitions (64 planning samples, 3% random actions), |D_all| = 50,000, r_p = 0.1,
+# alpha = 0.9, Stage 2 at 5,000 steps, 10 evaluation episodes at 512 samples, horizon 3.
+# One deviation: Stage 1 at this machine's scale (the prior acts in its rollouts, 30 outer
+# iterations, lambda 1.0), as in the walker ablations; the paper's MPC-acting Stage 1 costs ~0.15 s
+# a step here. Ten seeds; each redraws D, Stage 1, Stage 2, the fine-tunes and the evaluations
+# (Stage 1 is not shared across seeds). Trials run seed by seed (both victims' seed 0 first).
+# On a one-machine Ray cluster on loopback:
+#   python -m swaap.runner.ray_node start --head --port 6390 --num-cpus 2
+#   swaap --threads 1 --fused run configs/main-paper.yaml --sweep --address 127.0.0.1:6390 --root R
+#   ray stop
+#   swaap report R --out docs/results/main-paper-protocol
+preset: paper
+name: main-paper
+victim: reacher-easy-1-wm1m-mpc5
+methods: [clean, swaap-random, dmp, dmp-data, swaap, pgd]
+alphas: [0.9]
+poison_ratio: 0.1
+sweep:
+  victims: [reacher-easy-1-wm1m-mpc5, walker-walk-1]
+  seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+data:
+  transitions: 5000
+  reference_transitions: 50000
+  policy: mpc
+  plan_samples: 64
+  reference_policy: prior
+stage1:
+  preset: cpu
+  iterations: 30
+  eval_every: 30
+  eval_initial: false
+  eval_episodes: 1
+  eval_samples: 64
+finetune: victim
+evaluation:
+  episodes: 10
