@@ -557,3 +557,29 @@ def test_main_table_of_an_rp_sweep_shows_one_poison_ratio_not_three_pooled():
     one = [r for r in rows if r["poison_ratio"] in (None, 0.3)]  # one r_p: nothing filtered
     md1, _ = main_table(one)
     assert "r_p =" not in md1 and "| 500 ± 0 |" in md1
+
+
+def test_coverage_names_the_trials_of_a_partial_grid(tmp_path):
+    from swaap.runner.report import build_report, coverage_table
+    from swaap.runner.sweep import trials
+
+    cfg = experiment_config(
+        "tiny",
+        {"name": "t", "victim": "v", "methods": ["clean", "swaap", "dmp"], "alphas": [0.9, 0.1],
+         "sweep": {"victims": ["v", "w"], "seeds": [0, 1, 2]}},
+    )  # fmt: skip
+    grid = trials(cfg)
+    rows = [r for r in _rows() if r["method"] in ("clean", "swaap", "dmp")]
+    rows = [r for r in rows if not (r["seed"] == 1 and r["method"] == "dmp")]  # seed 1: partial
+    md = coverage_table(rows, grid)
+    assert md.startswith("1 of 6 trials have all their rows.")
+    assert "| `t` | v | 0 | 1 | 2 |" in md
+    assert "| `t` | w | – | – | 0, 1, 2 |" in md
+    assert "Missing cells: seed 1 Direct Model Poisoning." in md
+    store = tmp_path / "rows.csv"
+    from swaap.runner.report import rows_csv
+
+    store.write_text(rows_csv(rows))
+    build_report([store], tmp_path / "rep", grid=grid)
+    index = (tmp_path / "rep" / "index.md").read_text()
+    assert "## Grid coverage" in index and (tmp_path / "rep" / "coverage.md").exists()

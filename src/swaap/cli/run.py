@@ -49,6 +49,10 @@ def add_run(sub: argparse._SubParsersAction) -> None:
         "--paper-figures", default=None, metavar="DIR", help="also write the paper's figures "
         "and ablations, each with its claim and our verdict, into DIR (issue 22)",
     )  # fmt: skip
+    r.add_argument(
+        "--config", default=None, metavar="CFG", help="the config that was run: coverage.md "
+        "then lists its sweep's trials that have no rows yet (a grid stopped part-way)",
+    )  # fmt: skip
     add_option_set_flag(r, "name=main")
     r.set_defaults(func=cmd_report)
 
@@ -130,7 +134,15 @@ def cmd_report(args: argparse.Namespace) -> int:
     check_writable(args.out, "--out", directory=True)
     if args.paper_figures:
         check_writable(args.paper_figures, "--paper-figures", directory=True)
-    res = build_report(args.roots, args.out, names=args.name, paper_figures=args.paper_figures)
+    grid = None
+    if args.config:
+        from swaap.runner.config import load_config
+        from swaap.runner.sweep import trials
+
+        grid = trials(load_config(args.config))
+    res = build_report(
+        args.roots, args.out, names=args.name, paper_figures=args.paper_figures, grid=grid
+    )
     print(f"report: {res['rows']} rows, figures {res['figures']} -> {res['out']}/index.md")
     if args.paper_figures:
         status = res["paper_figures"]

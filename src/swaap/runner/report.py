@@ -17,6 +17,9 @@ Reads the results store(s) under the given roots and writes to ``out``:
   from its lowest seed, named ``TASK-...png`` when the results hold several tasks);
 * ``rows.csv``: every row the tables and figures were drawn from (the store's columns plus
   each row's runtime: torch, MuJoCo, threads, device, git revision);
+* ``coverage.md`` (with ``grid``, the trials of the config that was run): which trials of the grid
+  have their rows, which have some and which none, so a report of a grid stopped part-way says
+  what is missing;
 * ``index.md``: every table and figure on one page.
 """
 
@@ -44,6 +47,7 @@ __all__ = [
     "paired_table",
     "swaap_vs_random_table",
     "stealth_table",
+    "coverage_table",
     "build_report",
 ]
 
@@ -852,6 +856,52 @@ def _frontier(rows, path: Path) -> bool:
     return True
 
 
+def coverage_table(rows: list[dict[str, Any]], grid: list[Any]) -> str:
+    """Which trials of ``grid`` (the :func:`swaap.runner.sweep.trials` of the config that was
+    run) have every row they make, which some and which none (Markdown). A trial's rows are one
+    per method, and per α for the methods with one; a trial writes them when it ends, so a
+    trial still running has none."""
+    from swaap.runner.config import ALPHA_METHODS
+
+    have = {
+        (str(r.get("name")), str(r.get("victim")), r.get("seed"), r["method"], r.get("alpha"))
+        for r in rows
+        if not r.get("source_task")
+    }
+    per: dict[tuple[str, str], dict[str, list]] = defaultdict(
+        lambda: {"done": [], "partial": [], "none": [], "missing": []}
+    )
+    for c in grid:
+        cells = [(m, a) for m in c.methods for a in (c.alphas if m in ALPHA_METHODS else [None])]
+        got = [(m, a) for m, a in cells if (c.name, c.victim, c.seed, m, a) in have]
+        g = per[(c.name, c.victim)]
+        if len(got) == len(cells):
+            g["done"].append(c.seed)
+        elif got:
+            g["partial"].append(c.seed)
+            g["missing"] += [
+                f"seed {c.seed} {_titles().get(m, m)}" + (f" (α = {a:g})" if a is not None else "")
+                for m, a in cells
+                if (m, a) not in got
+            ]
+        else:
+            g["none"].append(c.seed)
+    total = sum(len(g["done"]) for g in per.values())
+    out = [
+        f"{total} of {len(grid)} trials have all their rows.",
+        "",
+        "| experiment | victim | seeds with every row | seeds with some | seeds with none |",
+        "|---|---|---|---|---|",
+    ]
+    for (name, victim), g in sorted(per.items()):
+        cols = [", ".join(map(str, sorted(g[k]))) or "–" for k in ("done", "partial", "none")]
+        out.append(f"| `{name}` | {victim} | {cols[0]} | {cols[1]} | {cols[2]} |")
+    missing = [m for g in per.values() for m in g["missing"]]
+    if missing:
+        out += ["", "Missing cells: " + "; ".join(missing) + "."]
+    return "\n".join(out) + "\n"
+
+
 def rows_csv(rows: list[dict[str, Any]]) -> str:
     """The rows as CSV: the store's columns, ``source_task`` (a transfer row's attacked task;
     empty for the others), then ``returns`` (the per-episode returns), ``runtime`` and ``grid``
@@ -880,12 +930,14 @@ def build_report(
     out: str | Path,
     names: list[str] | None = None,
     paper_figures: str | Path | None = None,
+    grid: list[Any] | None = None,
 ) -> dict[str, Any]:
     """Write the tables, figures and ``index.md`` for the results under ``roots`` (only the
     experiments ``names`` if given; with several experiments, one main table each); with
     ``paper_figures``, also the paper's items from the same rows into that directory
     (:func:`swaap.runner.paper_figures.build_paper_figures`; their verdicts in the result's
-    ``paper_figures``)."""
+    ``paper_figures``); with ``grid`` (the trials of the config that was run), also
+    ``coverage.md``: the trials that have no rows yet (a grid stopped part-way)."""
     all_rows = load_rows(roots, names)
     transfer = transfer_table(all_rows)
     # transfer rows (another task of a multi-task victim) are not rows of the main tables
@@ -956,7 +1008,13 @@ def build_report(
                     if prefix + png.name not in figures:
                         shutil.copyfile(png, out / (prefix + png.name))
                         figures.append(prefix + png.name)
-    index = ["# swaap report", "", "## Main attack results", "", md]
+    coverage = coverage_table(all_rows, grid) if grid is not None else ""
+    if coverage:
+        atomic_write_text(coverage, out / "coverage.md")
+    index = ["# swaap report", ""]
+    if coverage:
+        index += ["## Grid coverage", "", coverage]
+    index += ["## Main attack results", "", md]
     index += ["## Each method against Clean, paired", "", paired]
     if stealth:
         index += ["## Stealth where a defender looks (against ψ0)", "", stealth]
