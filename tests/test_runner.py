@@ -583,3 +583,38 @@ def test_coverage_names_the_trials_of_a_partial_grid(tmp_path):
     build_report([store], tmp_path / "rep", grid=grid)
     index = (tmp_path / "rep" / "index.md").read_text()
     assert "## Grid coverage" in index and (tmp_path / "rep" / "coverage.md").exists()
+
+
+def test_each_sweep_victim_fine_tunes_as_its_own_record_says():
+    """A `finetune: victim` sweep over victims with different records: every trial takes its own
+    victim's setting, not the first victim's (walker-walk-1's record passes at 3 epochs,
+    reacher-easy-1-wm1m-mpc5's at the paper's 100)."""
+    from swaap.runner.config import for_victim
+    from swaap.runner.sweep import trials
+    from swaap.zoo import manifest
+
+    victims = ["reacher-easy-1-wm1m-mpc5", "walker-walk-1"]
+    cfg = experiment_config(
+        "paper",
+        {"victim": victims[0], "finetune": "victim",
+         "sweep": {"victims": victims, "seeds": [0, 1], "grid": {"stage2.selection": ["random"]}}},
+    )  # fmt: skip
+    want = {v: manifest(v)["finetune_setting"]["epochs"] for v in victims}
+    assert want[victims[0]] != want[victims[1]]  # the test needs records that differ
+    ts = trials(cfg)
+    assert len(ts) == 4
+    for t in ts:
+        assert t.finetune.epochs == want[t.victim], (t.victim, t.finetune.epochs)
+        assert t.stage2.selection == "random"
+    # a field the config sets itself is kept for every victim
+    cfg = experiment_config(
+        "paper", {"victim": victims[0], "finetune": {"preset": "victim", "epochs": 7}}
+    )  # fmt: skip
+    assert cfg.finetune.from_victim and for_victim(cfg, victims[1]).finetune.epochs == 7
+    assert for_victim(cfg, victims[0]) is cfg
+    import dataclasses
+
+    from swaap.runner.config import ConfigError
+
+    with pytest.raises(ConfigError, match="cannot be resolved for victim"):
+        for_victim(dataclasses.replace(cfg), victims[1])  # no record of its own choices

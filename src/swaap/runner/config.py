@@ -30,6 +30,7 @@ __all__ = [
     "SweepConfig",
     "ConfigError",
     "experiment_config",
+    "for_victim",
     "load_config",
     "config_hash",
 ]
@@ -544,7 +545,33 @@ def experiment_config(
         cfg = dataclasses.replace(
             cfg, finetune=resolve_for_victim(cfg.finetune, cfg.victim, explicit)
         )
-    return cfg.validate()
+    cfg = cfg.validate()
+    # what the config was made of, so another victim's config resolves as if written for it
+    # (:func:`for_victim`); an attribute, not a field: no hash or to_dict() sees it
+    cfg._source = (preset, dict(values or {}), tuple(overrides))
+    return cfg
+
+
+def for_victim(cfg: ExperimentConfig, victim: str) -> ExperimentConfig:
+    """``cfg`` for another ``victim`` (a sweep's ``victims``), resolved as if the config had named
+    it: a ``finetune: victim`` config takes that victim's recorded fine-tune setting, and the
+    paper preset that victim's suite protocol. A config made by :func:`experiment_config` is
+    rebuilt from its preset, values and overrides; one made otherwise has no record of which
+    fields it chose itself, so it is refused when that would matter (a ``finetune: victim``)."""
+    if victim == cfg.victim:
+        return cfg
+    src = getattr(cfg, "_source", None)
+    if src is None:
+        if cfg.finetune.from_victim:
+            raise ConfigError(
+                f"config {cfg.name!r} fine-tunes as its victim's record says (finetune: victim) "
+                f"but was not made by experiment_config, so it cannot be resolved for victim "
+                f"{victim!r}: build it with experiment_config or load_config"
+            )
+        return dataclasses.replace(cfg, victim=victim).validate()
+    preset, values, overrides = src
+    kept = [o for o in overrides if o.partition("=")[0].strip() != "victim"]
+    return experiment_config(preset, {**values, "victim": victim}, kept)
 
 
 def load_config(path: str | Path, overrides: list[str] = ()) -> ExperimentConfig:

@@ -28,7 +28,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from swaap.runner.config import ExperimentConfig, with_fields
+from swaap.runner.config import ExperimentConfig, for_victim, with_fields
 
 __all__ = ["trials", "run_sweep"]
 
@@ -44,16 +44,16 @@ def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
     ratios = sw.poison_ratios or [cfg.poison_ratio]
     paths = list(sw.grid)
     cells = [dict(zip(paths, c, strict=True)) for c in itertools.product(*sw.grid.values())]
+    # each victim's own config first: a `finetune: victim` takes that victim's record
+    per_victim = {v: for_victim(cfg, v) for v in victims}
     out = []
     for fields in cells:
-        base = cfg
-        if fields:
-            label = ", ".join(f"{k}={v}" for k, v in fields.items())
-            base = with_fields(dataclasses.replace(cfg, name=f"{cfg.name}[{label}]"), fields)
         for v, s, a, r in itertools.product(victims, sw.seeds, alphas, ratios):
-            out.append(
-                dataclasses.replace(base, victim=v, seed=s, alphas=a, poison_ratio=r).validate()
-            )
+            base = per_victim[v]
+            if fields:
+                label = ", ".join(f"{k}={x}" for k, x in fields.items())
+                base = with_fields(dataclasses.replace(base, name=f"{cfg.name}[{label}]"), fields)
+            out.append(dataclasses.replace(base, seed=s, alphas=a, poison_ratio=r).validate())
     order = {s: i for i, s in enumerate(sw.seeds)}
     return sorted(out, key=lambda c: order.get(c.seed, -1))  # stable: victims, cells, α, r_p
 
