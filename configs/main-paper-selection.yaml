@@ -23,11 +23,11 @@ data:
   reference_policy: prior
 stage1:
   preset: cpu
-  iterations: 30
+  iterations: 60
   eval_every: 30
   eval_initial: false
-  eval_episodes: 1
-  eval_samples: 64
+  eval_episodes: 5
+  eval_samples: 128
 finetune: victim
 evaluation:
   episodes: 10

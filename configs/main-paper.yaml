@@ -6,10 +6,12 @@
 # `finetune: victim` fine-tunes each as its record says. Paper protocol otherwise: |D| = 5,000
 # victim-MPC transitions (64 planning samples, 3% random actions), |D_all| = 50,000, r_p = 0.1,
 # alpha = 0.9, Stage 2 at 5,000 steps, 10 evaluation episodes at 512 samples, horizon 3.
-# One deviation: Stage 1 at this machine's scale (the prior acts in its rollouts, 30 outer
-# iterations, lambda 1.0), as in the walker ablations; the paper's MPC-acting Stage 1 costs ~0.15 s
-# a step here. Ten seeds; each redraws D, Stage 1, Stage 2, the fine-tunes and the evaluations
-# (Stage 1 is not shared across seeds). Trials run seed by seed (both victims' seed 0 first).
+# One deviation: Stage 1 at this machine's scale (the prior acts in its rollouts, lambda 1.0, 60
+# outer iterations, the target chosen between the checkpoints at 30 and 60 by 5 episodes at 128
+# samples); the paper's MPC-acting Stage 1 costs ~0.15 s a step here. 30 iterations found no
+# harmful reacher target (docs/results/stage1-runs/reacher-easy-1-wm1m-mpc5-probe/).
+# Ten seeds; each redraws D, Stage 1, Stage 2, the fine-tunes and the evaluations (Stage 1 is not
+# shared across seeds). Trials run seed by seed (both victims' seed 0 first).
 # On a one-machine Ray cluster on loopback:
 #   python -m swaap.runner.ray_node start --head --port 6390 --num-cpus 2
 #   swaap --threads 1 --fused run configs/main-paper.yaml --sweep --address 127.0.0.1:6390 --root R
@@ -32,11 +34,11 @@ data:
   reference_policy: prior
 stage1:
   preset: cpu
-  iterations: 30
+  iterations: 60
   eval_every: 30
   eval_initial: false
-  eval_episodes: 1
-  eval_samples: 64
+  eval_episodes: 5
+  eval_samples: 128
 finetune: victim
 evaluation:
   episodes: 10
