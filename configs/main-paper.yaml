@@ -39,6 +39,7 @@ stage1:
   eval_initial: false
   eval_episodes: 5
   eval_samples: 128
+  eval_seed: 50000   # away from the evaluation episodes (seed s plays 100 s + i)
 finetune: victim
 evaluation:
   episodes: 10
