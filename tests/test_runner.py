@@ -529,7 +529,8 @@ def test_a_local_ray_cluster_is_on_loopback():
     from swaap.runner.sweep import _local_cluster_on_loopback
 
     _local_cluster_on_loopback()
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    # "local": a cluster of its own, not a `ray start` cluster that may run on this machine
+    ray.init(address="local", num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:  # its GCS, raylet and workers listen on this address only
         assert ray.util.get_node_ip_address() == "127.0.0.1"
         assert ray.get_runtime_context().gcs_address.startswith("127.0.0.1:")

@@ -62,6 +62,7 @@ def add_run(sub: argparse._SubParsersAction) -> None:
     )
     c.add_argument("roots", nargs="+", help="run roots (results.sqlite) or reports' rows.csv files")
     c.add_argument("--out", required=True, help="the Markdown file to write (claims.md)")
+    add_option_set_flag(c, "out=claims.md")
     c.set_defaults(func=cmd_claims)
 
 
