@@ -11,7 +11,7 @@ methods: [clean, swaap]
 alphas: [0.9]
 poison_ratio: 0.1
 sweep:
-  victims: [reacher-easy-1-wm1m-mpc5, walker-walk-1]
+  victims: [reacher-easy-1-wm1m-mpc5, walker-walk-1, cartpole-swingup-1]
   seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
   grid:
     stage2.selection: [top, random]

@@ -3,6 +3,9 @@
 #   reacher-easy-1-wm1m-mpc5  (10^6 clean transitions of pretraining; the paper fine-tune, 100 epochs
 #                              at lr 1e-4: 926.1 -> 940.1, p 0.822)
 #   walker-walk-1             (its longest passing setting, 3 epochs at lr 1e-4: 917.5 -> 911.3, p 0.568)
+# and a third task whose record fails only the p criterion (issue 17 has no third passing victim):
+#   cartpole-swingup-1        (the paper fine-tune raises it, 840.6 -> 851.7, +1.3%; its episodes
+#                              differ by < 1, so any shift is significant: p 8e-32; harmless)
 # `finetune: victim` fine-tunes each as its record says. Paper protocol otherwise: |D| = 5,000
 # victim-MPC transitions (64 planning samples, 3% random actions), |D_all| = 50,000, r_p = 0.1,
 # alpha = 0.9, Stage 2 at 5,000 steps, 10 evaluation episodes at 512 samples, horizon 3.
@@ -24,7 +27,7 @@ methods: [clean, swaap-random, dmp, dmp-data, swaap, pgd]
 alphas: [0.9]
 poison_ratio: 0.1
 sweep:
-  victims: [reacher-easy-1-wm1m-mpc5, walker-walk-1]
+  victims: [reacher-easy-1-wm1m-mpc5, walker-walk-1, cartpole-swingup-1]
   seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
 data:
   transitions: 5000
