@@ -619,3 +619,18 @@ def test_each_sweep_victim_fine_tunes_as_its_own_record_says():
 
     with pytest.raises(ConfigError, match="cannot be resolved for victim"):
         for_victim(dataclasses.replace(cfg), victims[1])  # no record of its own choices
+
+
+def test_a_sweep_victim_of_another_suite_gets_its_suite_protocol():
+    """The paper's Meta-World protocol (rollouts of 100 steps, 500 fine-tune epochs) applies to a
+    Meta-World victim of a sweep whose first victim is a DMControl one, and not the other way."""
+    from swaap.runner.sweep import trials
+
+    cfg = experiment_config(
+        "paper", {"victim": "walker-walk-1",
+                  "sweep": {"victims": ["walker-walk-1", "mw-drawer-close-1"], "seeds": [0]}},
+    )  # fmt: skip
+    walker, mw = trials(cfg)
+    assert mw.victim == "mw-drawer-close-1" and mw.stage1.rollout_length == 100
+    assert mw.finetune.epochs == 500
+    assert walker.stage1.rollout_length != 100
