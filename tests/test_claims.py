@@ -63,6 +63,8 @@ def test_a_clear_stealthy_drop_reproduces_the_main_claims():
 )
 def test_each_claim_can_fail(kw, key):
     assert _verdicts(_main(MIN_SEEDS, **kw))[key] == ["not reproduced"]
+    if kw.get("ratio", 1.0) > 1.05:  # the reason is in the line
+        assert "not within δ_d ≤ 1.05 δ_d,ref" in findings(_main(MIN_SEEDS, **kw))[key][0].number
 
 
 def test_too_few_seeds_give_no_verdict_and_missing_rows_are_not_run():

@@ -231,6 +231,8 @@ def _find_main(rows):
         ]
         stealthy = bool(ratios) and float(np.mean(ratios)) <= 1 + STEALTH_SLACK
         ratio = f"; δ_d/δ_d,ref {np.mean(ratios):.3f} ± {np.std(ratios):.3f}" if ratios else ""
+        if not stealthy:
+            ratio += f" (not within δ_d ≤ {1 + STEALTH_SLACK:g} δ_d,ref)"
         out.append(
             Finding(
                 _where(name, task, mine),
