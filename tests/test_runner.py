@@ -634,3 +634,34 @@ def test_a_sweep_victim_of_another_suite_gets_its_suite_protocol():
     assert mw.victim == "mw-drawer-close-1" and mw.stage1.rollout_length == 100
     assert mw.finetune.epochs == 500
     assert walker.stage1.rollout_length != 100
+
+
+def test_sweep_victim_fields_set_one_victims_fields_only():
+    from swaap.runner.config import ConfigError, config_hash
+    from swaap.runner.sweep import trials
+
+    victims = ["walker-walk-1", "cartpole-swingup-1"]
+    base = {"victim": victims[0], "sweep": {"victims": victims, "seeds": [0]}}
+    plain = {t.victim: t for t in trials(experiment_config("paper", base))}
+    cfg = experiment_config(
+        "paper", {**base, "sweep": {**base["sweep"],
+                                    "victim_fields": {victims[1]: {"stage1.stealth_lambda": 0.1}}}},
+    )  # fmt: skip
+    ts = {t.victim: t for t in trials(cfg)}
+    assert ts[victims[1]].stage1.stealth_lambda == 0.1
+    lam = {victims[1]: {"stage1": {"stealth_lambda": 0.1}}}
+    nested = experiment_config("paper", {**base, "sweep": {**base["sweep"], "victim_fields": lam}})
+    got = {t.victim: t for t in trials(nested)}[victims[1]]
+    assert (
+        got.stage1 == ts[victims[1]].stage1
+    )  # nested as YAML writes it: one field, not the section
+    assert ts[victims[0]].stage1.stealth_lambda == plain[victims[0]].stage1.stealth_lambda != 0.1
+    # the other victim's trial is the same experiment as without the field; this one's is not
+    assert config_hash(ts[victims[0]].key_dict()) == config_hash(plain[victims[0]].key_dict())
+    assert config_hash(ts[victims[1]].key_dict()) != config_hash(plain[victims[1]].key_dict())
+    bad = {**base, "sweep": {**base["sweep"], "victim_fields": {"reacher-easy-1": {"seed": 3}}}}
+    with pytest.raises(ConfigError, match="not victims of the sweep"):
+        trials(experiment_config("paper", bad))
+    with pytest.raises(ConfigError, match="unknown field"):
+        trials(experiment_config("paper", {**base, "sweep": {
+            **base["sweep"], "victim_fields": {victims[0]: {"stage1.nope": 1}}}}))  # fmt: skip

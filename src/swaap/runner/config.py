@@ -150,6 +150,10 @@ class SweepConfig:
     "stage1.wc": [0.1, 0.3]}``. Every combination is one experiment per victim, seed, α and r_p,
     named ``NAME[field=value, ...]`` so the report keeps each cell's rows apart; stages the cells
     share (the data, Stage 1 when only the evaluation varies) run once."""
+    victim_fields: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
+    """Fields set for one victim only, by dotted path, e.g. ``{"reacher-easy-1-wm1m-mpc5":
+    {"stage1.stealth_lambda": 0.1}}`` (the paper chooses Stage 1's λ per task). Each key must be
+    one of ``victims``; the trial's own config (and its hash) carries the values."""
 
     def __post_init__(self) -> None:
         # `--set sweep.grid.evaluation.plan_samples=[256,512]` arrives nested: flatten it
@@ -162,12 +166,25 @@ class SweepConfig:
         if not isinstance(self.grid, dict):
             raise ConfigError(f"sweep.grid: expected a mapping field: [values], got {self.grid!r}")
         self.grid = flat(self.grid)
+        if isinstance(
+            self.victim_fields, dict
+        ):  # {victim: {stage1: {x: 1}}} -> {victim: {stage1.x: 1}}
+            self.victim_fields = {
+                v: flat(f) if isinstance(f, dict) else f for v, f in self.victim_fields.items()
+            }
 
     def validate(self) -> SweepConfig:
         if not self.seeds:
             raise ConfigError("sweep.seeds must not be empty")
         if self.max_retries < 0:
             raise ConfigError(f"sweep.max_retries must be >= 0, got {self.max_retries}")
+        if not isinstance(self.victim_fields, dict) or not all(
+            isinstance(v, dict) for v in self.victim_fields.values()
+        ):
+            raise ConfigError(
+                "sweep.victim_fields: expected a mapping victim: {field: value}, got "
+                f"{self.victim_fields!r}"
+            )
         for path, values in self.grid.items():
             if not isinstance(values, list) or not values:
                 raise ConfigError(

@@ -28,7 +28,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from swaap.runner.config import ExperimentConfig, for_victim, with_fields
+from swaap.runner.config import ConfigError, ExperimentConfig, for_victim, with_fields
 
 __all__ = ["trials", "run_sweep"]
 
@@ -44,8 +44,18 @@ def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
     ratios = sw.poison_ratios or [cfg.poison_ratio]
     paths = list(sw.grid)
     cells = [dict(zip(paths, c, strict=True)) for c in itertools.product(*sw.grid.values())]
-    # each victim's own config first: a `finetune: victim` takes that victim's record
-    per_victim = {v: for_victim(cfg, v) for v in victims}
+    # each victim's own config first: a `finetune: victim` takes that victim's record, then the
+    # fields set for that victim alone
+    unknown = sorted(set(sw.victim_fields) - set(victims))
+    if unknown:
+        raise ConfigError(
+            f"sweep.victim_fields names {unknown}, which are not victims of the sweep {victims}"
+        )
+    per_victim = {}
+    for v in victims:
+        per_victim[v] = for_victim(cfg, v)
+        if sw.victim_fields.get(v):
+            per_victim[v] = with_fields(per_victim[v], sw.victim_fields[v])
     out = []
     for fields in cells:
         for v, s, a, r in itertools.product(victims, sw.seeds, alphas, ratios):
