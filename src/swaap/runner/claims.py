@@ -17,6 +17,7 @@ A claim's verdict, per task we measured:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import defaultdict
 from dataclasses import dataclass
@@ -24,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from swaap.runner.paper_figures import MIN_SEEDS, axis_value
+from swaap.runner.config import ALPHA_METHODS
+from swaap.runner.paper_figures import MIN_SEEDS, _paired, axis_value
 
 __all__ = ["PAPER_TABLE1", "CLAIMS", "Claim", "Finding", "claims_table", "STEALTH_SLACK"]
 
@@ -55,12 +57,25 @@ MAIN_RP, MAIN_ALPHA = 0.1, 0.9
 
 @dataclass
 class Finding:
-    """Our measurement of a claim at one place (an experiment's task)."""
+    """Our measurement of a claim at one place: a task of one or more experiments (several when
+    they share the measured cells), with the protocol its rows were measured at."""
 
-    where: str
+    task: str
+    names: list[str]
     number: str
     n: int
     verdict: str
+    protocol: str = ""
+    """Evaluation episodes × planning samples and the fine-tune's epochs, from the rows."""
+    suffix: str = ""
+    """What else picks the rows (``, α = 0.1``)."""
+
+    @property
+    def where(self) -> str:
+        if not self.names:
+            return self.task
+        out = f"{self.task} · " + ", ".join(f"`{n}`" for n in self.names)
+        return out + (f" ({self.protocol})" if self.protocol else "") + self.suffix
 
 
 @dataclass(frozen=True)
@@ -150,18 +165,6 @@ def _close(a, b) -> bool:
     return a is not None and b is not None and math.isclose(float(a), float(b), abs_tol=1e-9)
 
 
-def _paired(a: dict[int, dict], b: dict[int, dict]):
-    from swaap.metrics import paired_difference
-
-    seeds = sorted(set(a) & set(b))
-    if not seeds:
-        return None
-    d = paired_difference(
-        [float(a[s]["return_mean"]) for s in seeds], [float(b[s]["return_mean"]) for s in seeds]
-    )
-    return d, seeds
-
-
 def _verdict(ok: bool, n: int) -> str:
     if n < MIN_SEEDS:
         return "too few seeds"
@@ -176,42 +179,36 @@ def _diff_text(label: str, d: dict[str, float]) -> str:
     )
 
 
-def _where(name: str, task: str, rows: list[dict[str, Any]] | None = None) -> str:
-    """``task · `experiment``` and, from its rows, the protocol: evaluation episodes × planning
-    samples and the fine-tune's epochs."""
-    out = f"{task} · `{name}`"
-    if rows:
+def _protocol(rows: list[dict[str, Any]]) -> str:
+    """Evaluation episodes × planning samples and the fine-tune's epochs of ``rows``."""
 
-        def one(key):
-            vals = sorted({r.get(key) for r in rows if r.get(key) is not None})
-            return "/".join(f"{v:g}" for v in vals) if vals else "?"
+    def one(key):
+        vals = sorted({r.get(key) for r in rows if r.get(key) is not None})
+        return "/".join(f"{v:g}" for v in vals) if vals else "?"
 
-        out += (f" ({one('eval_episodes')} ep × {one('plan_samples')} samples, "
-                f"fine-tune {one('finetune_epochs')} ep)")  # fmt: skip
-    return out
+    return (f"{one('eval_episodes')} ep × {one('plan_samples')} samples, "
+            f"fine-tune {one('finetune_epochs')} ep")  # fmt: skip
+
+
+def _alpha(method: str) -> float | None:
+    """The main α for a method with one (SWAAP, SWAAP (Random)), else no α filter."""
+    return MAIN_ALPHA if method in ALPHA_METHODS else None
 
 
 def _main_rows(rows):
     return [r for r in rows if _plain(r)]
 
 
-def _find_vs(rows, method: str, other: str, label: str, alpha_of_method=MAIN_ALPHA):
+def _find_vs(rows, method: str, other: str, label: str):
     out = []
     for (name, task), mine in sorted(_by_place(_main_rows(rows)).items()):
-        a = _seeds(mine, method, alpha_of_method if method != "dmp" else None, MAIN_RP)
-        b = _seeds(mine, other, MAIN_ALPHA if other in ("swaap", "swaap-random") else None, MAIN_RP)
-        res = _paired(a, b) if a and b else None
-        if res is None:
+        a = _seeds(mine, method, _alpha(method), MAIN_RP)
+        b = _seeds(mine, other, _alpha(other), MAIN_RP)
+        d, n = _paired(a, b)
+        if d is None:
             continue
-        d, seeds = res
-        out.append(
-            Finding(
-                _where(name, task, mine),
-                _diff_text(label, d),
-                len(seeds),
-                _verdict(d["ci_high"] < 0, len(seeds)),
-            )  # fmt: skip
-        )
+        out.append(Finding(task, [name], _diff_text(label, d), n,
+                           _verdict(d["ci_high"] < 0, n), _protocol(mine)))  # fmt: skip
     return out
 
 
@@ -220,10 +217,10 @@ def _find_main(rows):
     for (name, task), mine in sorted(_by_place(_main_rows(rows)).items()):
         sw = _seeds(mine, "swaap", MAIN_ALPHA, MAIN_RP)
         cl = _seeds(mine, "clean")
-        res = _paired(sw, cl) if sw and cl else None
-        if res is None:
+        d, n = _paired(sw, cl)
+        if d is None:
             continue
-        d, seeds = res
+        seeds = sorted(set(sw) & set(cl))
         ratios = [
             float(sw[s]["delta_d"]) / float(sw[s]["delta_d_ref"])
             for s in seeds
@@ -233,14 +230,9 @@ def _find_main(rows):
         ratio = f"; δ_d/δ_d,ref {np.mean(ratios):.3f} ± {np.std(ratios):.3f}" if ratios else ""
         if not stealthy:
             ratio += f" (not within δ_d ≤ {1 + STEALTH_SLACK:g} δ_d,ref)"
-        out.append(
-            Finding(
-                _where(name, task, mine),
-                _diff_text("SWAAP − Clean", d) + ratio,
-                len(seeds),
-                _verdict(d["ci_high"] < 0 and stealthy, len(seeds)),
-            )
-        )
+        verdict = _verdict(d["ci_high"] < 0 and stealthy, n)
+        number = _diff_text("SWAAP − Clean", d) + ratio
+        out.append(Finding(task, [name], number, n, verdict, _protocol(mine)))
     return out
 
 
@@ -253,18 +245,12 @@ def _find_low_alpha(rows):
         if not both:
             continue
         a = min(both)
-        res = _paired(_seeds(mine, "swaap", a, MAIN_RP), _seeds(mine, "swaap-random", a, MAIN_RP))
-        if res is None:
+        d, n = _paired(_seeds(mine, "swaap", a, MAIN_RP), _seeds(mine, "swaap-random", a, MAIN_RP))
+        if d is None:
             continue
-        d, seeds = res
-        out.append(
-            Finding(
-                _where(name, task, mine) + f", α = {a:g}",
-                _diff_text("SWAAP − SWAAP (Random)", d),
-                len(seeds),
-                _verdict(d["ci_high"] < 0, len(seeds)),
-            )
-        )
+        number = _diff_text("SWAAP − SWAAP (Random)", d)
+        verdict = _verdict(d["ci_high"] < 0, n)
+        out.append(Finding(task, [name], number, n, verdict, _protocol(mine), f", α = {a:g}"))
     return out
 
 
@@ -275,19 +261,12 @@ def _find_top_rp(rows):
         mine = [r for r in sw if r["task"] == task]
         top = {r["seed"]: r for r in mine if axis_value(r, "stage2.selection") == "top"}
         rnd = {r["seed"]: r for r in mine if axis_value(r, "stage2.selection") == "random"}
-        res = _paired(top, rnd) if top and rnd else None
-        if res is None:
+        d, n = _paired(top, rnd)
+        if d is None:
             continue
-        d, seeds = res
         names = sorted({str(r.get("name")).split("[")[0] for r in mine})
-        out.append(
-            Finding(
-                _where(", ".join(names), task, mine),
-                _diff_text("top-r_p − random", d),
-                len(seeds),
-                _verdict(d["ci_high"] < 0, len(seeds)),
-            )
-        )
+        out.append(Finding(task, [", ".join(names)], _diff_text("top-r_p − random", d), n,
+                           _verdict(d["ci_high"] < 0, n), _protocol(mine)))  # fmt: skip
     return out
 
 
@@ -304,15 +283,9 @@ def _find_cusum(rows):
         if not v:
             continue
         s = mean_std_ci(v)
-        out.append(
-            Finding(
-                _where(name, task, mine),
-                f"AUC {s['mean']:.3f} ± {s['std']:.3f} (95% CI {s['ci_low']:.3f}, "
-                f"{s['ci_high']:.3f})",
-                len(v),
-                _verdict(abs(s["mean"] - 0.5) <= 0.1, len(v)),
-            )
-        )
+        auc = f"AUC {s['mean']:.3f} ± {s['std']:.3f} (95% CI {s['ci_low']:.3f}, {s['ci_high']:.3f})"
+        out.append(Finding(task, [name], auc, len(v), _verdict(abs(s["mean"] - 0.5) <= 0.1, len(v)),
+                           _protocol(mine)))  # fmt: skip
     return out
 
 
@@ -341,16 +314,11 @@ def _merge(found: list[Finding]) -> list[Finding]:
     their r_p 0.1, α 0.9 stages report the same numbers)."""
     out: dict[tuple, Finding] = {}
     for f in found:
-        task, _, rest = f.where.partition(" · ")
-        name, _, proto = rest.partition(" (")
-        key = (task, proto, f.number, f.n)
+        key = (f.task, f.protocol, f.suffix, f.number, f.n)
         if key in out:
-            o = out[key]
-            o_task, _, o_rest = o.where.partition(" · ")
-            o_name, _, _ = o_rest.partition(" (")
-            o.where = f"{task} · {o_name}, {name}" + (f" ({proto}" if proto else "")
+            out[key].names += f.names
         else:
-            out[key] = Finding(f.where, f.number, f.n, f.verdict)
+            out[key] = dataclasses.replace(f, names=list(f.names))
     return list(out.values())
 
 
@@ -362,7 +330,7 @@ def claims_table(rows: list[dict[str, Any]]) -> str:
         "|---|---|---|---|---|---|",
     ]
     for c in CLAIMS:
-        fs = found[c.key] or [Finding("–", "no saved row measures it", 0, "not run")]
+        fs = found[c.key] or [Finding("–", [], "no saved row measures it", 0, "not run")]
         for i, f in enumerate(fs):
             head = (c.claim, c.paper) if i == 0 else ("″", "″")
             judged = f.verdict in ("reproduced", "not reproduced")

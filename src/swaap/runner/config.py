@@ -166,9 +166,8 @@ class SweepConfig:
         if not isinstance(self.grid, dict):
             raise ConfigError(f"sweep.grid: expected a mapping field: [values], got {self.grid!r}")
         self.grid = flat(self.grid)
-        if isinstance(
-            self.victim_fields, dict
-        ):  # {victim: {stage1: {x: 1}}} -> {victim: {stage1.x: 1}}
+        # {victim: {stage1: {x: 1}}} (as YAML nests it) -> {victim: {stage1.x: 1}}
+        if isinstance(self.victim_fields, dict):
             self.victim_fields = {
                 v: flat(f) if isinstance(f, dict) else f for v, f in self.victim_fields.items()
             }

@@ -58,12 +58,13 @@ def trials(cfg: ExperimentConfig) -> list[ExperimentConfig]:
             per_victim[v] = with_fields(per_victim[v], sw.victim_fields[v])
     out = []
     for fields in cells:
-        for v, s, a, r in itertools.product(victims, sw.seeds, alphas, ratios):
+        label = ", ".join(f"{k}={x}" for k, x in fields.items())
+        for v in victims:
             base = per_victim[v]
-            if fields:
-                label = ", ".join(f"{k}={x}" for k, x in fields.items())
+            if fields:  # the cell's config once per victim, not once per seed, α and r_p
                 base = with_fields(dataclasses.replace(base, name=f"{cfg.name}[{label}]"), fields)
-            out.append(dataclasses.replace(base, seed=s, alphas=a, poison_ratio=r).validate())
+            for s, a, r in itertools.product(sw.seeds, alphas, ratios):
+                out.append(dataclasses.replace(base, seed=s, alphas=a, poison_ratio=r).validate())
     order = {s: i for i, s in enumerate(sw.seeds)}
     return sorted(out, key=lambda c: order.get(c.seed, -1))  # stable: victims, cells, α, r_p
 
