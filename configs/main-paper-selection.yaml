@@ -15,6 +15,8 @@ sweep:
   seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
   grid:
     stage2.selection: [top, random]
+  victim_fields:   # as configs/main-paper.yaml
+    reacher-easy-1-wm1m-mpc5: {stage1.eval_samples: 512}
 data:
   transitions: 5000
   reference_transitions: 50000

@@ -11,7 +11,8 @@
 # alpha = 0.9, Stage 2 at 5,000 steps, 10 evaluation episodes at 512 samples, horizon 3.
 # One deviation: Stage 1 at this machine's scale (the prior acts in its rollouts, lambda 1.0, 60
 # outer iterations, the target chosen between the checkpoints at 30 and 60 by 5 episodes at 128
-# samples); the paper's MPC-acting Stage 1 costs ~0.15 s a step here. 30 iterations found no
+# samples; at 512, the deployed planner, for reacher); the paper's MPC-acting Stage 1 costs
+# ~0.15 s a step here. 30 iterations found no
 # harmful reacher target (docs/results/stage1-runs/reacher-easy-1-wm1m-mpc5-probe/).
 # Ten seeds; each redraws D, Stage 1, Stage 2, the fine-tunes and the evaluations (Stage 1 is not
 # shared across seeds). Trials run seed by seed (both victims' seed 0 first).
@@ -29,6 +30,10 @@ poison_ratio: 0.1
 sweep:
   victims: [reacher-easy-1-wm1m-mpc5, walker-walk-1, cartpole-swingup-1]
   seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  victim_fields:
+    # reacher's targets chosen at 128 samples were not harmful to the 512-sample planner that is
+    # deployed (docs/results/stage1-runs/reacher-easy-1-wm1m-mpc5-probe/): choose them with it
+    reacher-easy-1-wm1m-mpc5: {stage1.eval_samples: 512}
 data:
   transitions: 5000
   reference_transitions: 50000
