@@ -217,6 +217,25 @@ def test_report_keeps_experiments_apart_and_refuses_mixed_configs(tmp_path):
         build_report([tmp_path], tmp_path / "y")
 
 
+def test_a_stale_row_of_an_unfinished_trial_gives_way_to_the_finished_one(tmp_path):
+    from swaap.runner.report import ReportError, load_rows
+
+    stale = dict(_rows()[0], config_hash="old", return_mean=1.0, trial_complete=False)
+    with ResultStore(tmp_path / "results.sqlite") as s:
+        for r in _rows():
+            s.upsert(dict(r, trial_complete=True))
+        s.upsert(stale)  # the same cell, stored early by a trial whose config then changed
+    rows = load_rows([tmp_path])
+    assert len(rows) == len(_rows()) and 1.0 not in {r["return_mean"] for r in rows}
+    res = build_report([tmp_path], tmp_path / "rep")
+    csv_rows = load_rows([tmp_path / "rep" / "rows.csv"])  # the flag survives rows.csv
+    assert res["rows"] == len(_rows()) and all(r["trial_complete"] is True for r in csv_rows)
+    with ResultStore(tmp_path / "results.sqlite") as s:  # two finished configs still clash
+        s.upsert(dict(stale, trial_complete=True))
+    with pytest.raises(ReportError, match="different configs"):
+        load_rows([tmp_path])
+
+
 def test_an_rp_sweeps_shared_clean_row_counts_once(tmp_path):
     """Each trial of an r_p sweep writes the Clean row of its cached stages under its own trial
     hash: one result, not two seeds; a Clean row that measured something else is still refused."""
@@ -452,6 +471,14 @@ def test_stopped_run_resumes_with_the_same_rows(sweep_root, tmp_path):
         with pytest.raises(Stop):
             run_experiment(cfg0, tmp_path, progress=False, log=stop_at_dmp_eval)
         assert not list((tmp_path / "eval" / "dmp").glob("*/done.json"))
+        # the methods evaluated before the stop are stored, marked as from an unfinished trial
+        before = method_rows(cfg0)[: [m for m, _ in method_rows(cfg0)].index("dmp")]
+        with ResultStore(tmp_path / "results.sqlite") as s:
+            early = s.rows()
+        assert sorted((r["method"], r["alpha"] or 0) for r in early) == sorted(
+            (m, a or 0) for m, a in before
+        ) and before
+        assert all(r["trial_complete"] is False for r in early)
         logs = []
         rows = run_experiment(cfg0, tmp_path, progress=False, log=logs.append)
     finally:
@@ -459,6 +486,8 @@ def test_stopped_run_resumes_with_the_same_rows(sweep_root, tmp_path):
     assert any(m.startswith("[data] done") for m in logs)  # finished stages were skipped
     with ResultStore(root / "results.sqlite") as s:
         ref = {(r["method"], r["alpha"]): r for r in s.rows(seed=0)}
+    with ResultStore(tmp_path / "results.sqlite") as s:
+        assert len(s.rows()) == len(rows) and all(r["trial_complete"] for r in s.rows())
     for r in rows:
         o = ref[(r["method"], r["alpha"])]
         assert r["return_mean"] == pytest.approx(o["return_mean"], rel=1e-6), r["method"]

@@ -779,6 +779,21 @@ def run_experiment(
     target = stage_target(t) if any(METHODS[m].needs_target for m in cfg.methods) else None
 
     store = ResultStore(t.root / "results.sqlite")
+    # the trial's own config: the sweep grid it came from does not change its results
+    trial_hash = config_hash(cfg.key_dict())
+
+    def save(batch: list[dict[str, Any]], complete: bool) -> None:
+        # a row is stored as soon as its evaluation ends (``trial_complete`` false: the trial's
+        # later methods and its defenses are still to run; its wall times are so far), so a
+        # long grid can be reported while it runs; the trial's end stores every row again
+        for row in batch:
+            row["config_hash"] = trial_hash
+            row["wall_times"] = dict(t.wall)
+            row["total_wall_time_s"] = time.perf_counter() - t_start
+            row["runtime"] = t.runtime
+            row["trial_complete"] = complete
+            store.upsert(row)
+
     rows = []
     poison_dirs: dict[str, Path] = {}
     dref = delta_d(victim, data.D)
@@ -789,6 +804,7 @@ def run_experiment(
         kl["delta_d_ref_kl"] = delta_d_kl(victim, data.D)
     for method, alpha in method_rows(cfg):
         label = _label(method, alpha)
+        n_before = len(rows)
         upstream = {"data": data.key}
         if METHODS[method].needs_target:
             upstream["stage1"] = target.key
@@ -864,6 +880,7 @@ def run_experiment(
                 "delta_m_ref": ev_o["delta_m_ref"], "distance_to_target": None,
                 "success_rate": ev_o.get("success_rate") if _has_success(other) else None,
             })  # fmt: skip
+        save(rows[n_before:], complete=False)
 
     if cfg.defenses:
         stage_defenses(t, data, target, poison_dirs, [r for r in rows if "source_task" not in r])
@@ -873,15 +890,7 @@ def run_experiment(
                 src = own[(r["method"], r["alpha"])]
                 r["detection"], r["defenses_dir"] = src.get("detection"), src.get("defenses_dir")
 
-    total = time.perf_counter() - t_start
-    # the trial's own config: the sweep grid it came from does not change its results
-    trial_hash = config_hash(cfg.key_dict())
-    for row in rows:
-        row["config_hash"] = trial_hash
-        row["wall_times"] = t.wall
-        row["total_wall_time_s"] = total
-        row["runtime"] = t.runtime
-        store.upsert(row)
+    save(rows, complete=True)
     store.close()
     return rows
 

@@ -106,8 +106,9 @@ def _normalise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def _rows_from_csv(path: Path) -> list[dict[str, Any]]:
     """The rows of a ``rows.csv`` (:func:`rows_csv`): the store's columns with their SQL types
-    ('' is NULL), ``source_task``, ``returns``, ``runtime`` and ``grid`` (files written before
-    a column existed lack it); what only the store keeps (detection details) is absent."""
+    ('' is NULL), ``source_task``, ``returns``, ``runtime``, ``grid`` and ``trial_complete``
+    (files written before a column existed lack it); what only the store keeps (detection
+    details) is absent."""
     if not path.exists():
         raise FileNotFoundError(f"no rows file at {path}")
     types = dict(COLUMNS)
@@ -120,6 +121,8 @@ def _rows_from_csv(path: Path) -> list[dict[str, Any]]:
                     row[k] = None
                 elif k in ("runtime", "returns", "grid"):
                     row[k] = json.loads(v)
+                elif k == "trial_complete":
+                    row[k] = v == "1"
                 elif types.get(k) == "INTEGER":
                     row[k] = int(float(v))
                 elif types.get(k) == "REAL":
@@ -158,11 +161,11 @@ def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[d
         if missing:
             raise ReportError(f"no results for experiment(s) {missing}; the stores hold {have}")
         rows = [r for r in rows if r.get("name") in names]
+    rows = _drop_superseded_partial_rows(rows)
     seen: dict[tuple, dict[str, Any]] = {}
     kept: list[dict[str, Any]] = []
     for r in rows:
-        cell = (r.get("name"), r.get("task"), r.get("seed"), r["method"], r.get("alpha"),
-                r.get("poison_ratio"))  # fmt: skip
+        cell = _cell(r)
         o = seen.setdefault(cell, r)
         if o is not r and _same_shared_result(o, r):
             continue  # one cached Clean / DMP stage, written by each trial of an r_p or α sweep
@@ -175,6 +178,27 @@ def load_rows(roots: list[str | Path], names: list[str] | None = None) -> list[d
                 f"{r['_root']}): give the experiments different names or report one root"
             )
     return kept
+
+
+def _cell(r: dict[str, Any]) -> tuple:
+    """What a row reports: experiment name, task, seed, method, α, r_p."""
+    return (r.get("name"), r.get("task"), r.get("seed"), r["method"], r.get("alpha"),
+            r.get("poison_ratio"))  # fmt: skip
+
+
+def _drop_superseded_partial_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Without the rows a trial stored before it ended (``trial_complete`` false) whose cell
+    also has a finished trial's row from another config: the trial was re-run with a changed
+    config and the early row is stale. (Rows stored before the column existed are finished.)"""
+    done = {(_cell(r), r.get("config_hash")) for r in rows if r.get("trial_complete") is not False}
+    done_cells = {c for c, _ in done}
+    return [
+        r
+        for r in rows
+        if r.get("trial_complete") is not False
+        or _cell(r) not in done_cells
+        or (_cell(r), r.get("config_hash")) in done
+    ]
 
 
 #: what a row measured: two rows equal in all of these report one result
@@ -859,8 +883,8 @@ def _frontier(rows, path: Path) -> bool:
 def coverage_table(rows: list[dict[str, Any]], grid: list[Any]) -> str:
     """Which trials of ``grid`` (the :func:`swaap.runner.sweep.trials` of the config that was
     run) have every row they make, which some and which none (Markdown). A trial's rows are one
-    per method, and per α for the methods with one; a trial writes them when it ends, so a
-    trial still running has none."""
+    per method, and per α for the methods with one; a trial stores each when its evaluation
+    ends, so a trial still running has some (``trial_complete`` false until it ends)."""
     from swaap.runner.config import ALPHA_METHODS
 
     have = {
@@ -905,8 +929,11 @@ def coverage_table(rows: list[dict[str, Any]], grid: list[Any]) -> str:
 def rows_csv(rows: list[dict[str, Any]]) -> str:
     """The rows as CSV: the store's columns, ``source_task`` (a transfer row's attacked task;
     empty for the others), then ``returns`` (the per-episode returns), ``runtime`` and ``grid``
-    (a sweep-grid cell's values) as JSON (empty where none)."""
-    names = [c for c, _ in COLUMNS] + ["source_task", "returns", "runtime", "grid"]
+    (a sweep-grid cell's values) as JSON (empty where none), and ``trial_complete`` (0: stored
+    while its trial still ran; empty in rows stored before the column existed)."""
+    names = [c for c, _ in COLUMNS] + [
+        "source_task", "returns", "runtime", "grid", "trial_complete"
+    ]  # fmt: skip
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(names)
@@ -920,6 +947,7 @@ def rows_csv(rows: list[dict[str, Any]]) -> str:
                 json.dumps(r["returns"]) if r.get("returns") else "",
                 json.dumps(rt, sort_keys=True) if rt else "",
                 json.dumps(r["grid"], sort_keys=True) if r.get("grid") else "",
+                "" if r.get("trial_complete") is None else int(bool(r["trial_complete"])),
             ]
         )
     return buf.getvalue()
