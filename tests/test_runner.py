@@ -475,9 +475,11 @@ def test_stopped_run_resumes_with_the_same_rows(sweep_root, tmp_path):
         before = method_rows(cfg0)[: [m for m, _ in method_rows(cfg0)].index("dmp")]
         with ResultStore(tmp_path / "results.sqlite") as s:
             early = s.rows()
-        assert sorted((r["method"], r["alpha"] or 0) for r in early) == sorted(
-            (m, a or 0) for m, a in before
-        ) and before
+        assert (
+            sorted((r["method"], r["alpha"] or 0) for r in early)
+            == sorted((m, a or 0) for m, a in before)
+            and before
+        )
         assert all(r["trial_complete"] is False for r in early)
         logs = []
         rows = run_experiment(cfg0, tmp_path, progress=False, log=logs.append)
