@@ -11,6 +11,8 @@ Reads the results store(s) under the given roots and writes to ``out``:
 * ``stealth.md``: each poisoned buffer's stealth where a defender looks (δ_d, δ_d of the changed
   transitions over their clean δ_d, residual ROC-AUC and TPR at 5% FPR, CUSUM ROC-AUC, all
   against ψ0; see :data:`swaap.runner.pipeline.STEALTH_COLUMNS`);
+* ``arena.md`` / ``arena.csv`` (runs with ``defenses: true``): every attack against every
+  defense over the seeds, and issue 23's goals checked (:mod:`swaap.runner.arena_table`);
 * ``alpha_sweep.png``: return and δ_m bars per α, SWAAP vs SWAAP (Random);
 * ``frontier.png``: the attack–stealth frontier (return drop vs δ_m) of DMP and SWAAP;
 * ``stage1_curves.png``, ``cusum_roc.png`` and PCA panels copied from the runs (each task's
@@ -1007,6 +1009,13 @@ def build_report(
         atomic_write_text(kl, out / "stochastic.md")
     if transfer:
         atomic_write_text(transfer, out / "transfer.md")
+    from swaap.runner.arena_table import arena_csv, arena_markdown, arena_records
+
+    arena_recs = arena_records(all_rows)
+    arena = arena_markdown(arena_recs)
+    if arena:
+        atomic_write_text(arena, out / "arena.md")
+        atomic_write_text(arena_csv(arena_recs), out / "arena.csv")
     figures = []
     # the α sweep: the experiment with the most α values
     sweep_exp = max(exps, key=lambda e: len({r["alpha"] for r in by_exp[e]} - {None}))
@@ -1052,6 +1061,8 @@ def build_report(
         index += ["## Stochastic victim: KL deviations", "", kl]
     if transfer:
         index += ["## Transfer to the other tasks of a multi-task victim", "", transfer]
+    if arena:
+        index += ["## Every attack against every defense (the arena)", "", arena]
     index += ["## Figures", ""]
     index += [f"### {f}\n\n![{f}]({f})\n" for f in figures]
     atomic_write_text("\n".join(index), out / "index.md")
