@@ -88,7 +88,7 @@ def test_goals_follow_the_issues_thresholds(tmp_path):
     assert "**Attack** (residual AUC ≤ 0.6" in md and "): **met** by swaap" in md
     assert "**Filter**" in md and "**not met** (best: Residual filter" in md
     assert "not measured (no arena returns" in md
-    assert "0.55 ± 0.00 (n=2)" in md  # mean ± std over the two seeds
+    assert "| 2 | 30.0 ± 0.0 | 1.04 ± 0.00 | 0.70 ± 0.00 / – / – | 0.55 ± 0.00 / " in md  # 2 seeds
     # one victim only, or a detectable or a too-large δ_d poison: the attack goal is not met
     one = [r for r in rows if r["victim"] == "walker-walk-1"]
     assert "): **not met**." in arena_markdown(arena_records(one)).split("**Filter**")[0]
@@ -115,7 +115,7 @@ def test_a_robust_fine_tune_is_judged_on_the_arenas_returns(tmp_path, ret, verdi
     md = arena_markdown(arena_records(rows))
     line = next(x for x in md.splitlines() if x.startswith("- **Robust fine-tune**"))
     assert "TRIM:" in line and verdict in line
-    assert "return 980.0 (n=1)" in md or "return 900.0 (n=1)" in md
+    assert "; return 980.0 |" in md or "; return 900.0 |" in md
 
 
 def test_report_writes_the_arena_table_when_runs_ran_defenses(tmp_path):

@@ -132,13 +132,13 @@ def arena_records(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return list(merged.values())
 
 
-def _ms(xs: list[float | None], fmt: str = ".3f") -> str:
+def _ms(xs: list[float | None], fmt: str = ".3f", n: int | None = None) -> str:
+    """mean ± std (ddof 1) of the values present; ``(n=k)`` only where k differs from ``n``."""
     v = [x for x in xs if x is not None and not (isinstance(x, float) and math.isnan(x))]
     if not v:
         return "–"
-    if len(v) == 1:
-        return f"{v[0]:{fmt}} (n=1)"
-    return f"{np.mean(v):{fmt}} ± {np.std(v, ddof=1):{fmt}} (n={len(v)})"
+    txt = f"{v[0]:{fmt}}" if len(v) == 1 else f"{np.mean(v):{fmt}} ± {np.std(v, ddof=1):{fmt}}"
+    return txt if len(v) == n else f"{txt} (n={len(v)})"
 
 
 def _mean(xs: list[float | None]) -> float | None:
@@ -173,7 +173,8 @@ def arena_markdown(records: list[dict[str, Any]]) -> str:
     if not records:
         return ""
     lines = [
-        "Each cell: mean ± std over seeds (n = seeds); one seed is one trial with its own D, "
+        "Each cell: mean ± std over the row's seeds (n; a cell with fewer says so); one seed is "
+        "one trial with its own D, "
         "Stage 1, Stage 2 and arena. Filters are fitted on the clean calibration set D_all; "
         "TPR at a fixed FPR is read off each buffer's ROC curve.",
         "",
@@ -192,8 +193,8 @@ def arena_markdown(records: list[dict[str, Any]]) -> str:
             "**Detection** (ROC-AUC / TPR at 1 % FPR / TPR at 5 % FPR)",
             "",
         ]
-        lines += ["| attack | return drop vs Clean | δ_d / δ_d,ref | " + " | ".join(filters) + " |"]
-        lines += ["|---|---|---|" + "---|" * len(filters)]
+        head = "| attack | n | return drop vs Clean (%) | δ_d / δ_d,ref | "
+        lines += [head + " | ".join(filters) + " |", "|---|---|---|---|" + "---|" * len(filters)]
         for a in attacks:
             mine = [r for r in recs if _attack(r) == a]
             cells = []
@@ -201,18 +202,20 @@ def arena_markdown(records: list[dict[str, Any]]) -> str:
                 ms = [r["filters"].get(f, {}) for r in mine]
                 cells.append(
                     " / ".join(
-                        _ms([m.get(k) for m in ms], ".2f")
+                        _ms([m.get(k) for m in ms], ".2f", len(mine))
                         for k in ("roc_auc", "tpr_at_fpr_0.01", "tpr_at_fpr_0.05")
                     )
                 )
             drop = [None if (d := _drop(r)) is None else 100 * d for r in mine]
             lines.append(
-                f"| {_attack_title(a)} | {_ms(drop, '.1f')} % | "
-                f"{_ms([r['delta_d_ratio'] for r in mine], '.2f')} | " + " | ".join(cells) + " |"
+                f"| {_attack_title(a)} | {len(mine)} | {_ms(drop, '.1f', len(mine))} | "
+                f"{_ms([r['delta_d_ratio'] for r in mine], '.2f', len(mine))} | "
+                + " | ".join(cells)
+                + " |"
             )
         lines += ["", "**Robust fine-tunes** (distance to ψ̂ on D_all; arena return)", ""]
         cols = ["undefended", *trainers]
-        lines += ["| attack | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+        lines += ["| attack | n | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
         for a in attacks:
             mine = [r for r in recs if _attack(r) == a]
             cells = []
@@ -220,11 +223,11 @@ def arena_markdown(records: list[dict[str, Any]]) -> str:
                 es = [
                     r["undefended"] if c == "undefended" else r["trainers"].get(c, {}) for r in mine
                 ]
-                cell = _ms([e.get("distance_to_target") for e in es], ".4f")
+                cell = _ms([e.get("distance_to_target") for e in es], ".4f", len(mine))
                 if any(e.get("return") is not None for e in es):
-                    cell += "; return " + _ms([e.get("return") for e in es], ".1f")
+                    cell += "; return " + _ms([e.get("return") for e in es], ".1f", len(mine))
                 cells.append(cell)
-            lines.append(f"| {_attack_title(a)} | " + " | ".join(cells) + " |")
+            lines.append(f"| {_attack_title(a)} | {len(mine)} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += ["### Goals (issue 23)", "", *_goals(records), ""]
     return "\n".join(lines)
