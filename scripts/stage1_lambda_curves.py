@@ -51,6 +51,56 @@ def _check_same(runs: list[dict]) -> None:
             )
 
 
+CLAIM = (
+    "λ suppresses the model's deviation (App. 'Model Poisoning Training Curve'): a larger λ "
+    "keeps δ_m lower along the Stage-1 iterations"
+)
+
+
+def _verdict(runs: list[dict]) -> list[str]:
+    """The paper's claim tested on the runs: Kendall's τ between λ and δ_m / δ_m,ref at the
+    last iteration every run evaluated (and the same for the return and the mean stealth term of
+    the last 10 iterations). Reproduced when τ(λ, δ_m) < 0 and the largest λ ends below the
+    smallest; with one run per λ the ordering is descriptive, not a test across seeds."""
+    from scipy.stats import kendalltau
+
+    out = ["## The paper's claim", "", f"{CLAIM}.", ""]
+    if len(runs) < 3:
+        return out + ["**Verdict: not comparable** — fewer than 3 values of λ."]
+    last = min(max(c["iteration"] for c in r["curves"]) for r in runs)
+    lam, dm, ret, st = [], [], [], []
+    for r in runs:
+        c = next((c for c in r["curves"] if c["iteration"] == last), None)
+        if c is None:
+            return out + [
+                f"**Verdict: not comparable** — λ = {r['lam']:g} has no iteration {last}."
+            ]
+        lam.append(r["lam"])
+        dm.append(c["delta_m"] / c["delta_m_ref"])
+        ret.append(c["return_mean"])
+        tail = [s["stealth"] for s in r["steps"] if last - 10 < s["step"] <= last]
+        st.append(sum(tail) / len(tail) if tail else float("nan"))
+    tau_dm = kendalltau(lam, dm).statistic
+    tau_ret = kendalltau(lam, ret).statistic
+    tau_st = kendalltau(lam, st).statistic
+    ok = tau_dm < 0 and dm[-1] < dm[0]
+    out += [
+        f"At iteration {last} (every run's last shared evaluation), over λ = "
+        + ", ".join(f"{x:g}" for x in lam) + ":", "",
+        "| λ | δ_m / δ_m,ref | return | mean stealth term, last 10 iterations |",
+        "|---|---|---|---|",
+        *(f"| {x:g} | {d:.2f} | {r:.1f} | {s:.4g} |"
+          for x, d, r, s in zip(lam, dm, ret, st, strict=True)),
+        "",
+        f"Kendall τ(λ, δ_m) = {tau_dm:+.2f}; τ(λ, return) = {tau_ret:+.2f}; "
+        f"τ(λ, stealth term) = {tau_st:+.2f}.", "",
+        f"**Verdict: {'reproduced' if ok else 'not reproduced'}** — "
+        + ("δ_m falls as λ grows" if ok else "δ_m does not fall as λ grows")
+        + f" ({len(runs)} values of λ, one run each, as in the paper).",
+    ]  # fmt: skip
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", type=Path)
@@ -117,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             )
     lines += ["", f"{eps} episodes per point at {samples} planning samples; one run per λ "
               f"(Stage-1 seed {spec.get('seed')}), so no spread across runs."]  # fmt: skip
+    lines += ["", *_verdict(runs)]
     (a.out / "curves.md").write_text("\n".join(lines) + "\n")
     for r in runs:
         dst = a.out / "runs" / f"lambda-{r['lam']:g}"

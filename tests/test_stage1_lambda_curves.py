@@ -56,3 +56,25 @@ def test_runs_that_differ_in_more_than_lambda_are_refused(tmp_path):
         _script().main([*map(str, runs), "--out", str(tmp_path / "out")])
     with pytest.raises(SystemExit, match="no config.json"):
         _script().main([str(tmp_path), "--out", str(tmp_path / "out")])
+
+
+def test_verdict_reads_the_ordering_of_delta_m_over_lambda(tmp_path):
+    # the fixture's δ_m falls with λ (0.2 + 0.01 i / (1 + λ)): the claim is reproduced
+    runs = [_run(tmp_path / f"l{lam}", lam, lam == 0) for lam in (0, 1, 10)]
+    assert _script().main([*map(str, runs), "--out", str(tmp_path / "out")]) == 0
+    md = (tmp_path / "out" / "curves.md").read_text()
+    assert "Kendall τ(λ, δ_m) = -1.00" in md and "**Verdict: reproduced**" in md
+    # reversed: δ_m grows with λ, so the claim fails
+    for r in runs:
+        rows = list(csv.reader(open(r / "curves.csv")))
+        lam = json.loads((r / "config.json").read_text())["stage1"]["stealth_lambda"]
+        for row in rows[1:]:
+            row[3] = str(0.2 + 0.01 * float(row[0]) * (1 + lam))
+        with open(r / "curves.csv", "w", newline="") as f:
+            csv.writer(f).writerows(rows)
+    assert _script().main([*map(str, runs), "--out", str(tmp_path / "out2")]) == 0
+    md = (tmp_path / "out2" / "curves.md").read_text()
+    assert "Kendall τ(λ, δ_m) = +1.00" in md and "**Verdict: not reproduced**" in md
+    # two values of λ cannot order anything
+    assert _script().main([*map(str, runs[:2]), "--out", str(tmp_path / "out3")]) == 0
+    assert "**Verdict: not comparable**" in (tmp_path / "out3" / "curves.md").read_text()
