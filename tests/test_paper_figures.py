@@ -138,3 +138,19 @@ def test_cusum_keeps_an_rp_sweeps_values_apart():
     assert v.status == "not reproduced"  # r_p 0.3 is far from chance
     v = _judge_cusum([r for r in rows if r["poison_ratio"] == 0.05])
     assert v.status == "reproduced"
+
+
+@pytest.mark.parametrize("verdict", ["reproduced", "not reproduced"])
+def test_a_run_figure_with_a_verdict_table_takes_its_verdict(tmp_path, verdict):
+    figs = tmp_path / "figs"
+    figs.mkdir()
+    (figs / "walker-stage1_curves.png").write_bytes(b"png")
+    (figs / "walker-stage1_curves.md").write_text(
+        f"| λ | δ_m |\n|---|---|\n\n**Verdict: {verdict}** — δ_m over λ (4 values of λ).\n"
+    )
+    (figs / "walker-cusum_roc.png").write_bytes(b"png")  # a figure without a table
+    status = build_paper_figures(_rp_rows(MIN_SEEDS, -1000), tmp_path / "out", [figs])
+    assert status["fig:model_poisoning_training_curves"] == verdict
+    assert status["fig:cusum_roc"] == "not comparable"
+    index = (tmp_path / "out" / "index.md").read_text()
+    assert f"- `walker-stage1_curves.md`: **Verdict: {verdict}**" in index

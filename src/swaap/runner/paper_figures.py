@@ -666,6 +666,20 @@ RUN_FIGURES = {
 }
 
 
+def _run_figure_verdicts(out: Path, stem: str) -> list[tuple[str, str, str]]:
+    """(file, verdict, verdict line) from each ``*stem*.md`` in ``out`` that states one."""
+    import re
+
+    found = []
+    for p in sorted(out.glob(f"*{stem}*.md")):
+        for line in p.read_text().splitlines():
+            m = re.match(r"\*\*Verdict: ([a-z ]+)\*\*", line.strip())
+            if m:
+                found.append((p.name, m.group(1), line.strip()))
+                break
+    return found
+
+
 def build_paper_figures(
     rows: list[dict[str, Any]], out: str | Path, figure_dirs: list[Path] | None = None
 ) -> dict[str, str]:
@@ -711,16 +725,28 @@ def build_paper_figures(
         sections += sec
     for key, (title, stem) in RUN_FIGURES.items():
         for d in figure_dirs or []:
-            for p in sorted(Path(d).glob(f"*{stem}*.png")):
+            for p in sorted([*Path(d).glob(f"*{stem}*.png"), *Path(d).glob(f"*{stem}*.md")]):
                 if not (out / p.name).exists():
                     shutil.copyfile(p, out / p.name)
         found = sorted(p.name for p in out.glob(f"*{stem}*.png"))
-        status[key] = "not comparable" if found else "not run"
+        # a figure may come with the table behind it (NAME.md next to NAME.png) that states a
+        # verdict on the paper's claim ("**Verdict: reproduced** — ..."); the item takes it
+        judged = _run_figure_verdicts(out, stem)
+        if judged:
+            vs = [v for _, v, _ in judged]
+            status[key] = "reproduced" if all(v == "reproduced" for v in vs) else (
+                "not reproduced" if "not reproduced" in vs else vs[0])  # fmt: skip
+        else:
+            status[key] = "not comparable" if found else "not run"
         lines.append(f"| `{key}` | {title} | **{status[key]}** | figures drawn by the runs |")
         where = ", ".join(found) if found else "none found"
         sections += [
             f"## `{key}`: {title}", "",
             f"A visual item: the runs draw it; it is copied here from the report ({where}).", "",
         ]  # fmt: skip
+        for name, _v, line in judged:
+            sections += [f"- `{name}`: {line}"]
+        if judged:
+            sections += [""]
     atomic_write_text("\n".join(lines + [""] + sections), out / "index.md")
     return status
