@@ -85,7 +85,7 @@ def _verdict(runs: list[dict]) -> list[str]:
     tau_st = kendalltau(lam, st).statistic
     ok = tau_dm < 0 and dm[-1] < dm[0]
     out += [
-        f"At iteration {last} (every run's last shared evaluation), over λ = "
+        f"At iteration {int(last)} (every run's last shared evaluation), over λ = "
         + ", ".join(f"{x:g}" for x in lam) + ":", "",
         "| λ | δ_m / δ_m,ref | return | mean stealth term, last 10 iterations |",
         "|---|---|---|---|",

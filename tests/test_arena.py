@@ -83,9 +83,9 @@ def test_cli_defend(setup, tmp_path, capsys):
     ]  # fmt: skip
     assert main(argv) == 0
     assert "## CUSUM" in capsys.readouterr().out
-    assert (tmp_path / "out" / "report.json").exists() and (
-        tmp_path / "out" / "config.json"
-    ).exists()
+    assert (tmp_path / "out" / "report.json").exists()
+    rec = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert rec["runtime"]["device"] == "cpu" and "cpu_model" in rec["runtime"]
     assert main(argv) == 2  # never overwrites a finished report
     assert "--overwrite" in capsys.readouterr().err
     bad = [*argv[:-2], "--out", str(tmp_path / "o2")]

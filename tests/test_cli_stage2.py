@@ -56,6 +56,7 @@ def test_poison_end_to_end_and_no_silent_overwrite(files, tmp_path, capsys):
     assert res["trace"]["step"][-1] == 5 and len(res["indices"]) == 50
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["stage2_config"]["stealth_weight"] == 0.9 and "git_revision" in cfg
+    assert cfg["runtime"]["device"] == "cpu" and "cpu_model" in cfg["runtime"]
     load_world_model(out / "finetuned_poisoned.pt")
     # a second run into the same directory is refused
     assert main(argv) == 2

@@ -330,6 +330,8 @@ def test_cli_stage1_tiny(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["iteration"] == 1 and out["clean_return"] is not None
     assert (run / "target.pt").exists() and (run / "curves.png").exists()
+    rt = json.loads((run / "config.json").read_text())["runtime"]  # what the numbers depend on
+    assert rt["device"] == "cpu" and rt["threads"] >= 1 and rt["torch"] and "cpu_flags" in rt
     assert main([*argv, "--lambda", "1", "--run-dir", str(run)]) == 2
     assert "--resume" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="unknown Stage1Config field"):

@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from swaap.attacks.transition_gradient import deterministic_surrogate
-from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision
+from swaap.utils.io import atomic_torch_save, atomic_write_json, git_revision, runtime_info
 
 __all__ = [
     "Stage1Config",
@@ -1063,6 +1063,8 @@ def run_stage1(
             "victim": victim_info or {},
             "git_revision": git_revision(),
             "seed": cfg.seed,
+            # torch, threads, device, CPU model and flags: MPC returns move with each
+            "runtime": runtime_info(victim.device),
         }
     )
     search = BOMESearch(victim, task, cfg, progress=progress)

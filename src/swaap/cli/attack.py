@@ -188,7 +188,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
     from swaap.data.dataset import TransitionDataset, check_poison_ratio
     from swaap.metrics import delta_d
     from swaap.utils.cliargs import overrides
-    from swaap.utils.io import atomic_write_json, check_writable, git_revision
+    from swaap.utils.io import atomic_write_json, check_writable, git_revision, runtime_info
     from swaap.worldmodels.registry import load_world_model
 
     # validate everything before any work
@@ -250,6 +250,7 @@ def cmd_poison(args: argparse.Namespace) -> int:
             "victim_sha256": info["sha256"],
             "git_revision": git_revision(),
             "seed": cfg.seed,
+            "runtime": runtime_info(args.device),
         },
         out / "config.json",
     )

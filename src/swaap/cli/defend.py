@@ -70,7 +70,13 @@ def cmd_defend(args: argparse.Namespace) -> int:
     from swaap.defenses.arena import ArenaConfig, arena_markdown, run_arena
     from swaap.finetune import finetune_config
     from swaap.utils.cliargs import overrides
-    from swaap.utils.io import atomic_write_json, check_writable, git_revision, safe_name
+    from swaap.utils.io import (
+        atomic_write_json,
+        check_writable,
+        git_revision,
+        runtime_info,
+        safe_name,
+    )
     from swaap.worldmodels.registry import load_world_model
 
     cfg = ArenaConfig(**overrides(args, ArenaConfig)).validate()
@@ -108,6 +114,7 @@ def cmd_defend(args: argparse.Namespace) -> int:
             "victim_sha256": info["sha256"],
             "git_revision": git_revision(),
             "seed": cfg.seed,
+            "runtime": runtime_info(args.device),
         },
         out / "config.json",
     )
