@@ -569,6 +569,29 @@ def test_a_local_ray_cluster_is_on_loopback():
         ray.shutdown()
 
 
+def test_a_head_node_on_a_fresh_machine_gets_an_auth_token(tmp_path):
+    """Ray ≥ 2.61 refuses `ray start --head` without a token, which a fresh machine lacks."""
+    pytest.importorskip("ray", reason="the sweep runs on Ray: pip install 'swaap[sweep]'")
+    import os
+
+    from swaap.runner.ray_node import ensure_auth_token
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")}
+    env["HOME"] = str(tmp_path)
+    head, worker = ["start", "--head", "--port", "6390"], ["start", "--address", "127.0.0.1:6390"]
+    token = tmp_path / ".ray" / "auth_token"
+    assert ensure_auth_token(worker, env) is None and not token.exists()  # a worker never makes one
+    assert ensure_auth_token(head, {**env, "RAY_AUTH_MODE": "disabled"}) is None
+    got = ensure_auth_token(head, env)
+    if got is None:  # a Ray from before token authentication: nothing to make
+        assert not token.exists()
+        return
+    assert got == token and token.stat().st_size > 0
+    assert token.stat().st_mode & 0o077 == 0  # readable by this user only
+    before = token.read_bytes()
+    assert ensure_auth_token(head, env) is None and token.read_bytes() == before  # kept as it is
+
+
 def test_main_table_of_an_rp_sweep_shows_one_poison_ratio_not_three_pooled():
     """An r_p sweep's SWAAP rows at 0.05, 0.1 and 0.3 are three cells, not 3x the seeds of one:
     the main table keeps the paper's r_p = 0.1 and names the others."""

@@ -20,7 +20,9 @@ worker nodes on one machine all listen on loopback::
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
+from pathlib import Path
 
 ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 LOOPBACK = "127.0.0.1"
@@ -47,8 +49,44 @@ def node_args(argv: list[str]) -> list[str]:
     return args
 
 
+def ensure_auth_token(args: list[str], env: dict[str, str] | None = None) -> Path | None:
+    """Before a head node starts: Ray ≥ 2.61 enables token authentication on every cluster and
+    ``ray start`` refuses to run without a token, which a fresh machine does not have (only a bare
+    ``ray.init()`` makes one). When token mode is on, no token is given (``RAY_AUTH_TOKEN``,
+    ``RAY_AUTH_TOKEN_PATH``) and ``~/.ray/auth_token`` is missing, generate it there (Ray's own
+    ``ray get-auth-token --generate``, a user-only file); every node and client on this machine
+    reads the same file. Returns the path generated, or ``None`` when nothing was needed."""
+    env = dict(os.environ if env is None else env)
+    if "--head" not in args or env.get("RAY_AUTH_MODE", "token").lower() == "disabled":
+        return None
+    if env.get("RAY_AUTH_TOKEN") or env.get("RAY_AUTH_TOKEN_PATH"):
+        return None
+    path = Path(env.get("HOME") or Path.home()) / ".ray" / "auth_token"
+    if path.exists():
+        return None
+    try:
+        import ray  # noqa: F401  (versions before token auth have no such command)
+    except ImportError:
+        return None
+    r = subprocess.run(
+        [sys.executable, "-m", "ray.scripts.scripts", "get-auth-token", "--generate"],
+        env=env,
+        stdout=subprocess.DEVNULL,  # the command prints the token: keep it off the terminal
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    if r.returncode != 0 and "No such command" not in r.stderr:
+        raise SystemExit(f"error: could not generate a Ray auth token: {r.stderr.strip()[-300:]}")
+    if not path.exists():
+        return None  # a Ray without token authentication
+    print(f"ray_node: generated a Ray auth token at {path} (token authentication is on)",
+          file=sys.stderr)  # fmt: skip
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     args = node_args(sys.argv[1:] if argv is None else argv)
+    ensure_auth_token(args)
     os.environ[ENV] = "0"  # cluster mode off: Ray reads it at import, every server on loopback
     import ray._private.ray_constants as ray_constants
     import ray._private.services as services
