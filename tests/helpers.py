@@ -35,7 +35,7 @@ def tiny_zoo_entry(root, name: str, task: str, seed: int, steps: int = 500):
 
     cfg = PretrainConfig(
         task=task, model_size="tiny", preset="tiny", steps=steps, seed=seed, mpc=False,
-        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500,
+        seed_steps=500, eval_every=0, eval_episodes=1, eval_mpc=False, checkpoint_every=500,
         run_dir=str(root / "run"),
     )  # fmt: skip
     pretrain(cfg, progress=False)

@@ -12,7 +12,7 @@ from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
 from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
 
 
-def _cfg(run_dir, steps):
+def _cfg(run_dir, steps, eval_mpc=True):
     return PretrainConfig(
         task="dmc:walker-walk",
         model_size="tiny",
@@ -23,6 +23,7 @@ def _cfg(run_dir, steps):
         seed_steps=500,
         eval_every=0,
         eval_episodes=1,
+        eval_mpc=eval_mpc,
         checkpoint_every=500,
         run_dir=str(run_dir),
     )
@@ -94,9 +95,10 @@ def test_pretrain_lowers_consistency_loss_and_logs(full_run):
 
 def test_resume_matches_uninterrupted_run(tmp_path):
     whole, stopped = tmp_path / "whole", tmp_path / "stopped"
-    pretrain(_cfg(whole, 1000), progress=False)
-    pretrain(_cfg(stopped, 750), progress=False)  # "stops" at step 750, inside an episode
-    pretrain(_cfg(stopped, 1000), resume=True, progress=False)
+    # the final evaluations act with the prior: what is compared is the training, not MPPI
+    pretrain(_cfg(whole, 1000, eval_mpc=False), progress=False)
+    pretrain(_cfg(stopped, 750, eval_mpc=False), progress=False)  # stops inside an episode
+    pretrain(_cfg(stopped, 1000, eval_mpc=False), resume=True, progress=False)
     a = load_world_model(whole / "models" / "final.pt").state_dict()
     b = load_world_model(stopped / "models" / "final.pt").state_dict()
     assert a.keys() == b.keys()
@@ -148,7 +150,7 @@ def test_export_model_from_last_checkpoint(full_run, tmp_path):
 
 # ------------------------------------------------------------------------------- multi-task
 def _mt_cfg(run_dir, steps, task="dmc:walker-walk,dmc:walker-stand"):
-    cfg = _cfg(run_dir, steps)
+    cfg = _cfg(run_dir, steps, eval_mpc=False)  # evaluations act with the prior (fast)
     cfg.task, cfg.task_dim, cfg.seed_steps = task, 8, 1000  # one seed episode per task
     return cfg
 

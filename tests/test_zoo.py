@@ -23,7 +23,8 @@ def tiny_zoo(tmp_path_factory):
     run_dir = root / "run"
     cfg = PretrainConfig(
         task="walker-walk", model_size="tiny", preset="tiny", steps=1000, seed=2, mpc=False,
-        seed_steps=500, eval_every=0, eval_episodes=1, checkpoint_every=500, run_dir=str(run_dir),
+        seed_steps=500, eval_every=0, eval_episodes=1, eval_mpc=False, checkpoint_every=500,
+        run_dir=str(run_dir),
     )  # fmt: skip
     pretrain(cfg, progress=False)
     directory, curves = root / "checkpoints", root / "curves"

@@ -110,6 +110,10 @@ class EvalConfig:
     """MPPI planning horizon H (None: the victim's 3)."""
     num_envs: int | None = None
     """Episodes side by side (None: up to 10)."""
+    max_steps: int | None = None
+    """End each episode after this many agent steps (None: the task's full episode, as the paper
+    evaluates). Only the `tiny` preset sets it (100), to keep tests fast; its returns are over the
+    truncated episodes, so they are comparable only with rows of the same ``max_steps``."""
 
     def validate(self) -> EvalConfig:
         if self.episodes < 1:
@@ -128,6 +132,8 @@ class EvalConfig:
             )
         if self.num_envs is not None and self.num_envs < 1:
             raise ConfigError(f"evaluation.num_envs must be None or >= 1, got {self.num_envs}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ConfigError(f"evaluation.max_steps must be None or >= 1, got {self.max_steps}")
         return self
 
 
@@ -316,6 +322,8 @@ class ExperimentConfig:
             d.pop("raw_inversion", None)
         if not d.get("eval_tasks"):
             d.pop("eval_tasks", None)
+        if d["evaluation"].get("max_steps") is None:  # full episodes: the hash from before it
+            d["evaluation"].pop("max_steps", None)
         return d
 
 
@@ -343,7 +351,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "stage2": "tiny",
         "finetune": "tiny",
         "pgd": {"steps": 2},
-        "evaluation": {"episodes": 1, "plan_samples": 8, "plan_iterations": 1},
+        "evaluation": {"episodes": 1, "plan_samples": 8, "plan_iterations": 1, "max_steps": 100},
     },
 }
 

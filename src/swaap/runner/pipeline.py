@@ -252,6 +252,8 @@ def stage_keys(cfg: ExperimentConfig) -> dict[str, dict[str, Any]]:
     for k, default in LATER_FIELDS.items():  # the stage-1 key of runs made before them
         if c["stage1"].get(k) == default:
             c["stage1"].pop(k, None)
+    if c["evaluation"].get("max_steps") is None:  # full episodes: the key from before it
+        c["evaluation"].pop("max_steps", None)
     return {
         "victim": {"victim": cfg.victim, "task": cfg.task},
         "data": {**c["data"], "experiment_seed": s},
@@ -294,6 +296,7 @@ def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
         reference=victim,
         planner_overrides=over,
         progress=True,
+        max_steps=ev.max_steps,
     )
     r["ci"] = mean_std_ci(r["returns"])
     return r
@@ -775,6 +778,8 @@ def run_experiment(
         "plan_iterations": ev.plan_iterations or plan["iterations"],
         "finetune_epochs": cfg.finetune.epochs,
     }
+    if ev.max_steps is not None:  # truncated episodes (the tiny preset): their returns differ
+        protocol["eval_max_steps"] = ev.max_steps
     data = stage_data(t)
     target = stage_target(t) if any(METHODS[m].needs_target for m in cfg.methods) else None
 
