@@ -62,6 +62,7 @@ def test_presets_and_overrides():
         ({"data": {"reference_plan_samples": "few"}}, "data.reference_plan_samples"),
         ({"methods": ["clean", "swaap-random"], "alphas": []}, "alphas"),
         ({"stage2": {"selection": "alignment"}}, "'alignment'.*dmp-data"),
+        ({"evaluation": {"max_steps": 0}}, "evaluation.max_steps must be None or >= 1"),
     ],
 )
 def test_bad_configs_name_the_field(values, match):
@@ -77,6 +78,23 @@ def test_reference_plan_samples_only_keys_the_data_stage_when_set():
     assert stage_keys(cfg)["data"]["reference_plan_samples"] == 64
     # unset, the data key is the one of runs made before the field: their D, D_all are reused
     assert "reference_plan_samples" not in stage_keys(experiment_config("tiny"))["data"]
+
+
+def test_truncated_evaluation_keys_only_the_configs_that_set_it():
+    from swaap.runner.config import config_hash
+    from swaap.runner.pipeline import stage_keys
+
+    tiny = experiment_config("tiny")
+    assert tiny.evaluation.max_steps == 100  # the tests' preset: short episodes
+    assert stage_keys(tiny)["evaluation"]["max_steps"] == 100
+    assert tiny.key_dict()["evaluation"]["max_steps"] == 100
+    # full episodes (every other preset): the keys and hashes of runs made before the field
+    for cfg in (experiment_config("cpu"), experiment_config("paper")):
+        assert cfg.evaluation.max_steps is None
+        assert "max_steps" not in stage_keys(cfg)["evaluation"]
+        assert "max_steps" not in cfg.key_dict()["evaluation"]
+    full = experiment_config("tiny", {"evaluation": {"max_steps": None}})
+    assert config_hash(full.key_dict()) != config_hash(tiny.key_dict())
 
 
 def test_bad_config_file_and_override(tmp_path):
@@ -421,6 +439,7 @@ def test_sweep_through_ray_with_two_seeds(sweep_root, tmp_path):
         assert r["delta_m_ref"] > 0 and r["config_hash"]
         assert (r["plan_samples"], r["plan_iterations"]) == (8, 1)  # the tiny preset's protocol
         assert r["eval_episodes"] == 1 and r["finetune_epochs"] == cfg.finetune.epochs
+        assert r["eval_max_steps"] == 100  # the tiny preset's truncated episodes
         # what the numbers depend on besides the config (Ray trials run on one thread)
         assert r["runtime"]["threads"] == 1 and r["runtime"]["device"] == "cpu"
         assert r["runtime"]["torch"] == torch.__version__
