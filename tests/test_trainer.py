@@ -34,10 +34,21 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
+def _short(cfg, seed_steps=50):
+    """``cfg`` for 50-step episodes (the ``short_episodes`` fixture): one seed episode per task,
+    a checkpoint every episode."""
+    cfg.seed_steps, cfg.checkpoint_every = seed_steps, 50
+    return cfg
+
+
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
+    from swaap.envs import dmc
+
     run_dir = tmp_path_factory.mktemp("full")
-    summary = pretrain(_cfg(run_dir, 2500), progress=False)
+    with pytest.MonkeyPatch.context() as mp:  # 50-step episodes (the short_episodes fixture)
+        mp.setattr(dmc.DMCEnv, "episode_length", 50)
+        summary = pretrain(_short(_cfg(run_dir, 1000)), progress=False)  # 20 episodes
     return run_dir, summary
 
 
@@ -72,7 +83,7 @@ def _losses_on_buffer(run_dir, model):
 def test_pretrain_lowers_consistency_loss_and_logs(full_run):
     run_dir, summary = full_run
     rows = _rows(run_dir / "train.csv")
-    assert [int(r["step"]) for r in rows] == list(range(500, 2501, 500))
+    assert [int(r["step"]) for r in rows] == list(range(50, 1001, 50))
     assert rows[0]["consistency_loss"] == ""  # seed episode: no updates yet
     for key in ("consistency_loss", "reward_loss"):
         assert float(rows[-1][key]) > 0
@@ -87,24 +98,26 @@ def test_pretrain_lowers_consistency_loss_and_logs(full_run):
     assert (run_dir / "config.json").exists()
     assert (run_dir / "eval.csv").exists()
     assert list((run_dir / "tb").iterdir())
-    assert summary["steps"] == 2500
+    assert summary["steps"] == 1000
     model = load_world_model(summary["model"])
     assert model.cfg.model_size == "tiny"
     assert model.checkpoint_info["task"] == "walker-walk"
 
 
-def test_resume_matches_uninterrupted_run(tmp_path):
+def test_resume_matches_uninterrupted_run(tmp_path, short_episodes):
+    # 50-step episodes: six of them, five with updates; the final evaluations act with the prior
+    # (what is compared is the training, not MPPI)
     whole, stopped = tmp_path / "whole", tmp_path / "stopped"
-    # the final evaluations act with the prior: what is compared is the training, not MPPI
-    pretrain(_cfg(whole, 1000, eval_mpc=False), progress=False)
-    pretrain(_cfg(stopped, 750, eval_mpc=False), progress=False)  # stops inside an episode
-    pretrain(_cfg(stopped, 1000, eval_mpc=False), resume=True, progress=False)
+    pretrain(_short(_cfg(whole, 300, eval_mpc=False)), progress=False)
+    pretrain(_short(_cfg(stopped, 175, eval_mpc=False)), progress=False)  # inside episode 4
+    pretrain(_short(_cfg(stopped, 300, eval_mpc=False)), resume=True, progress=False)
     a = load_world_model(whole / "models" / "final.pt").state_dict()
     b = load_world_model(stopped / "models" / "final.pt").state_dict()
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     ra, rb = _rows(whole / "train.csv"), _rows(stopped / "train.csv")
+    assert len(ra) == 6 and ra[-1]["consistency_loss"] != ""
     assert [r["episode_return"] for r in ra] == [r["episode_return"] for r in rb]
     assert [r["consistency_loss"] for r in ra] == [r["consistency_loss"] for r in rb]
 
@@ -112,7 +125,7 @@ def test_resume_matches_uninterrupted_run(tmp_path):
 def test_existing_run_dir_is_not_overwritten(full_run):
     run_dir, _ = full_run
     with pytest.raises(FileExistsError, match="--resume"):
-        pretrain(_cfg(run_dir, 2500), progress=False)
+        pretrain(_short(_cfg(run_dir, 1000)), progress=False)
 
 
 def test_resume_without_checkpoint_is_an_error(tmp_path):
@@ -155,12 +168,21 @@ def _mt_cfg(run_dir, steps, task="dmc:walker-walk,dmc:walker-stand"):
     return cfg
 
 
+def _mt_short(run_dir, steps):
+    """:func:`_mt_cfg` for 50-step episodes (``short_episodes``): one seed episode per task."""
+    return _short(_mt_cfg(run_dir, steps), seed_steps=100)
+
+
 @pytest.fixture(scope="module")
 def mt_run(tmp_path_factory):
+    from swaap.envs import dmc
+
     run_dir = tmp_path_factory.mktemp("mt")
-    cfg = _mt_cfg(run_dir, 2000)
-    cfg.eval_every = 2000  # one periodic evaluation, at the start
-    return run_dir, pretrain(cfg, progress=False)
+    cfg = _mt_short(run_dir, 1000)  # 20 episodes of 50 steps, 10 per task
+    cfg.eval_every = 1000  # one periodic evaluation, at the start
+    with pytest.MonkeyPatch.context() as mp:  # the short_episodes fixture, for the module
+        mp.setattr(dmc.DMCEnv, "episode_length", 50)
+        return run_dir, pretrain(cfg, progress=False)
 
 
 def test_multitask_pretrain_alternates_tasks_and_learns_each(mt_run):
@@ -169,7 +191,7 @@ def test_multitask_pretrain_alternates_tasks_and_learns_each(mt_run):
 
     run_dir, summary = mt_run
     rows = _rows(run_dir / "train.csv")
-    assert [r["task"] for r in rows] == ["0.0", "1.0", "0.0", "1.0"]
+    assert [r["task"] for r in rows] == ["0.0", "1.0"] * 10
     assert rows[1]["consistency_loss"] == "" and rows[2]["consistency_loss"] != ""
     model = load_world_model(summary["model"])
     assert model.cfg.num_tasks == 2 and model.cfg.task_dim == 8
@@ -207,18 +229,19 @@ def test_multitask_pretrain_alternates_tasks_and_learns_each(mt_run):
         assert losses[0] < 0.5 * losses[1], (k, losses)
 
 
-def test_multitask_resume_matches_uninterrupted_run(tmp_path):
+def test_multitask_resume_matches_uninterrupted_run(tmp_path, short_episodes):
     whole, stopped = tmp_path / "whole", tmp_path / "stopped"
-    pretrain(_mt_cfg(whole, 1500), progress=False)
-    pretrain(_mt_cfg(stopped, 1100), progress=False)  # stops inside task 0's second episode
-    pretrain(_mt_cfg(stopped, 1500), resume=True, progress=False)
+    pretrain(_mt_short(whole, 300), progress=False)  # six 50-step episodes, alternating tasks
+    pretrain(_mt_short(stopped, 210), progress=False)  # stops inside task 0's third episode
+    pretrain(_mt_short(stopped, 300), resume=True, progress=False)
     a = load_world_model(whole / "models" / "final.pt").state_dict()
     b = load_world_model(stopped / "models" / "final.pt").state_dict()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     ra, rb = _rows(whole / "train.csv"), _rows(stopped / "train.csv")
-    assert [(r["task"], r["episode_return"]) for r in ra] == [
-        (r["task"], r["episode_return"]) for r in rb
+    assert [r["task"] for r in ra] == ["0.0", "1.0"] * 3
+    assert [(r["task"], r["episode_return"], r["consistency_loss"]) for r in ra] == [
+        (r["task"], r["episode_return"], r["consistency_loss"]) for r in rb
     ]
 
 
