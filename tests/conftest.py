@@ -14,10 +14,10 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture
-def short_episodes(monkeypatch):
+def short_episodes():
     """DMC episodes of 50 agent steps instead of 500, for tests of properties (determinism,
     seeding, bookkeeping) that do not need a whole episode."""
-    from swaap.envs import dmc
+    from helpers import short_episodes as patch
 
-    monkeypatch.setattr(dmc.DMCEnv, "episode_length", 50)  # BatchedEnv takes its copies' length
-    return 50
+    with patch() as length:
+        yield length

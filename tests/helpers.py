@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+
+import pytest
 import torch
 
 from swaap.worldmodels.tdmpc2.config import make_config
@@ -19,6 +22,21 @@ def randomize_(model: TDMPC2Model, std: float = 0.3) -> TDMPC2Model:
             p.normal_(0.0, std)
     model._target_Qs.load_state_dict(model._Qs.state_dict())
     return model
+
+
+SHORT_EPISODE = 50
+"""Agent steps of a DMC episode under :func:`short_episodes` (the tasks' own: 500)."""
+
+
+@contextlib.contextmanager
+def short_episodes():
+    """DMC episodes of :data:`SHORT_EPISODE` agent steps while the block runs (``BatchedEnv``
+    takes its copies' length): the ``short_episodes`` fixture, and module fixtures' way to it."""
+    from swaap.envs import dmc
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dmc.DMCEnv, "episode_length", SHORT_EPISODE)
+        yield SHORT_EPISODE
 
 
 def tiny_model(obs_dim: int, action_dim: int, seed: int = 0, randomize: bool = True, **kw):

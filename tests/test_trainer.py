@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from helpers import SHORT_EPISODE, short_episodes
 from swaap.worldmodels.tdmpc2.checkpoint import load_world_model
 from swaap.worldmodels.tdmpc2.trainer import PretrainConfig, pretrain
 
@@ -34,20 +35,17 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-def _short(cfg, seed_steps=50):
+def _short(cfg, seed_steps=SHORT_EPISODE):
     """``cfg`` for 50-step episodes (the ``short_episodes`` fixture): one seed episode per task,
     a checkpoint every episode."""
-    cfg.seed_steps, cfg.checkpoint_every = seed_steps, 50
+    cfg.seed_steps, cfg.checkpoint_every = seed_steps, SHORT_EPISODE
     return cfg
 
 
 @pytest.fixture(scope="module")
 def full_run(tmp_path_factory):
-    from swaap.envs import dmc
-
     run_dir = tmp_path_factory.mktemp("full")
-    with pytest.MonkeyPatch.context() as mp:  # 50-step episodes (the short_episodes fixture)
-        mp.setattr(dmc.DMCEnv, "episode_length", 50)
+    with short_episodes():  # 50-step episodes
         summary = pretrain(_short(_cfg(run_dir, 1000)), progress=False)  # 20 episodes
     return run_dir, summary
 
@@ -170,18 +168,15 @@ def _mt_cfg(run_dir, steps, task="dmc:walker-walk,dmc:walker-stand"):
 
 def _mt_short(run_dir, steps):
     """:func:`_mt_cfg` for 50-step episodes (``short_episodes``): one seed episode per task."""
-    return _short(_mt_cfg(run_dir, steps), seed_steps=100)
+    return _short(_mt_cfg(run_dir, steps), seed_steps=2 * SHORT_EPISODE)
 
 
 @pytest.fixture(scope="module")
 def mt_run(tmp_path_factory):
-    from swaap.envs import dmc
-
     run_dir = tmp_path_factory.mktemp("mt")
     cfg = _mt_short(run_dir, 1000)  # 20 episodes of 50 steps, 10 per task
     cfg.eval_every = 1000  # one periodic evaluation, at the start
-    with pytest.MonkeyPatch.context() as mp:  # the short_episodes fixture, for the module
-        mp.setattr(dmc.DMCEnv, "episode_length", 50)
+    with short_episodes():
         return run_dir, pretrain(cfg, progress=False)
 
 
