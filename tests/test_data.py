@@ -148,3 +148,25 @@ def test_rollout_refuses_bad_workers_and_steps(walker_model):
         rollout(walker_model, "walker-walk", 2, workers=0)
     with pytest.raises(ValueError, match="max_steps must be >= 1"):
         rollout(walker_model, "walker-walk", 2, max_steps=0)
+
+
+def test_an_interrupted_rollout_resumes_at_its_next_batch(walker_model, tmp_path):
+    """With ``resume_dir`` each finished batch is saved; a re-run loads the saved batches,
+    runs only the missing one, and returns what the uninterrupted run returned (same process,
+    same seeds per batch). A saved batch of another model is refused."""
+    kw = dict(num_envs=1, mpc=True, eval_mode=False, record=True, max_steps=5)
+    full = rollout(walker_model, "walker-walk", 3, seed=4, resume_dir=tmp_path / "b", **kw)
+    saved = sorted(p.name for p in (tmp_path / "b").iterdir())
+    assert saved == ["batch-seed4-n1.pt", "batch-seed5-n1.pt", "batch-seed6-n1.pt"]
+    assert full["resumed_batches"] == 0
+    (tmp_path / "b" / "batch-seed5-n1.pt").unlink()  # interrupted during the second batch
+    again = rollout(walker_model, "walker-walk", 3, seed=4, resume_dir=tmp_path / "b", **kw)
+    assert again["resumed_batches"] == 2
+    assert again["returns"] == full["returns"]
+    for k, v in full["transitions"].items():
+        np.testing.assert_array_equal(again["transitions"][k], v, err_msg=k)
+    plain = rollout(walker_model, "walker-walk", 3, seed=4, **kw)
+    assert plain["returns"] == full["returns"] and "resumed_batches" not in plain
+    other = tiny_model(walker_model.cfg.obs_dim, walker_model.cfg.action_dim, seed=5)
+    with pytest.raises(ValueError, match="holds a batch of another rollout"):
+        rollout(other, "walker-walk", 3, seed=4, resume_dir=tmp_path / "b", **kw)

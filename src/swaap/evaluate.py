@@ -25,6 +25,7 @@ def evaluate(
     keep_data: bool = False,
     workers: int = 1,
     max_steps: int | None = None,
+    resume_dir=None,
 ) -> dict:
     """Mean, std and per-episode returns of ``model`` acting in ``task``.
 
@@ -42,7 +43,8 @@ def evaluate(
     model ψ0, ``delta_m_ref`` on the same transitions; latents use ``model``'s encoder (the
     victim's encoder is frozen during fine-tuning, so it is ψ0's). ``keep_data`` also returns
     those transitions as a :class:`TransitionDataset` under ``data``. ``workers`` and
-    ``max_steps``: see :func:`swaap.data.collect.rollout`."""
+    ``max_steps`` and ``resume_dir`` (resume an interrupted evaluation at its first
+    unfinished batch): see :func:`swaap.data.collect.rollout`."""
     from swaap.metrics import delta_m
 
     record = deviation or reference is not None or keep_data
@@ -60,6 +62,7 @@ def evaluate(
         desc=f"eval {task}",
         workers=workers,
         max_steps=max_steps,
+        resume_dir=resume_dir,
     )
     arr = np.asarray(res["returns"])
     out = {
@@ -77,6 +80,9 @@ def evaluate(
         "successes": [float(x) for x in res["successes"]],
         "wall_time_s": res["wall_time_s"],
     }
+    for k in ("batch_wall_time_s", "resumed_batches"):
+        if k in res:
+            out[k] = res[k]
     if workers > 1:
         out["workers"] = res.get("workers", 1)
     if max_steps is not None:

@@ -14,7 +14,10 @@ returned.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -81,6 +84,7 @@ def rollout(
     desc: str | None = None,
     workers: int = 1,
     max_steps: int | None = None,
+    resume_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` episodes of ``model`` acting in ``task``.
 
@@ -95,7 +99,13 @@ def rollout(
     share this process's torch threads (at least one each). Each batch is seeded as above, so
     the returns are the serial run's with the same ``num_envs``. They can differ bitwise when a
     worker runs fewer threads than the serial run did. ``max_steps`` ends every episode after
-    that many agent steps; benchmarks use it, and its returns are partial."""
+    that many agent steps; benchmarks use it, and its returns are partial.
+
+    ``resume_dir`` saves each finished batch there (atomically, with the model's sha256 and
+    the call's settings) and, on a later call with the same arguments, loads the batches found
+    instead of running them again: an interrupted evaluation resumes at its first unfinished
+    batch with the returns of an uninterrupted one (each batch is seeded on its own). A saved
+    batch of another model or other settings is refused."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not 0 <= random_action_prob <= 1:
@@ -119,23 +129,21 @@ def rollout(
         return _rollout_workers(
             model, task, episodes, seed, num_envs, workers,
             dict(mpc=mpc, eval_mode=eval_mode, random_action_prob=random_action_prob,
-                 record=record, planner_overrides=planner_overrides, max_steps=max_steps),
+                 record=record, planner_overrides=planner_overrides, max_steps=max_steps,
+                 resume_dir=resume_dir),
         )  # fmt: skip
     device = model.device
     was_training = model.training
     model.eval()
-    returns: list[float] = []
-    lengths: list[int] = []
-    successes: list[float] = []
-    rec: dict[str, list[np.ndarray]] = {
-        k: []
-        for k in ("obs", "action", "reward", "next_obs", "done", "terminal", "episode", "step")
-    }
-    random_actions = 0
+    parts: list[dict[str, Any]] = []
     start = time.perf_counter()
     fork_devices = []
     if device.type == "cuda":
         fork_devices = [torch.cuda.current_device() if device.index is None else device.index]
+    ident = None
+    if resume_dir is not None:
+        ident = _batch_identity(model, task, mpc, eval_mode, random_action_prob, record,
+                                planner_overrides, max_steps)  # fmt: skip
     with torch.random.fork_rng(devices=fork_devices):
         planner = model.make_planner(planner_overrides) if mpc else None
         done_eps = 0
@@ -149,75 +157,161 @@ def rollout(
         )
         while done_eps < episodes:
             n = min(num_envs, episodes - done_eps)
-            torch.manual_seed(seed + done_eps)
-            rng = np.random.default_rng(seed + done_eps)
-            env = BatchedEnv(task, n, seed=seed + done_eps)
-            _check_dims(model, env, task)
-            obs = env.reset()
-            ep_return = np.zeros(n)
-            ep_length = np.zeros(n, dtype=np.int64)
-            ep_success = np.zeros(n)
-            alive = np.ones(n, dtype=bool)
-            if planner is not None:
-                planner.reset()
-            for t in range(env.episode_length if max_steps is None else max_steps):
-                obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
-                if tid is not None and obs_t.shape[-1] < model.spec.obs_dim:  # zero-padded
-                    obs_t = torch.nn.functional.pad(obs_t, (0, model.spec.obs_dim - obs.shape[-1]))
-                if planner is not None:
-                    if tid is None:
-                        action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode)
-                    else:
-                        action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode, task=tid)
-                else:
-                    a, info = model.pi(model.encode(obs_t, tid), tid)
-                    action = info["mean"] if eval_mode else a
-                action = action.float().cpu().numpy()[:, : env.action_dim]
-                if random_action_prob > 0:
-                    swap = rng.random(n) < random_action_prob
-                    if swap.any():
-                        action[swap] = rng.uniform(-1, 1, size=(int(swap.sum()), action.shape[1]))
-                        random_actions += int(swap.sum())
-                next_obs, reward, terminated, truncated, infos = env.step(action)
-                done = terminated | truncated
-                ep_return += reward * alive
-                ep_length += alive
-                idx = np.flatnonzero(alive)
-                ep_success[idx] = [float(infos[i].get("success", 0.0)) for i in idx]
-                if record:
-                    rec["obs"].append(obs[idx])
-                    rec["action"].append(action[idx])
-                    rec["reward"].append(reward[idx])
-                    rec["next_obs"].append(next_obs[idx])
-                    last = t == env.episode_length - 1 or t + 1 == max_steps
-                    rec["done"].append(done[idx] | last)
-                    rec["terminal"].append(terminated[idx])
-                    rec["episode"].append(done_eps + idx)
-                    rec["step"].append(np.full(idx.size, t))
-                alive &= ~done
-                obs = next_obs
-                bar.update(n)
-                if not alive.any():
-                    break
-            env.close()
-            returns.extend(float(r) for r in ep_return)
-            lengths.extend(int(x) for x in ep_length)
-            successes.extend(float(x) for x in ep_success)
+            part = None
+            if resume_dir is not None:
+                path = Path(resume_dir) / f"batch-seed{seed + done_eps}-n{n}.pt"
+                part = _load_batch(path, ident, done_eps)
+            if part is None:
+                t_batch = time.perf_counter()
+                part = _run_batch(
+                    model, planner, task, tid, n, seed, done_eps, eval_mode,
+                    random_action_prob, record, max_steps, bar,
+                )  # fmt: skip
+                part["wall_time_s"] = time.perf_counter() - t_batch
+                if resume_dir is not None:
+                    _save_batch(path, ident, done_eps, part)
+            else:
+                bar.update(n * episode_length(task))
+            parts.append(part)
             done_eps += n
         bar.close()
     model.train(was_training)
     out: dict[str, Any] = {
-        "returns": returns,
-        "lengths": lengths,
-        "successes": successes,
-        "random_actions": random_actions,
+        "returns": [r for p in parts for r in p["returns"]],
+        "lengths": [n for p in parts for n in p["lengths"]],
+        "successes": [x for p in parts for x in p["successes"]],
+        "random_actions": sum(p["random_actions"] for p in parts),
         "wall_time_s": time.perf_counter() - start,
     }
+    if resume_dir is not None:  # the batches' own times, resumed ones included
+        out["batch_wall_time_s"] = float(sum(p["wall_time_s"] for p in parts))
+        out["resumed_batches"] = sum(bool(p.get("resumed")) for p in parts)
     if record:
-        arrays = {k: np.concatenate(v) for k, v in rec.items()}
+        arrays = {k: np.concatenate([p["rec"][k] for p in parts]) for k in REC_KEYS}
         order = np.lexsort((arrays["step"], arrays["episode"]))  # episode-major order
         out["transitions"] = {k: v[order] for k, v in arrays.items()}
     return out
+
+
+REC_KEYS = ("obs", "action", "reward", "next_obs", "done", "terminal", "episode", "step")
+
+
+def _run_batch(
+    model, planner, task, tid, n, seed, done_eps, eval_mode, random_action_prob, record,
+    max_steps, bar,
+) -> dict[str, Any]:  # fmt: skip
+    """Episodes ``done_eps`` .. ``done_eps + n - 1`` of :func:`rollout`, side by side."""
+    device = model.device
+    rec: dict[str, list[np.ndarray]] = {k: [] for k in REC_KEYS}
+    random_actions = 0
+    torch.manual_seed(seed + done_eps)
+    rng = np.random.default_rng(seed + done_eps)
+    env = BatchedEnv(task, n, seed=seed + done_eps)
+    _check_dims(model, env, task)
+    obs = env.reset()
+    ep_return = np.zeros(n)
+    ep_length = np.zeros(n, dtype=np.int64)
+    ep_success = np.zeros(n)
+    alive = np.ones(n, dtype=bool)
+    if planner is not None:
+        planner.reset()
+    for t in range(env.episode_length if max_steps is None else max_steps):
+        obs_t = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        if tid is not None and obs_t.shape[-1] < model.spec.obs_dim:  # zero-padded
+            obs_t = torch.nn.functional.pad(obs_t, (0, model.spec.obs_dim - obs.shape[-1]))
+        if planner is not None:
+            if tid is None:
+                action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode)
+            else:
+                action = planner.plan(obs_t, t0=t == 0, eval_mode=eval_mode, task=tid)
+        else:
+            a, info = model.pi(model.encode(obs_t, tid), tid)
+            action = info["mean"] if eval_mode else a
+        action = action.float().cpu().numpy()[:, : env.action_dim]
+        if random_action_prob > 0:
+            swap = rng.random(n) < random_action_prob
+            if swap.any():
+                action[swap] = rng.uniform(-1, 1, size=(int(swap.sum()), action.shape[1]))
+                random_actions += int(swap.sum())
+        next_obs, reward, terminated, truncated, infos = env.step(action)
+        done = terminated | truncated
+        ep_return += reward * alive
+        ep_length += alive
+        idx = np.flatnonzero(alive)
+        ep_success[idx] = [float(infos[i].get("success", 0.0)) for i in idx]
+        if record:
+            rec["obs"].append(obs[idx])
+            rec["action"].append(action[idx])
+            rec["reward"].append(reward[idx])
+            rec["next_obs"].append(next_obs[idx])
+            last = t == env.episode_length - 1 or t + 1 == max_steps
+            rec["done"].append(done[idx] | last)
+            rec["terminal"].append(terminated[idx])
+            rec["episode"].append(done_eps + idx)
+            rec["step"].append(np.full(idx.size, t))
+        alive &= ~done
+        obs = next_obs
+        bar.update(n)
+        if not alive.any():
+            break
+    env.close()
+    part: dict[str, Any] = {
+        "returns": [float(r) for r in ep_return],
+        "lengths": [int(x) for x in ep_length],
+        "successes": [float(x) for x in ep_success],
+        "random_actions": random_actions,
+    }
+    if record:
+        part["rec"] = {k: np.concatenate(v) for k, v in rec.items()}
+    return part
+
+
+def _batch_identity(model, task, mpc, eval_mode, random_action_prob, record, overrides,
+                    max_steps) -> dict[str, Any]:  # fmt: skip
+    """What a saved batch must have been run with to stand in for a fresh one: the call's
+    settings and the sha256 of the model's parameters and buffers."""
+    h = hashlib.sha256()
+    for name, v in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(v.detach().float().cpu().contiguous().numpy().tobytes())
+    return {
+        "task": task, "mpc": bool(mpc), "eval_mode": bool(eval_mode),
+        "random_action_prob": float(random_action_prob), "record": bool(record),
+        "planner_overrides": json.dumps(overrides or {}, sort_keys=True, default=str),
+        "max_steps": max_steps, "model_sha256": h.hexdigest(),
+    }  # fmt: skip
+
+
+def _save_batch(path: Path, ident: dict[str, Any], done_eps: int, part: dict[str, Any]) -> None:
+    from swaap.utils.io import atomic_torch_save
+
+    blob = {"identity": json.dumps(ident, sort_keys=True), "first_episode": done_eps,
+            **{k: part[k] for k in ("returns", "lengths", "successes", "random_actions",
+                                    "wall_time_s")}}  # fmt: skip
+    if "rec" in part:
+        blob["rec"] = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in part["rec"].items()}
+    atomic_torch_save(blob, path)
+
+
+def _load_batch(path: Path, ident: dict[str, Any], done_eps: int) -> dict[str, Any] | None:
+    """A batch saved by an earlier, interrupted call with the same settings, else None (a file
+    from other settings is refused: it would silently mix two evaluations)."""
+    if not path.exists():
+        return None
+    blob = torch.load(path, weights_only=True)
+    if blob.get("identity") != json.dumps(ident, sort_keys=True) or blob.get(
+        "first_episode"
+    ) != done_eps:
+        raise ValueError(
+            f"{path} holds a batch of another rollout (other model or settings); delete "
+            f"{path.parent} to start this one afresh"
+        )
+    part = {k: blob[k] for k in ("returns", "lengths", "successes", "random_actions",
+                                 "wall_time_s")}  # fmt: skip
+    if "rec" in blob:
+        part["rec"] = {k: v.numpy() for k, v in blob["rec"].items()}
+    part["resumed"] = True
+    return part
 
 
 def _worker_batch(model, task: str, n: int, seed: int, threads: int, flags: dict, kw: dict):

@@ -281,7 +281,7 @@ def _has_success(task: str) -> bool:
     return has_success(task)
 
 
-def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
+def _evaluate(model, victim, task, cfg: ExperimentConfig, resume_dir=None) -> dict[str, Any]:
     from swaap.evaluate import evaluate
     from swaap.metrics import mean_std_ci
 
@@ -297,6 +297,7 @@ def _evaluate(model, victim, task, cfg: ExperimentConfig) -> dict[str, Any]:
         planner_overrides=over,
         progress=True,
         max_steps=ev.max_steps,
+        resume_dir=resume_dir,
     )
     r["ci"] = mean_std_ci(r["returns"])
     return r
@@ -596,7 +597,11 @@ def stage_evaluate(
 
     def do_eval(d: Path) -> dict[str, Any]:
         r = _evaluate(
-            deployed, reference if reference is not None else t.victim, task or t.task, t.cfg
+            deployed,
+            reference if reference is not None else t.victim,
+            task or t.task,
+            t.cfg,
+            resume_dir=d / "batches",  # an interrupted evaluation resumes at its next batch
         )
         atomic_write_json(r, d / "eval.json")
         out = {k: r[k] for k in ("mean", "std", "returns", "delta_m", "delta_m_ref", "ci")}
