@@ -299,9 +299,10 @@ def _load_batch(path: Path, ident: dict[str, Any], done_eps: int) -> dict[str, A
     if not path.exists():
         return None
     blob = torch.load(path, weights_only=True)
-    if blob.get("identity") != json.dumps(ident, sort_keys=True) or blob.get(
-        "first_episode"
-    ) != done_eps:
+    if (
+        blob.get("identity") != json.dumps(ident, sort_keys=True)
+        or blob.get("first_episode") != done_eps
+    ):
         raise ValueError(
             f"{path} holds a batch of another rollout (other model or settings); delete "
             f"{path.parent} to start this one afresh"
