@@ -24,7 +24,8 @@
 preset: paper
 name: main-paper
 victim: reacher-easy-1-wm1m-mpc5
-methods: [clean, swaap-random, dmp, dmp-data, swaap, pgd]
+# SWAAP right after Clean: a partial grid has the paired SWAAP − Clean first
+methods: [clean, swaap, swaap-random, dmp, dmp-data, pgd]
 alphas: [0.9]
 poison_ratio: 0.1
 sweep:
