@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import importlib.metadata
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -523,6 +524,38 @@ def test_stopped_run_resumes_with_the_same_rows(sweep_root, tmp_path):
 
     with pytest.raises(StageConflict):
         run_experiment(cfg0, tmp_path, progress=False, log=lambda m: None)
+
+
+def test_an_evaluation_stopped_mid_way_resumes_at_its_next_batch(tmp_path, monkeypatch):
+    """The eval stage saves each finished batch of episodes: stopped during its second batch,
+    a re-run runs only that batch and gives the uninterrupted run's return."""
+    import swaap.data.collect as collect
+
+    over = {"methods": ["clean"], "defenses": False, "evaluation": {"episodes": 2, "num_envs": 1}}
+    cfg = experiment_config("tiny", over)
+    ref = run_experiment(cfg, tmp_path / "ref", progress=False, log=lambda m: None)
+    run_batch, calls = collect._run_batch, []
+
+    def stop_in_second_eval_batch(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return run_batch(*a, **k)
+
+    root = tmp_path / "stopped"
+    shutil.copytree(tmp_path / "ref", root)  # its data and fine-tune; the evaluation redone
+    (eval_dir,) = (root / "eval" / "clean").iterdir()
+    shutil.rmtree(eval_dir)
+    monkeypatch.setattr(collect, "_run_batch", stop_in_second_eval_batch)
+    from swaap.runner.pipeline import StageInterrupted
+
+    with pytest.raises(StageInterrupted, match="eval/clean"):
+        run_experiment(cfg, root, progress=False, log=lambda m: None)
+    assert [p.name for p in (eval_dir / "batches").iterdir()] == ["batch-seed0-n1.pt"]
+    monkeypatch.setattr(collect, "_run_batch", run_batch)
+    (row,) = run_experiment(cfg, root, progress=False, log=lambda m: None)
+    assert json.loads((eval_dir / "eval.json").read_text())["resumed_batches"] == 1
+    assert row["returns"] == pytest.approx(ref[0]["returns"], rel=1e-6)
 
 
 def test_report_copies_each_tasks_run_figures(tmp_path):
