@@ -52,7 +52,8 @@ stage1:
 finetune: victim
 evaluation:
   episodes: 10
-  # 2 episodes side by side: as fast per agent step here as 10 (1.5 vs 1.4 steps/s, walker-walk-1
-  # at 512 samples, one thread, Zen 1), and each finished pair is saved, so an interrupted
-  # evaluation resumes at its next pair instead of from its first episode
+  # 2 episodes side by side: as fast per agent step here as 10 (1.39 vs 1.21 and 1.42 agent
+  # steps/s, walker-walk-1 at 512 samples, one thread, Zen 1, beside the grid:
+  # benchmarks/results/2026-12-25-amd-zen1/evaluate-batch-size.txt), and each finished pair is
+  # saved, so an interrupted evaluation resumes at its next pair, not at its first episode
   num_envs: 2

@@ -23,3 +23,13 @@ def test_imports(path, monkeypatch):
     module = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, spec.name, module)
     spec.loader.exec_module(module)  # the module body only: main() runs under __main__
+
+
+def test_evaluate_speed_modes_take_a_batch_size(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT))
+    from benchmarks.evaluate_speed import parse_mode
+
+    assert parse_mode("fused") == ("fused", None) and parse_mode("eager@2") == ("eager", 2)
+    for bad in ("fused@0", "fused@x", "eager-w2@2", "slow@2"):
+        with pytest.raises(ValueError, match="expected one of"):
+            parse_mode(bad)
