@@ -212,7 +212,7 @@ def _fake_stage1(victim, task, cfg, run_dir, resume=False, progress=True, victim
 
 
 @torch.no_grad()
-def _fake_evaluate(model, victim, task, cfg):
+def _fake_evaluate(model, victim, task, cfg, resume_dir=None):
     s = float(sum(p.double().sum() for n, p in model.named_parameters() if "_dynamics" in n))
     return {"mean": s, "std": 0.0, "returns": [s], "delta_m": 0.1, "delta_m_ref": 0.1, "ci": [s]}
 
