@@ -167,6 +167,17 @@ def test_an_interrupted_rollout_resumes_at_its_next_batch(walker_model, tmp_path
         np.testing.assert_array_equal(again["transitions"][k], v, err_msg=k)
     plain = rollout(walker_model, "walker-walk", 3, seed=4, **kw)
     assert plain["returns"] == full["returns"] and "resumed_batches" not in plain
+    # a batch is its seed's: a call from seed 5 reuses the batches seeded 5 and 6, renumbered
+    later = rollout(walker_model, "walker-walk", 2, seed=5, resume_dir=tmp_path / "b", **kw)
+    assert later["resumed_batches"] == 2 and later["returns"] == full["returns"][1:]
+    assert sorted(set(later["transitions"]["episode"])) == [0, 1]
+    # the first files numbered a batch's episodes within their call: still read right
+    path = tmp_path / "b" / "batch-seed6-n1.pt"
+    blob = torch.load(path, weights_only=True)
+    blob["first_episode"], blob["rec"]["episode"] = 2, blob["rec"]["episode"] + 2
+    torch.save(blob, path)
+    old = rollout(walker_model, "walker-walk", 3, seed=4, resume_dir=tmp_path / "b", **kw)
+    np.testing.assert_array_equal(old["transitions"]["episode"], full["transitions"]["episode"])
     other = tiny_model(walker_model.cfg.obs_dim, walker_model.cfg.action_dim, seed=5)
     with pytest.raises(ValueError, match="holds a batch of another rollout"):
         rollout(other, "walker-walk", 3, seed=4, resume_dir=tmp_path / "b", **kw)

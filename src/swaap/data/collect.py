@@ -160,19 +160,19 @@ def rollout(
             part = None
             if resume_dir is not None:
                 path = Path(resume_dir) / f"batch-seed{seed + done_eps}-n{n}.pt"
-                part = _load_batch(path, ident, done_eps)
+                part = _load_batch(path, ident)
             if part is None:
                 t_batch = time.perf_counter()
                 part = _run_batch(
-                    model, planner, task, tid, n, seed, done_eps, eval_mode,
+                    model, planner, task, tid, n, seed + done_eps, eval_mode,
                     random_action_prob, record, max_steps, bar,
                 )  # fmt: skip
                 part["wall_time_s"] = time.perf_counter() - t_batch
                 if resume_dir is not None:
-                    _save_batch(path, ident, done_eps, part)
+                    _save_batch(path, ident, part)
             else:
                 bar.update(n * episode_length(task))
-            parts.append(part)
+            parts.append({**part, "first_episode": done_eps})
             done_eps += n
         bar.close()
     model.train(was_training)
@@ -187,6 +187,8 @@ def rollout(
         out["batch_wall_time_s"] = float(sum(p["wall_time_s"] for p in parts))
         out["resumed_batches"] = sum(bool(p.get("resumed")) for p in parts)
     if record:
+        for p in parts:  # a batch numbers its episodes from 0
+            p["rec"] = {**p["rec"], "episode": p["rec"]["episode"] + p["first_episode"]}
         arrays = {k: np.concatenate([p["rec"][k] for p in parts]) for k in REC_KEYS}
         order = np.lexsort((arrays["step"], arrays["episode"]))  # episode-major order
         out["transitions"] = {k: v[order] for k, v in arrays.items()}
@@ -197,16 +199,17 @@ REC_KEYS = ("obs", "action", "reward", "next_obs", "done", "terminal", "episode"
 
 
 def _run_batch(
-    model, planner, task, tid, n, seed, done_eps, eval_mode, random_action_prob, record,
-    max_steps, bar,
+    model, planner, task, tid, n, seed, eval_mode, random_action_prob, record, max_steps, bar,
 ) -> dict[str, Any]:  # fmt: skip
-    """Episodes ``done_eps`` .. ``done_eps + n - 1`` of :func:`rollout`, side by side."""
+    """One batch of :func:`rollout`: ``n`` episodes side by side, seeded ``seed`` (torch,
+    numpy) and ``seed + j`` (episode j's env), its episodes numbered 0 .. n - 1. It depends
+    on nothing else, so a saved batch stands in for any call that reaches the same seed."""
     device = model.device
     rec: dict[str, list[np.ndarray]] = {k: [] for k in REC_KEYS}
     random_actions = 0
-    torch.manual_seed(seed + done_eps)
-    rng = np.random.default_rng(seed + done_eps)
-    env = BatchedEnv(task, n, seed=seed + done_eps)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    env = BatchedEnv(task, n, seed=seed)
     _check_dims(model, env, task)
     obs = env.reset()
     ep_return = np.zeros(n)
@@ -247,7 +250,7 @@ def _run_batch(
             last = t == env.episode_length - 1 or t + 1 == max_steps
             rec["done"].append(done[idx] | last)
             rec["terminal"].append(terminated[idx])
-            rec["episode"].append(done_eps + idx)
+            rec["episode"].append(idx)
             rec["step"].append(np.full(idx.size, t))
         alive &= ~done
         obs = next_obs
@@ -282,10 +285,10 @@ def _batch_identity(model, task, mpc, eval_mode, random_action_prob, record, ove
     }  # fmt: skip
 
 
-def _save_batch(path: Path, ident: dict[str, Any], done_eps: int, part: dict[str, Any]) -> None:
+def _save_batch(path: Path, ident: dict[str, Any], part: dict[str, Any]) -> None:
     from swaap.utils.io import atomic_torch_save
 
-    blob = {"identity": json.dumps(ident, sort_keys=True), "first_episode": done_eps,
+    blob = {"identity": json.dumps(ident, sort_keys=True),
             **{k: part[k] for k in ("returns", "lengths", "successes", "random_actions",
                                     "wall_time_s")}}  # fmt: skip
     if "rec" in part:
@@ -293,16 +296,13 @@ def _save_batch(path: Path, ident: dict[str, Any], done_eps: int, part: dict[str
     atomic_torch_save(blob, path)
 
 
-def _load_batch(path: Path, ident: dict[str, Any], done_eps: int) -> dict[str, Any] | None:
+def _load_batch(path: Path, ident: dict[str, Any]) -> dict[str, Any] | None:
     """A batch saved by an earlier, interrupted call with the same settings, else None (a file
     from other settings is refused: it would silently mix two evaluations)."""
     if not path.exists():
         return None
     blob = torch.load(path, weights_only=True)
-    if (
-        blob.get("identity") != json.dumps(ident, sort_keys=True)
-        or blob.get("first_episode") != done_eps
-    ):
+    if blob.get("identity") != json.dumps(ident, sort_keys=True):
         raise ValueError(
             f"{path} holds a batch of another rollout (other model or settings); delete "
             f"{path.parent} to start this one afresh"
@@ -311,6 +311,8 @@ def _load_batch(path: Path, ident: dict[str, Any], done_eps: int) -> dict[str, A
                                  "wall_time_s")}  # fmt: skip
     if "rec" in blob:
         part["rec"] = {k: v.numpy() for k, v in blob["rec"].items()}
+        if "first_episode" in blob:  # the first files numbered episodes within the whole call
+            part["rec"]["episode"] = part["rec"]["episode"] - int(blob["first_episode"])
     part["resumed"] = True
     return part
 
