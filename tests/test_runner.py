@@ -682,7 +682,7 @@ def test_coverage_names_the_trials_of_a_partial_grid(tmp_path):
     assert md.startswith("1 of 6 trials have all their rows.")
     assert "| `t` | v | 0 | 1 | 2 |" in md
     assert "| `t` | w | – | – | 0, 1, 2 |" in md
-    assert "Missing cells: seed 1 Direct Model Poisoning." in md
+    assert "- v seed 1: Direct Model Poisoning" in md.splitlines()
     store = tmp_path / "rows.csv"
     from swaap.runner.report import rows_csv
 

@@ -905,11 +905,12 @@ def coverage_table(rows: list[dict[str, Any]], grid: list[Any]) -> str:
             g["done"].append(c.seed)
         elif got:
             g["partial"].append(c.seed)
-            g["missing"] += [
-                f"seed {c.seed} {_titles().get(m, m)}" + (f" (α = {a:g})" if a is not None else "")
+            lack = [
+                _titles().get(m, m) + (f" (α = {a:g})" if a is not None else "")
                 for m, a in cells
                 if (m, a) not in got
             ]
+            g["missing"].append(f"{c.victim} seed {c.seed}: " + ", ".join(lack))
         else:
             g["none"].append(c.seed)
     total = sum(len(g["done"]) for g in per.values())
@@ -922,9 +923,10 @@ def coverage_table(rows: list[dict[str, Any]], grid: list[Any]) -> str:
     for (name, victim), g in sorted(per.items()):
         cols = [", ".join(map(str, sorted(g[k]))) or "–" for k in ("done", "partial", "none")]
         out.append(f"| `{name}` | {victim} | {cols[0]} | {cols[1]} | {cols[2]} |")
-    missing = [m for g in per.values() for m in g["missing"]]
-    if missing:
-        out += ["", "Missing cells: " + "; ".join(missing) + "."]
+    missing = [m for _, g in sorted(per.items()) for m in g["missing"]]
+    if missing:  # the started trials' cells still to come, one line per trial
+        out += ["", "Missing cells of the trials that have some:", ""]
+        out += [f"- {m}" for m in missing]
     return "\n".join(out) + "\n"
 
 
