@@ -196,6 +196,8 @@ def rollout(
 
 
 REC_KEYS = ("obs", "action", "reward", "next_obs", "done", "terminal", "episode", "step")
+BATCH_FIELDS = ("returns", "lengths", "successes", "random_actions", "wall_time_s")
+"""What a saved batch holds besides its identity and its recorded transitions."""
 
 
 def _run_batch(
@@ -288,9 +290,7 @@ def _batch_identity(model, task, mpc, eval_mode, random_action_prob, record, ove
 def _save_batch(path: Path, ident: dict[str, Any], part: dict[str, Any]) -> None:
     from swaap.utils.io import atomic_torch_save
 
-    blob = {"identity": json.dumps(ident, sort_keys=True),
-            **{k: part[k] for k in ("returns", "lengths", "successes", "random_actions",
-                                    "wall_time_s")}}  # fmt: skip
+    blob = {"identity": json.dumps(ident, sort_keys=True), **{k: part[k] for k in BATCH_FIELDS}}
     if "rec" in part:
         blob["rec"] = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in part["rec"].items()}
     atomic_torch_save(blob, path)
@@ -307,8 +307,7 @@ def _load_batch(path: Path, ident: dict[str, Any]) -> dict[str, Any] | None:
             f"{path} holds a batch of another rollout (other model or settings); delete "
             f"{path.parent} to start this one afresh"
         )
-    part = {k: blob[k] for k in ("returns", "lengths", "successes", "random_actions",
-                                 "wall_time_s")}  # fmt: skip
+    part = {k: blob[k] for k in BATCH_FIELDS}
     if "rec" in blob:
         part["rec"] = {k: v.numpy() for k, v in blob["rec"].items()}
         if "first_episode" in blob:  # the first files numbered episodes within the whole call
